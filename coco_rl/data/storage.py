@@ -1,0 +1,131 @@
+"""Safe on-disk datasets: atomic folder writes, checksums, validated memmap loading.
+
+Every dataset the library writes (Mini-SSMB, later MetaWorld trajectories) is a folder
+holding a TensorDict memmap plus ``metadata.json``. The folder is built under a
+temporary name next to its target and renamed only when complete, so an interrupted
+run never leaves something that looks like a dataset. Loading checks the metadata, the
+size and (by default) the SHA-256 of every file before mapping it, and never unpickles
+(``allow_pickle=False``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Iterator
+
+from tensordict import TensorDict
+
+__all__ = [
+    "DatasetError",
+    "atomic_directory",
+    "file_manifest",
+    "verify_manifest",
+    "read_metadata",
+    "load_memmap_checked",
+]
+
+
+class DatasetError(RuntimeError):
+    """A dataset on disk is missing, partial or corrupt; the message names the file."""
+
+
+@contextlib.contextmanager
+def atomic_directory(target: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a fresh temporary folder that becomes ``target`` on success.
+
+    On an exception the temporary folder is removed and ``target`` is untouched.
+    """
+    target = Path(target)
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} already exists; pass overwrite=True to replace it")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if target.exists():
+        # move the old copy aside first so the swap leaves either the old or the new one
+        old = target.parent / f".{target.name}.old-{os.getpid()}"
+        os.replace(target, old)
+        os.replace(tmp, target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, target)
+
+
+def _sha256(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_manifest(root: str | os.PathLike, exclude: tuple[str, ...] = ("metadata.json",)) -> dict:
+    """``{relative path: {"bytes": n, "sha256": hex}}`` for every file under ``root``."""
+    root = Path(root)
+    out = {}
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        rel = path.relative_to(root).as_posix()
+        if rel in exclude:
+            continue
+        out[rel] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+    return out
+
+
+def verify_manifest(root: str | os.PathLike, manifest: dict, checksums: bool = True) -> None:
+    """Raise :class:`DatasetError` naming the first missing, truncated or altered file."""
+    root = Path(root)
+    for rel, info in manifest.items():
+        path = root / rel
+        if not path.is_file():
+            raise DatasetError(f"dataset file missing: {path}")
+        size = path.stat().st_size
+        if size != info["bytes"]:
+            raise DatasetError(
+                f"dataset file {path} has {size} bytes, the metadata records {info['bytes']}: "
+                "partial or truncated; regenerate the dataset"
+            )
+        if checksums and _sha256(path) != info["sha256"]:
+            raise DatasetError(f"dataset file {path} fails its SHA-256 check: corrupt; regenerate the dataset")
+
+
+def read_metadata(root: str | os.PathLike, expected_format: str, version: int) -> dict:
+    root = Path(root)
+    meta_path = root / "metadata.json"
+    if not meta_path.is_file():
+        hint = ""
+        leftovers = sorted(root.parent.glob(f".{root.name}.tmp-*")) if root.parent.exists() else []
+        if leftovers:
+            hint = f" (an interrupted generation left {leftovers[0]}; delete it and regenerate)"
+        raise DatasetError(f"no dataset at {root}: {meta_path} not found{hint}")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{meta_path} is not valid JSON ({err}): corrupt metadata") from None
+    if meta.get("format") != expected_format:
+        raise DatasetError(f"{meta_path}: format {meta.get('format')!r}, expected {expected_format!r}")
+    if meta.get("format_version") != version:
+        raise DatasetError(
+            f"{meta_path}: format_version {meta.get('format_version')!r}, this library reads {version}"
+        )
+    return meta
+
+
+def load_memmap_checked(path: str | os.PathLike) -> TensorDict:
+    """Map a TensorDict memmap folder read-only without unpickling anything."""
+    path = Path(path)
+    try:
+        return TensorDict.load_memmap(path, allow_pickle=False)
+    except Exception as err:  # tensordict raises several types for broken folders
+        raise DatasetError(f"cannot load the memmap at {path}: {type(err).__name__}: {err}") from err

@@ -1,0 +1,14 @@
+"""Pixel environments in the data contract (MiniGrid; later MetaWorld and the world-model env)."""
+
+from .minigrid import ENV_ID, CoCoMiniGridEnv, MiniGridState, mirror_state, next_state, render_state
+from .minigrid_torchrl import MiniGridPixelEnv
+
+__all__ = [
+    "ENV_ID",
+    "CoCoMiniGridEnv",
+    "MiniGridState",
+    "MiniGridPixelEnv",
+    "mirror_state",
+    "next_state",
+    "render_state",
+]

@@ -1,0 +1,347 @@
+"""Controllability metrics ARC (Action Response Consistency) and DE (Drift Energy).
+
+The paper defers their definitions to an appendix that is not in its source; the
+definitions here are this project's own, reconstructed from the paper's text and
+tables (see ``docs/metrics.md``). Frames are float in [0, 1] (uint8 input is divided by
+255), flattened over channels and pixels.
+
+* :func:`arc_branch`: ground truth exists for every action (Mini-SSMB). A prediction made
+  under action ``a`` is correct when its nearest true branch (MAE) is ``a``'s.
+* :func:`arc_delta`: only the factual future is known (BAIR, RoboNet, MetaWorld): cosine
+  between predicted and true frame changes.
+* :func:`drift_energy`: energy of the change predicted under the zero action relative to
+  the energy of true action-induced change.
+
+Each function has a ``*_sums`` twin returning additive sums and counts, so results over
+many batches are aggregated exactly (``evaluate_controllability`` does this).
+
+Examples:
+    >>> import torch
+    >>> from coco_rl.metrics import arc_branch, drift_energy
+    >>> branches = torch.rand(5, 3, 3, 8, 8)  # 5 states, 3 actions
+    >>> arc_branch(branches, branches, inverse=[1, 0, -1])["arc_ref"]  # a perfect model
+    1.0
+    >>> current = torch.rand(5, 3, 8, 8)
+    >>> drift_energy(current, current[:, None], branches)["de"]  # standing still under zero
+    0.0
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable, Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+__all__ = [
+    "arc_branch",
+    "arc_branch_sums",
+    "arc_delta",
+    "arc_delta_sums",
+    "drift_energy",
+    "drift_energy_sums",
+    "evaluate_controllability",
+]
+
+_EPS_CHANGE = 1e-8  # ||Δgt||² below this: no true change, sample excluded
+
+
+def _frames(x: torch.Tensor, name: str, ndim: int) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dims, got shape {tuple(x.shape)}")
+    if x.dtype == torch.uint8:
+        return x
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be uint8 or floating point frames, got {x.dtype}")
+    return x
+
+
+def _to_float(x: torch.Tensor) -> torch.Tensor:
+    # float64: sums over ~10^4 pixels keep ties exact enough to be order-independent
+    return x.to(torch.float64) / 255.0 if x.dtype == torch.uint8 else x.to(torch.float64)
+
+
+def _l1_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``[N, P, D] x [N, Q, D] -> [N, P, Q]`` sums of absolute differences (in [0, 1] units).
+
+    uint8 frames are compared on their integer values in float64, where the sums are
+    exact, so ties between branches are real ties whatever the summation order.
+    """
+    if a.dtype == torch.uint8 and b.dtype == torch.uint8:
+        return torch.cdist(a.to(torch.float64), b.to(torch.float64), p=1) / 255.0
+    return torch.cdist(_to_float(a), _to_float(b), p=1)
+
+
+# ------------------------------------------------------------------ branch form
+def arc_branch_sums(
+    predictions: torch.Tensor, branches: torch.Tensor, inverse: Sequence[int] | torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Per-action counts behind :func:`arc_branch`: ``correct [B]``, ``valid [B]``
+    (non-ambiguous states) and ``excluded [B]``."""
+    predictions = _frames(predictions, "predictions", 5)
+    branches = _frames(branches, "branches", 5)
+    if predictions.shape != branches.shape:
+        raise ValueError(
+            f"predictions {tuple(predictions.shape)} and branches {tuple(branches.shape)} must both be [N, B, C, H, W]"
+        )
+    n, b = predictions.shape[:2]
+    inverse = torch.as_tensor(inverse, dtype=torch.long)
+    if inverse.shape != (b,) or ((inverse < -1) | (inverse >= b)).any():
+        raise ValueError(f"inverse must hold {b} entries in [-1, {b}), got {inverse.tolist()}")
+    p = predictions.reshape(n, b, -1)
+    s = branches.reshape(n, b, -1)
+    dist = _l1_distances(p, s)  # (N, B, B): prediction under a vs true branch b
+    correct = dist.argmin(-1) == torch.arange(b)
+    same = _l1_distances(s, s) == 0  # (N, B, B): identical true branches
+    ambiguous = (same & ~torch.eye(b, dtype=torch.bool)).any(-1)
+    valid = ~ambiguous
+    return {
+        "correct": (correct & valid).sum(0),
+        "valid": valid.sum(0),
+        "excluded": ambiguous.sum(0),
+        "inverse": inverse,
+    }
+
+
+def _arc_branch_from_sums(sums: Mapping[str, torch.Tensor], names: Sequence[str] | None = None) -> dict:
+    correct, valid, inverse = sums["correct"].double(), sums["valid"].double(), sums["inverse"]
+    b = len(correct)
+    names = list(names) if names is not None else [str(i) for i in range(b)]
+    has_inv = inverse >= 0
+    inv_idx = inverse[has_inv]
+    n_inv = valid[inv_idx].sum()
+    per_action = {names[i]: float(correct[i] / valid[i]) if valid[i] > 0 else float("nan") for i in range(b)}
+    return {
+        "arc_ref": float(correct.sum() / valid.sum()) if valid.sum() > 0 else float("nan"),
+        "arc_inv": float(correct[inv_idx].sum() / n_inv) if n_inv > 0 else float("nan"),
+        "arc_per_action": per_action,
+        "n_ref": int(valid.sum()),
+        "n_inv": int(n_inv),
+        "n_excluded_ref": int(sums["excluded"].sum()),
+        "n_excluded_inv": int(sums["excluded"][inv_idx].sum()),
+    }
+
+
+def arc_branch(
+    predictions: torch.Tensor,
+    branches: torch.Tensor,
+    inverse: Sequence[int] | torch.Tensor,
+    names: Sequence[str] | None = None,
+) -> dict:
+    """Branch-form ARC.
+
+    Args:
+        predictions: ``[N, B, C, H, W]``; ``predictions[n, b]`` is the prediction under action ``b``.
+        branches: ``[N, B, C, H, W]``; ``branches[n, b]`` is the true next frame under ``b``.
+        inverse: ``[B]``; ``inverse[b]`` is the index of ``b``'s inverse, or -1.
+        names: optional action names for the per-action figures.
+
+    Returns:
+        ``arc_ref`` (mean correctness over states and actions), ``arc_inv`` (correctness of
+        the prediction under ``I(a)`` against branch ``I(a)``, over actions with an inverse),
+        ``arc_per_action``, and the counts ``n_ref``, ``n_inv``, ``n_excluded_ref``,
+        ``n_excluded_inv`` (state-action pairs left out because two true branches coincide).
+    """
+    return _arc_branch_from_sums(arc_branch_sums(predictions, branches, inverse), names)
+
+
+# ------------------------------------------------------------------- delta form
+def _deltas(current, frames, name):
+    frames = _frames(frames, name, 5)
+    if frames.shape[0] != current.shape[0] or frames.shape[2:] != current.shape[1:]:
+        raise ValueError(f"{name} {tuple(frames.shape)} does not match current {tuple(current.shape)} as [N, K, C, H, W]")
+    return (_to_float(frames) - _to_float(current)[:, None]).flatten(2)  # (N, K, D)
+
+
+def arc_delta_sums(current, target, pred_ref, pred_inv) -> dict[str, torch.Tensor]:
+    current = _frames(current, "current", 4)
+    d_gt = _deltas(current, target, "target")
+    d_ref = _deltas(current, pred_ref, "pred_ref")
+    d_inv = _deltas(current, pred_inv, "pred_inv")
+    if not d_gt.shape == d_ref.shape == d_inv.shape:
+        raise ValueError(f"target, pred_ref, pred_inv must share [N, K, ...]: {d_gt.shape}, {d_ref.shape}, {d_inv.shape}")
+    energy = d_gt.pow(2).sum(-1)  # (N, K)
+    valid = energy >= _EPS_CHANGE
+    gt_norm = energy.sqrt()
+
+    def cos(x):
+        # a predicted change of zero has no direction: cosine 0
+        return (x * d_gt).sum(-1) / (x.norm(dim=-1) * gt_norm).clamp_min(1e-12)
+
+    return {
+        "cos_ref": cos(d_ref)[valid].sum(),
+        "cos_inv": cos(-d_inv)[valid].sum(),
+        "n": valid.sum(),
+        "excluded": (~valid).sum(),
+    }
+
+
+def arc_delta(current, target, pred_ref, pred_inv) -> dict:
+    """Delta-form ARC.
+
+    Args:
+        current: ``[N, C, H, W]`` the last context frame ``s_t``.
+        target: ``[N, K, C, H, W]`` true future frames ``s_{t+1..t+K}``.
+        pred_ref: ``[N, K, C, H, W]`` predictions under the reference actions.
+        pred_inv: ``[N, K, C, H, W]`` predictions under the inverse actions.
+
+    Returns:
+        ``arc_ref = mean cos(Δref, Δgt)``, ``arc_inv = mean cos(-Δinv, Δgt)`` over
+        (sample, k) with a true change, ``n`` used and ``n_excluded`` (``‖Δgt‖² < 1e-8``).
+    """
+    s = arc_delta_sums(current, target, pred_ref, pred_inv)
+    n = int(s["n"])
+    return {
+        "arc_ref": float(s["cos_ref"] / n) if n else float("nan"),
+        "arc_inv": float(s["cos_inv"] / n) if n else float("nan"),
+        "n": n,
+        "n_excluded": int(s["excluded"]),
+    }
+
+
+# ----------------------------------------------------------------- drift energy
+def _squared_energy(current: torch.Tensor, frames: torch.Tensor, name: str) -> tuple[torch.Tensor, int]:
+    """Sum over (sample, k) of ``‖frame − s_t‖²`` and the number of (sample, k) pairs."""
+    frames = _frames(frames, name, 5)
+    if frames.shape[0] != current.shape[0] or frames.shape[2:] != current.shape[1:]:
+        raise ValueError(f"{name} {tuple(frames.shape)} does not match current {tuple(current.shape)} as [N, K, C, H, W]")
+    if frames.dtype == torch.uint8 and current.dtype == torch.uint8:
+        # exact integer arithmetic, then rescale: cheaper than float64 and exact
+        d = frames.to(torch.int32) - current.to(torch.int32)[:, None]
+        energy = (d * d).sum(dtype=torch.int64).to(torch.float64) / 255.0**2
+    else:
+        d = _to_float(frames) - _to_float(current)[:, None]
+        energy = d.pow(2).sum()
+    return energy, frames.shape[0] * frames.shape[1]
+
+
+def drift_energy_sums(current, pred_zero, target) -> dict[str, torch.Tensor]:
+    current = _frames(current, "current", 4)
+    e_zero, n_zero = _squared_energy(current, pred_zero, "pred_zero")
+    e_true, n_true = _squared_energy(current, target, "target")
+    pixels = current[0].numel() if current.shape[0] else 1
+    return {
+        "energy_zero": e_zero,
+        "n_zero": torch.tensor(n_zero),
+        "mse_zero": e_zero / pixels,  # sum over samples of the per-pixel mean
+        "energy_true": e_true,
+        "n_true": torch.tensor(n_true),
+    }
+
+
+def _drift_from_sums(s) -> dict:
+    e_zero = float(s["energy_zero"] / s["n_zero"])
+    e_true = float(s["energy_true"] / s["n_true"])
+    return {
+        "de": e_zero / e_true if e_true > 0 else float("nan"),
+        "de_mse": float(s["mse_zero"] / s["n_zero"]),
+        "energy_zero": e_zero,
+        "energy_true": e_true,
+    }
+
+
+def drift_energy(current, pred_zero, target) -> dict:
+    """Drift energy.
+
+    Args:
+        current: ``[N, C, H, W]`` the last context frame ``s_t``.
+        pred_zero: ``[N, K, C, H, W]`` predictions under the zero action.
+        target: ``[N, J, C, H, W]`` true frames ``s'_j`` whose change from ``s_t`` is the
+            reference energy: future frames (delta form) or the branch frames (branch form).
+
+    Returns:
+        ``de = mean ‖ŝ⁰ − s_t‖² / mean ‖s'_j − s_t‖²`` (0: still; 1: moves like a real
+        action; NaN when the targets never change), ``de_mse`` (mean squared pixel drift),
+        and both energies.
+    """
+    return _drift_from_sums(drift_energy_sums(current, pred_zero, target))
+
+
+# ------------------------------------------------------------- whole-dataset run
+def _add(acc: dict, new: dict) -> dict:
+    for k, v in new.items():
+        acc[k] = v if k not in acc or k == "inverse" else acc[k] + v
+    return acc
+
+
+Predictor = Callable[[TensorDictBase, torch.Tensor], torch.Tensor]
+
+
+def evaluate_controllability(
+    predict: Predictor,
+    dataset,
+    *,
+    context_frames: int = 1,
+    batch_size: int = 256,
+    groups: Mapping[str, Iterable[str]] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run a predictor over a Mini-SSMB split's branches and return the controllability table.
+
+    Args:
+        predict: ``predict(context, actions) -> frames``. ``context`` is the batch of test
+            states (a TensorDict ``[n]`` with ``pixels``, ``("context", "pixels")``
+            ``[n, context_frames, 3, H, W]``, the factual ``action`` and ``next`` entries,
+            and the simulator ``state``; never the branch frames). ``actions`` is one-hot
+            ``[n, 1, n_actions]``. Returns ``[n, 1, 3, H, W]`` or ``[n, 3, H, W]`` frames,
+            uint8 or float in [0, 1].
+        dataset: a :class:`~coco_rl.data.MiniSSMB` split (its ``algebra`` gives the
+            evaluated actions, their inverses and the zero action).
+        context_frames: history length handed to the predictor.
+        batch_size: states per predictor call.
+        groups: named subsets of actions for restricted ARC (default: ``motion`` =
+            forward, ``rotation`` = left/right).
+        progress: show a tqdm bar.
+
+    Returns:
+        ``ARC_ref``, ``ARC_inv``, ``ARC_<group>`` (``ARC_motion``, ``ARC_rotation``), ``DE``,
+        ``DE_mse``, ``ARC_per_action`` and the counts.
+    """
+    algebra = dataset.algebra
+    evaluated = list(algebra.evaluated)
+    names = [algebra.names[i] for i in evaluated]
+    inverse = [evaluated.index(algebra.inverse[e]) if algebra.inverse[e] in evaluated else -1 for e in evaluated]
+    groups = dict(groups) if groups is not None else {"motion": ("forward",), "rotation": ("left", "right")}
+    arc_acc, de_acc = {}, {}
+    n_states = 0
+    batches = dataset.branch_batches(batch_size, context_frames)
+    total = -(-len(dataset) // batch_size)
+    for batch in tqdm(batches, total=total, desc="controllability", disable=not progress):
+        n = batch.batch_size[0]
+        context = batch.exclude("branches")
+        preds = {}
+        for a in [*evaluated, algebra.zero]:
+            onehot = torch.zeros(n, 1, algebra.n, dtype=torch.long)
+            onehot[..., a] = 1
+            out = predict(context, onehot)
+            if out.ndim == 4:
+                out = out[:, None]
+            expected = (n, 1, *batch["pixels"].shape[1:])
+            if tuple(out.shape) != expected:
+                raise ValueError(f"predictor returned shape {tuple(out.shape)} for action {algebra.names[a]}, expected {expected}")
+            preds[a] = out[:, 0]
+        current = batch["pixels"]
+        branches = batch["branches", "pixels"][:, evaluated]
+        pred_stack = torch.stack([preds[a] for a in evaluated], 1)
+        _add(arc_acc, arc_branch_sums(pred_stack, branches, inverse))
+        _add(de_acc, drift_energy_sums(current, preds[algebra.zero][:, None], branches))
+        n_states += n
+    arc = _arc_branch_from_sums(arc_acc, names)
+    de = _drift_from_sums(de_acc)
+    table = {"ARC_ref": arc["arc_ref"], "ARC_inv": arc["arc_inv"]}
+    for group, members in groups.items():
+        idx = [names.index(m) for m in members]
+        valid = arc_acc["valid"][idx].sum()
+        table[f"ARC_{group}"] = float(arc_acc["correct"][idx].sum().double() / valid) if valid > 0 else float("nan")
+    table.update(
+        DE=de["de"],
+        DE_mse=de["de_mse"],
+        ARC_per_action=arc["arc_per_action"],
+        n_states=n_states,
+        n_excluded_ref=arc["n_excluded_ref"],
+        n_excluded_inv=arc["n_excluded_inv"],
+    )
+    return table
