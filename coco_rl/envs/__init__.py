@@ -12,3 +12,7 @@ __all__ = [
     "next_state",
     "render_state",
 ]
+
+from .world_model_env import CoCoWorldModelEnv  # noqa: E402  (needs the models package)
+
+__all__ += ["CoCoWorldModelEnv"]

@@ -1,0 +1,135 @@
+"""World-model checkpoints: safetensors weights + a JSON config, never pickled.
+
+A checkpoint is a folder::
+
+    ckpt/
+      model.safetensors   the state dict (tensors only)
+      config.json         {"format", "format_version", "model": WorldModelConfig, "training": {...},
+                           "weights_sha256": ...}
+
+It is written under a temporary name and renamed when complete. Loading checks the
+JSON, the SHA-256 of the weights, that the config builds a model and that every tensor
+name and shape matches it; any failure names the file and the problem.
+
+Examples:
+    >>> import tempfile, torch
+    >>> from coco_rl.models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
+    >>> model = CoCoWorldModel(WorldModelConfig.preset("tiny"))
+    >>> path = save_checkpoint(model, tempfile.mkdtemp() + "/ckpt", training={"steps": 0})
+    >>> again = load_checkpoint(path)
+    >>> all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), again.state_dict().values()))
+    True
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from ..data.storage import atomic_directory
+from .world_model import CoCoWorldModel, WorldModelConfig
+
+__all__ = ["save_checkpoint", "load_checkpoint", "read_checkpoint_config", "CheckpointError", "FORMAT_VERSION"]
+
+FORMAT = "coco_rl-world-model"
+FORMAT_VERSION = 1
+WEIGHTS = "model.safetensors"
+CONFIG = "config.json"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, truncated, tampered with or does not match its config."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 22):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_checkpoint(
+    model: CoCoWorldModel, path: str | os.PathLike, *, training: dict[str, Any] | None = None, overwrite: bool = True
+) -> Path:
+    """Write ``model`` to the folder ``path`` atomically; ``training`` is free-form JSON metadata."""
+    path = Path(path)
+    with atomic_directory(path, overwrite=overwrite) as tmp:
+        state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+        save_file(state, str(tmp / WEIGHTS))
+        meta = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "model": model.config.to_dict(),
+            "training": training or {},
+            "weights_sha256": _sha256(tmp / WEIGHTS),
+        }
+        (tmp / CONFIG).write_text(json.dumps(meta, indent=2, sort_keys=True))
+    return path
+
+
+def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
+    """The parsed ``config.json`` of a checkpoint (checked for format)."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}")
+    if not path.is_dir():
+        raise CheckpointError(f"{path} is a file; a checkpoint is a folder with {WEIGHTS} and {CONFIG}")
+    cfg_path = path / CONFIG
+    if not cfg_path.is_file():
+        raise CheckpointError(f"checkpoint config missing: {cfg_path}")
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{cfg_path} is not valid JSON ({err})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{cfg_path} is not a coco_rl world-model config (format {meta.get('format') if isinstance(meta, dict) else None!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{cfg_path}: format_version {meta.get('format_version')!r}, this library reads {FORMAT_VERSION}")
+    return meta
+
+
+def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str | None = None) -> CoCoWorldModel:
+    """Rebuild a :class:`CoCoWorldModel` from a checkpoint folder (eval mode)."""
+    path = Path(path)
+    meta = read_checkpoint_config(path)
+    weights = path / WEIGHTS
+    if not weights.is_file():
+        raise CheckpointError(f"checkpoint weights missing: {weights}")
+    digest = _sha256(weights)
+    if digest != meta.get("weights_sha256"):
+        raise CheckpointError(f"{weights} fails its SHA-256 check (truncated or altered); the config records {meta.get('weights_sha256')}")
+    try:
+        config = WorldModelConfig.from_dict(meta["model"])
+    except (KeyError, ValueError, TypeError) as err:
+        raise CheckpointError(f"{path / CONFIG}: cannot build the model config: {err}") from None
+    try:
+        state = load_file(str(weights), device="cpu")
+    except (SafetensorError, OSError) as err:
+        raise CheckpointError(f"{weights} is not a readable safetensors file: {err}") from None
+    model = CoCoWorldModel(config)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{weights} does not match its config: missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+            f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}"
+        )
+    for name, tensor in expected.items():
+        if state[name].shape != tensor.shape:
+            raise CheckpointError(
+                f"{weights}: tensor {name} has shape {tuple(state[name].shape)}, the config needs {tuple(tensor.shape)}"
+            )
+    model.load_state_dict(state)
+    model.training_metadata = meta.get("training", {})
+    if device is not None:
+        model.to(device)
+    return model.eval()

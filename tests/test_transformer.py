@@ -1,0 +1,106 @@
+import pytest
+import torch
+import torch.nn.functional as F
+
+from coco_rl.models import TransformerConfig, WorldTransformer
+
+
+def make(discrete=True, **kw):
+    torch.manual_seed(0)
+    cfg = TransformerConfig.tiny(vocab_size=40, tokens_per_frame=9, action_dim=4, discrete=discrete, max_frames=6, **kw)
+    return WorldTransformer(cfg).double().eval()
+
+
+def actions(b, k, discrete=True):
+    if discrete:
+        return F.one_hot(torch.randint(0, 4, (b, k)), 4)
+    return torch.rand(b, k, 4, dtype=torch.float64) * 2 - 1
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_cache_modes_generate_identical_tokens(discrete):
+    net = make(discrete)
+    if not discrete:  # give the zero-initialised action pathway some effect
+        torch.nn.init.normal_(net.action_emb.weight, std=0.5)
+    ctx = torch.randint(0, 40, (3, 2, 9))
+    act = actions(3, 4, discrete)
+    full = net.generate(ctx, act, cache="full")
+    frame = net.generate(ctx, act, cache="frame")
+    none = net.generate(ctx, act, cache="none")
+    assert torch.equal(full["tokens"], frame["tokens"]) and torch.equal(full["tokens"], none["tokens"])
+    assert torch.allclose(full["reward"], none["reward"]) and torch.allclose(full["termination_logit"], none["termination_logit"])
+    # sampling draws the same tokens when the generator is seeded the same way
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    s1 = net.generate(ctx, act, temperature=1.5, top_k=7, generator=g1)
+    s2 = net.generate(ctx, act, temperature=1.5, top_k=7, generator=g2, cache="none")
+    assert torch.equal(s1["tokens"], s2["tokens"])
+    assert not torch.equal(s1["tokens"], full["tokens"])
+
+
+def test_teacher_forcing_matches_greedy_generation():
+    net = make()
+    ctx = torch.randint(0, 40, (2, 1, 9))
+    act = actions(2, 3)
+    gen = net.generate(ctx, act)
+    out = net(ctx, act, gen["tokens"])
+    assert torch.equal(out["logits"].argmax(-1), gen["tokens"])
+    assert torch.allclose(out["reward"], gen["reward"])
+    assert out["hidden"].shape == (2, 3, 9, 128)
+    # hidden states reshape to the 3x3 token grid for ASC2
+    assert out["hidden"].reshape(2, 3, 3, 3, 128).shape[2:4] == (3, 3)
+
+
+def test_top_k_one_is_greedy():
+    net = make()
+    ctx = torch.randint(0, 40, (2, 1, 9))
+    act = actions(2, 2)
+    assert torch.equal(net.generate(ctx, act, temperature=1.0, top_k=1)["tokens"], net.generate(ctx, act)["tokens"])
+
+
+def test_causality_future_does_not_leak():
+    net = make()
+    ctx = torch.randint(0, 40, (1, 1, 9))
+    act = actions(1, 2)
+    fut = torch.randint(0, 40, (1, 2, 9))
+    a = net(ctx, act, fut)["logits"]
+    fut2 = fut.clone()
+    fut2[0, 1, 5:] = (fut2[0, 1, 5:] + 1) % 40
+    b = net(ctx, act, fut2)["logits"]
+    # logits predicting tokens up to index 5 of frame 1 only see tokens < 5
+    assert torch.equal(a[0, 0], b[0, 0]) and torch.equal(a[0, 1, :6], b[0, 1, :6])
+    assert not torch.equal(a[0, 1, 6:], b[0, 1, 6:])
+
+
+def test_actions_condition_discrete_and_continuous_starts_neutral():
+    net = make(discrete=True)
+    ctx = torch.randint(0, 40, (1, 1, 9))
+    fut = torch.randint(0, 40, (1, 1, 9))
+    l0 = net(ctx, F.one_hot(torch.tensor([[0]]), 4), fut)["logits"]
+    l1 = net(ctx, F.one_hot(torch.tensor([[1]]), 4), fut)["logits"]
+    assert not torch.allclose(l0, l1)
+    cont = make(discrete=False)
+    c0 = cont(ctx, torch.zeros(1, 1, 4, dtype=torch.float64), fut)["logits"]
+    c1 = cont(ctx, torch.ones(1, 1, 4, dtype=torch.float64), fut)["logits"]
+    assert torch.equal(c0, c1)  # zero-initialised linear action map
+
+
+def test_errors():
+    net = make()
+    ctx = torch.randint(0, 40, (1, 2, 9))
+    with pytest.raises(ValueError, match="exceed max_frames"):
+        net.generate(ctx, actions(1, 5))
+    with pytest.raises(ValueError, match=r"int64 \[B, C, 9\]"):
+        net.generate(ctx[..., :8], actions(1, 1))
+    with pytest.raises(ValueError, match="last dim 4"):
+        net(ctx, torch.zeros(1, 1, 3), ctx[:, :1])
+    with pytest.raises(ValueError, match="2 actions for 1 future"):
+        net(ctx, actions(1, 2), ctx[:, :1])
+    with pytest.raises(ValueError, match="divisible"):
+        TransformerConfig(n_embd=100, n_head=3)
+
+
+def test_presets_sizes():
+    tiny = WorldTransformer(TransformerConfig.tiny())
+    big = TransformerConfig.ivideogpt()
+    assert (big.n_layer, big.n_embd, big.n_head) == (12, 768, 12)
+    assert 0.5e6 < tiny.num_params() < 5e6

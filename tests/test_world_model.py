@@ -1,0 +1,133 @@
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from coco_rl.models import CheckpointError, CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=4)).eval()
+
+
+def clip(b=2, t=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    px = torch.randint(0, 256, (b, t + 1, 3, 64, 64), dtype=torch.uint8, generator=g)
+    return TensorDict(
+        pixels=px[:, :-1],
+        action=F.one_hot(torch.randint(0, 4, (b, t), generator=g), 4),
+        next=TensorDict(pixels=px[:, 1:], batch_size=[b, t]),
+        batch_size=[b, t],
+    )
+
+
+def test_forward_on_clip(model):
+    td = model(clip())
+    assert td["wm", "logits"].shape == (2, 3, 64, 1000)
+    assert td["wm", "hidden"].shape == (2, 3, 64, 128)
+    assert td["wm", "reward"].shape == (2, 3, 1)
+    assert td["wm", "mask"].all()
+    assert torch.equal(td["wm", "target"], model.encode(td["next", "pixels"]))
+    # precomputed tokens give the same result
+    td2 = clip()
+    td2["tokens"] = model.encode(td2["pixels"])
+    td2["next", "tokens"] = model.encode(td2["next", "pixels"])
+    assert torch.allclose(model(td2.exclude("pixels", ("next", "pixels")))["wm", "logits"], td["wm", "logits"])
+
+
+def test_context_frames_two_masks_first_step():
+    cfg = WorldModelConfig.preset("tiny", context_frames=2, horizon=3)
+    m = CoCoWorldModel(cfg).eval()
+    td = m(clip(t=3))
+    assert td["wm", "mask"].tolist() == [[False, True, True]] * 2
+    assert (td["wm", "logits"][:, 0] == 0).all()
+    with pytest.raises(ValueError, match="shorter than context_frames"):
+        m(clip(t=1))
+
+
+def test_imagine_and_predict_agree(model):
+    td = clip()
+    ctx = model.encode(td["pixels"][:, :1])
+    out = model.imagine(ctx, td["action"])
+    assert out["pixels"].shape == (2, 3, 3, 64, 64) and out["pixels"].dtype == torch.uint8
+    pred = model.predict(ctx, td["action"], out["tokens"])
+    assert torch.equal(pred["logits"].argmax(-1), out["tokens"])
+    same = model.imagine(td["pixels"][:, :1], td["action"])  # frames are encoded on the way in
+    assert torch.equal(same["tokens"], out["tokens"])
+
+
+def test_bad_inputs(model):
+    td = clip()
+    td["action"] = torch.ones(2, 3, 4, dtype=torch.long)
+    with pytest.raises(ValueError, match="not one-hot"):
+        model(td)
+    with pytest.raises(KeyError, match="clip has no .*action"):
+        model(clip().exclude("action"))
+    with pytest.raises(ValueError, match=r"\[B, T\] clip"):
+        model(clip()[:, 0])
+    with pytest.raises(ValueError, match="unknown size"):
+        WorldModelConfig.preset("huge")
+    with pytest.raises(KeyError, match="presets are"):
+        WorldModelConfig.preset("tiny", algebra="atari")
+
+
+def test_continuous_config():
+    m = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="bair"))
+    assert not m.config.transformer.discrete and m.config.transformer.action_dim == 4
+    out = m.imagine(torch.randint(0, 1000, (1, 1, 64)), torch.rand(1, 2, 4) * 2 - 1)
+    assert out["tokens"].shape == (1, 2, 64)
+
+
+def test_checkpoint_roundtrip(tmp_path, model):
+    path = save_checkpoint(model, tmp_path / "ckpt", training={"steps": 7, "loss": "coco"})
+    loaded = load_checkpoint(path)
+    assert loaded.training_metadata == {"steps": 7, "loss": "coco"}
+    td = clip(seed=1)
+    assert torch.equal(model(td.clone())["wm", "logits"], loaded(td.clone())["wm", "logits"])
+    ctx = model.encode(td["pixels"][:, :1])
+    assert torch.equal(model.imagine(ctx, td["action"])["tokens"], loaded.imagine(ctx, td["action"])["tokens"])
+    assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors"]
+
+
+def test_checkpoint_errors(tmp_path, model):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(CheckpointError, match="is a file"):
+        load_checkpoint(tmp_path / "file")
+    path = save_checkpoint(model, tmp_path / "ckpt")
+    weights, config = path / "model.safetensors", path / "config.json"
+    raw = weights.read_bytes()
+    weights.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_checkpoint(path)
+    tampered = bytearray(raw)
+    tampered[-5] ^= 0x01
+    weights.write_bytes(bytes(tampered))
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_checkpoint(path)
+    weights.write_bytes(raw)
+    meta = json.loads(config.read_text())
+    meta["model"]["transformer"]["n_layer"] = 2  # config no longer matches the weights
+    config.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="does not match its config"):
+        load_checkpoint(path)
+    meta["model"]["transformer"]["n_layer"] = 4
+    meta["model"]["transformer"]["n_embd"] = 64
+    config.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="has shape"):
+        load_checkpoint(path)
+    meta["model"]["colour"] = "red"
+    config.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="unknown world-model config fields"):
+        load_checkpoint(path)
+    config.write_text("{broken")
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        load_checkpoint(path)
+    config.unlink()
+    with pytest.raises(CheckpointError, match="config missing"):
+        load_checkpoint(path)
