@@ -122,3 +122,20 @@ def test_reference_action_blind(ssmb_test):
 def test_evaluate_rejects_bad_predictor(ssmb_test):
     with pytest.raises(ValueError, match="predictor returned shape"):
         evaluate_controllability(lambda ctx, a: ctx["pixels"][:, None, :, :32], ssmb_test, progress=False)
+
+
+def test_psnr_ssim_known_values():
+    from coco_rl.metrics.video import psnr, ssim
+
+    x = torch.full((2, 3, 16, 16), 0.5)
+    assert torch.allclose(psnr(x, x + 0.1), torch.full((2,), 20.0, dtype=torch.float64))  # MSE 0.01
+    assert torch.allclose(ssim(x, x), torch.ones(2, dtype=torch.float64))
+    # constant frames a, b: SSIM = (2ab + C1) / (a^2 + b^2 + C1)
+    a, b, c1 = 0.5, 0.3, 0.01**2
+    assert float(ssim(x, torch.full_like(x, b))[0]) == pytest.approx((2 * a * b + c1) / (a * a + b * b + c1))
+    u8 = (x * 255).round().to(torch.uint8)
+    assert torch.allclose(psnr(u8, u8), torch.full((2,), 100.0, dtype=torch.float64))
+    with pytest.raises(ValueError, match="same shape"):
+        psnr(x, x[..., :8])
+    with pytest.raises(ValueError, match="smaller than"):
+        ssim(x[..., :8, :8], x[..., :8, :8])

@@ -277,6 +277,7 @@ def evaluate_controllability(
     context_frames: int = 1,
     batch_size: int = 256,
     groups: Mapping[str, Iterable[str]] | None = None,
+    indices: Sequence[int] | torch.Tensor | None = None,
     progress: bool = True,
 ) -> dict:
     """Run a predictor over a Mini-SSMB split's branches and return the controllability table.
@@ -294,6 +295,7 @@ def evaluate_controllability(
         batch_size: states per predictor call.
         groups: named subsets of actions for restricted ARC (default: ``motion`` =
             forward, ``rotation`` = left/right).
+        indices: evaluate only these test states (default: all of them).
         progress: show a tqdm bar.
 
     Returns:
@@ -307,8 +309,14 @@ def evaluate_controllability(
     groups = dict(groups) if groups is not None else {"motion": ("forward",), "rotation": ("left", "right")}
     arc_acc, de_acc = {}, {}
     n_states = 0
-    batches = dataset.branch_batches(batch_size, context_frames)
-    total = -(-len(dataset) // batch_size)
+    if indices is None:
+        batches = dataset.branch_batches(batch_size, context_frames)
+        total = -(-len(dataset) // batch_size)
+    else:
+        indices = torch.as_tensor(indices, dtype=torch.long)
+        chunks = indices.split(batch_size)
+        batches = (dataset.branch_batch(chunk, context_frames) for chunk in chunks)
+        total = len(chunks)
     for batch in tqdm(batches, total=total, desc="controllability", disable=not progress):
         n = batch.batch_size[0]
         context = batch.exclude("branches")

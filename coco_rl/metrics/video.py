@@ -1,0 +1,79 @@
+"""Frame-quality metrics: PSNR and SSIM on frames in [0, 1] (uint8 frames are divided by 255).
+
+SSIM uses the standard 11x11 Gaussian window with sigma 1.5, constants
+``C1 = (0.01)^2`` and ``C2 = (0.03)^2`` (data range 1), computed per channel on the
+valid region (no padding) and averaged.
+
+Examples:
+    >>> import torch
+    >>> from coco_rl.metrics.video import psnr, ssim
+    >>> x = torch.rand(2, 3, 64, 64)
+    >>> float(ssim(x, x).mean())
+    1.0
+    >>> round(float(psnr(x, (x + 0.1).clamp(0, 1)).mean()), 1) > 20
+    True
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["psnr", "ssim", "gaussian_window"]
+
+
+def _prep(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    if x.shape != y.shape:
+        raise ValueError(f"frames must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
+    if x.ndim < 3:
+        raise ValueError(f"frames must be [..., C, H, W], got shape {tuple(x.shape)}")
+
+    def f(t):
+        if t.dtype == torch.uint8:
+            return t.to(torch.float64) / 255.0
+        if not t.is_floating_point():
+            raise ValueError(f"frames must be uint8 or float in [0, 1], got {t.dtype}")
+        return t.to(torch.float64)
+
+    return f(x), f(y)
+
+
+def psnr(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
+    """Per-frame PSNR in dB, ``[...]`` for frames ``[..., C, H, W]`` (data range 1).
+
+    Identical frames give ``10 * log10(1 / eps)`` (100 dB) rather than infinity.
+    """
+    p, t = _prep(pred, target)
+    mse = (p - t).pow(2).mean((-3, -2, -1))
+    return 10 * torch.log10(1.0 / (mse + eps))
+
+
+def gaussian_window(size: int = 11, sigma: float = 1.5, dtype=torch.float64) -> torch.Tensor:
+    coords = torch.arange(size, dtype=dtype) - (size - 1) / 2
+    g = torch.exp(-(coords**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return g[:, None] * g[None, :]  # (size, size)
+
+
+def ssim(pred: torch.Tensor, target: torch.Tensor, size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """Per-frame SSIM, ``[...]`` for frames ``[..., C, H, W]`` with ``H, W >= size``."""
+    p, t = _prep(pred, target)
+    lead, (c, h, w) = p.shape[:-3], p.shape[-3:]
+    if h < size or w < size:
+        raise ValueError(f"frames of {h}x{w} are smaller than the {size}x{size} SSIM window")
+    p = p.reshape(-1, c, h, w)
+    t = t.reshape(-1, c, h, w)
+    g1 = gaussian_window(size, sigma)[size // 2]  # the 2-D window is separable: g g^T
+    g1 = (g1 / g1.sum()).to(p.device)
+    row, col = g1.view(1, 1, 1, size).expand(c, 1, 1, size), g1.view(1, 1, size, 1).expand(c, 1, size, 1)
+
+    def blur(x):
+        return F.conv2d(F.conv2d(x, row, groups=c), col, groups=c)
+
+    mu_p, mu_t = blur(p), blur(t)
+    s_pp = blur(p * p) - mu_p**2
+    s_tt = blur(t * t) - mu_t**2
+    s_pt = blur(p * t) - mu_p * mu_t
+    c1, c2 = 0.01**2, 0.03**2
+    ssim_map = ((2 * mu_p * mu_t + c1) * (2 * s_pt + c2)) / ((mu_p**2 + mu_t**2 + c1) * (s_pp + s_tt + c2))
+    return ssim_map.mean((-3, -2, -1)).reshape(lead)

@@ -1,0 +1,139 @@
+"""Configuration of ``recipes/train_worldmodel.py``: a typed dataclass, presets, and
+TorchRL-recipe-style ``key=value`` overrides.
+
+Examples:
+    >>> from coco_rl.training.config import TrainConfig, parse_overrides
+    >>> cfg = parse_overrides(["preset=debug", "loss=msc2", "steps=20", "resume=true"])
+    >>> cfg.loss, cfg.steps, cfg.resume, cfg.batch
+    ('msc2', 20, True, 8)
+    >>> parse_overrides(["colour=red"])
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown option 'colour'; options are: ...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass
+from typing import Sequence
+
+__all__ = ["TrainConfig", "parse_overrides", "PRESETS"]
+
+
+@dataclass
+class TrainConfig:
+    """Everything the main job needs; ``preset`` picks the defaults the other keys override."""
+
+    preset: str = "cpu"
+    """``debug`` (seconds, smoke tests), ``cpu`` (the default: <= 15 min on 2 cores), ``full`` (the paper's sizes, GPU)."""
+    loss: str = "coco"
+    """``baseline`` | ``msc2`` | ``asc2`` | ``coco``."""
+    size: str = "tiny"
+    """World-model size preset: ``tiny`` | ``small`` | ``medium`` | ``ivideogpt``."""
+    data: str = "small"
+    """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of an existing dataset."""
+    data_dir: str = "data"
+    """Where generated datasets live (``<data_dir>/mini_ssmb_<data>``)."""
+    policy: str = "state"
+    """Behaviour policy when the dataset is generated (``state`` is the biased default)."""
+    out: str = "outputs/train_worldmodel"
+    """Output folder: checkpoint, metrics, plots, frame grid, resumable state."""
+    steps: int = 1200
+    """World-model optimisation steps."""
+    tokenizer_steps: int = 1000
+    """Tokenizer optimisation steps (skipped when ``out`` already holds a trained tokenizer)."""
+    tokenizer: str = ""
+    """Path of a trained tokenizer checkpoint to reuse instead of training one."""
+    batch: int = 16
+    """Clips per world-model step (per process)."""
+    tokenizer_batch: int = 64
+    """Frames per tokenizer step (per process)."""
+    lr: float = 1e-3
+    """Peak world-model learning rate (linear warm-up, cosine decay)."""
+    tokenizer_lr: float = 2e-3
+    """Peak tokenizer learning rate."""
+    warmup: int = 100
+    """Warm-up steps of both schedules."""
+    weight_decay: float = 0.01
+    horizon: int = 1
+    """K: future steps per training window (the paper trains on two-frame clips: K = 1)."""
+    context_frames: int = 1
+    lambda_ref: float = 1.0
+    lambda_cyc: float = 1.0
+    lambda_zero: float = 1.0
+    lambda_mir: float = 0.1
+    eval_every: int = 300
+    """Steps between controllability evaluations on ``eval_states`` test states (the curves)."""
+    eval_states: int = 300
+    final_eval_states: int = 0
+    """Test states of the final evaluation (0: the whole split)."""
+    grid_states: int = 6
+    """Test states shown in the frame grid."""
+    seed: int = 0
+    device: str = "cpu"
+    resume: bool = False
+    """Continue from ``<out>/train_state`` after an interruption."""
+    progress: bool = True
+    """tqdm progress bars."""
+
+    @classmethod
+    def debug(cls) -> "TrainConfig":
+        """Seconds on a CPU: the smoke test of every code path."""
+        return cls(preset="debug", data="tiny", steps=12, tokenizer_steps=10, batch=8, tokenizer_batch=16,
+                   warmup=2, eval_every=6, eval_states=24, final_eval_states=48, grid_states=3,
+                   out="outputs/train_worldmodel_debug")
+
+    @classmethod
+    def cpu(cls) -> "TrainConfig":
+        """The default: a small Mini-SSMB and the tiny model, well inside 15 minutes on 2 cores."""
+        return cls()
+
+    @classmethod
+    def full(cls) -> "TrainConfig":
+        """The paper's budget: 30k/3k states, 50k steps of batch 16 (a GPU job)."""
+        return cls(preset="full", data="full", size="small", steps=50_000, tokenizer_steps=20_000, lr=3e-4,
+                   eval_every=2_500, eval_states=1_000, device="cuda", out="outputs/train_worldmodel_full")
+
+
+PRESETS = {"debug": TrainConfig.debug, "cpu": TrainConfig.cpu, "full": TrainConfig.full}
+
+
+def _convert(name: str, raw: str, kind) -> object:
+    if kind is bool:
+        low = raw.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"option {name}={raw!r}: expected true or false")
+    try:
+        return kind(raw)
+    except ValueError:
+        raise ValueError(f"option {name}={raw!r}: expected {kind.__name__}") from None
+
+
+def parse_overrides(argv: Sequence[str]) -> TrainConfig:
+    """``["key=value", ...]`` -> :class:`TrainConfig`; ``preset=`` is applied first."""
+    pairs = []
+    for arg in argv:
+        if "=" not in arg:
+            raise ValueError(f"arguments are key=value, got {arg!r}")
+        key, value = arg.split("=", 1)
+        pairs.append((key.strip().lstrip("-").replace("-", "_"), value.strip()))
+    preset = dict(pairs).get("preset", "cpu")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    hints = typing.get_type_hints(TrainConfig)
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    for key, value in pairs:
+        if key == "preset":
+            continue
+        if key not in names:
+            raise ValueError(f"unknown option {key!r}; options are: {', '.join(names)}")
+        setattr(cfg, key, _convert(key, value, hints[key]))
+    if cfg.loss not in ("baseline", "msc2", "asc2", "coco"):
+        raise ValueError(f"loss={cfg.loss!r}: choose baseline, msc2, asc2 or coco")
+    return cfg

@@ -1,0 +1,308 @@
+"""The main job: Mini-SSMB -> tokenizer -> world model (baseline / MSC2 / ASC2 / CoCo) ->
+controllability evaluation, with resumable state and multi-process data parallelism.
+
+Phases, each skipped when its output already exists in ``cfg.out``:
+
+1. generate Mini-SSMB if absent (``cfg.data``);
+2. train the tokenizer (``<out>/tokenizer``);
+3. tokenize the training stream (and its mirror) once, into a TorchRL replay buffer
+   sampling ``[B, T]`` clips with ``SliceSampler``;
+4. train the transformer with the chosen loss, evaluating ARC / DE every
+   ``eval_every`` steps and saving ``<out>/train_state`` atomically (``resume=true``);
+5. final evaluation, checkpoint ``<out>/checkpoint`` (loadable by ``CoCoWorldModelEnv``),
+   ``metrics.json``, CSV scalars through TorchRL's ``CSVLogger``, ``curves.png`` and
+   ``predictions.png``.
+
+Under ``torchrun`` every process samples its own batches (seed + rank) and gradients are
+averaged with ``torch.distributed.all_reduce`` (gloo on CPU, nccl on GPU); rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from safetensors.torch import load_file, save_file
+from tensordict import TensorDict
+from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.record.loggers.csv import CSVLogger
+from tqdm.auto import tqdm
+
+from ..data import MiniSSMB, make_mini_ssmb
+from ..data.mini_ssmb import MiniSSMBConfig
+from ..data.storage import atomic_directory
+from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
+from ..objectives import TokenizerLoss, make_loss
+from .config import TrainConfig
+from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_curves, save_prediction_grid
+
+__all__ = ["run", "Distributed"]
+
+
+class Distributed:
+    """Rank, world size and device; a no-op outside ``torchrun``."""
+
+    def __init__(self, device: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        dev = torch.device(device)
+        if dev.type == "cuda" and dev.index is None:
+            dev = torch.device("cuda", local)
+        self.device = dev
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            dist.barrier()
+
+    def average_gradients(self, params) -> None:
+        if self.world == 1:
+            return
+        for p in params:
+            if p.grad is not None:
+                dist.all_reduce(p.grad)
+                p.grad /= self.world
+
+    def close(self) -> None:
+        if self.world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _lr(step: int, total: int, peak: float, warmup: int) -> float:
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+def _dataset_root(cfg: TrainConfig) -> Path:
+    if cfg.data in ("tiny", "small", "full"):
+        return Path(cfg.data_dir) / f"mini_ssmb_{cfg.data}"
+    return Path(cfg.data)
+
+
+def prepare_data(cfg: TrainConfig, ddp: Distributed) -> Path:
+    root = _dataset_root(cfg)
+    if cfg.data in ("tiny", "small", "full") and ddp.main and not (root / "metadata.json").exists():
+        sizes = {"tiny": MiniSSMBConfig.tiny(), "small": MiniSSMBConfig.small(), "full": MiniSSMBConfig.paper()}[cfg.data]
+        make_mini_ssmb(root, sizes.n_train, sizes.n_test, seed=0, policy=cfg.policy, progress=cfg.progress)
+    ddp.barrier()
+    return root
+
+
+# ------------------------------------------------------------------ tokenizer
+def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, ddp: Distributed, logger) -> dict:
+    tok = model.tokenizer.train()
+    loss_fn = TokenizerLoss(tok)
+    opt = torch.optim.AdamW(tok.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
+    frames = train.data["pixels"].contiguous()  # uint8 in memory: random access is cheap
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + ddp.rank)
+    start = time.perf_counter()
+    bar = tqdm(range(cfg.tokenizer_steps), desc="tokenizer", disable=not (cfg.progress and ddp.main))
+    out = None
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, cfg.tokenizer_steps, cfg.tokenizer_lr, cfg.warmup)
+        idx = torch.randint(0, len(frames), (cfg.tokenizer_batch,), generator=gen)
+        out = loss_fn(TensorDict(pixels=frames[idx].to(ddp.device), batch_size=[len(idx)]))
+        loss = out["loss_mse"] + out["loss_l1"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        ddp.average_gradients(tok.parameters())
+        opt.step()
+        if step % 50 == 0 or step == cfg.tokenizer_steps - 1:
+            bar.set_postfix(psnr=f"{out['psnr'].item():.1f}")
+            if ddp.main:
+                logger.log_scalar("tokenizer/psnr_train", out["psnr"].item(), step=step)
+    tok.eval()
+    return {"tokenizer_steps": cfg.tokenizer_steps, "tokenizer_seconds": time.perf_counter() - start}
+
+
+# -------------------------------------------------------------- world model
+@torch.no_grad()
+def tokenize_stream(model: CoCoWorldModel, ds: MiniSSMB, device, progress: bool, batch: int = 512) -> TensorDict:
+    """The factual stream with tokens of every frame and of its width-flipped mirror."""
+    n = len(ds)
+    keys = {"tokens": "pixels", ("next", "tokens"): ("next", "pixels")}
+    out = {k: torch.empty(n, model.tokens_per_frame, dtype=torch.long) for k in keys}
+    out.update({("mirror_tokens" if k == "tokens" else ("next", "mirror_tokens")): torch.empty_like(v) for k, v in out.items()})
+    for start in tqdm(range(0, n, batch), desc="tokenize", disable=not progress):
+        sl = slice(start, min(start + batch, n))
+        for tok_key, px_key in keys.items():
+            px = ds.data[px_key][sl].to(device)
+            mirror_key = "mirror_tokens" if tok_key == "tokens" else ("next", "mirror_tokens")
+            out[tok_key][sl] = model.encode(px).cpu()
+            out[mirror_key][sl] = model.encode(px.flip(-1)).cpu()
+    td = ds.data.select("action", "episode", "step", ("next", "reward"), ("next", "terminated"), ("next", "done")).to_tensordict()
+    for k, v in out.items():
+        td[k] = v
+    return td
+
+
+def _save_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer, step: int, history: list, meta: dict) -> None:
+    with atomic_directory(path, overwrite=True) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
+        sd = opt.state_dict()
+        tensors = {"rng": torch.get_rng_state()}
+        for idx, state in sd["state"].items():
+            for name, value in state.items():
+                tensors[f"opt.{idx}.{name}"] = value.detach().contiguous().cpu() if torch.is_tensor(value) else torch.tensor(value)
+        save_file(tensors, str(tmp / "optimizer.safetensors"))
+        (tmp / "state.json").write_text(json.dumps({
+            "step": step, "history": history, "param_groups": sd["param_groups"], "meta": meta,
+            "model_config": model.config.to_dict(),
+        }, indent=2))
+
+
+def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -> tuple[int, list, dict]:
+    state = json.loads((path / "state.json").read_text())
+    model.load_state_dict(load_file(str(path / "model.safetensors")))
+    tensors = load_file(str(path / "optimizer.safetensors"))
+    per_param: dict[int, dict] = {}
+    for key, value in tensors.items():
+        if key.startswith("opt."):
+            _, idx, name = key.split(".", 2)
+            per_param.setdefault(int(idx), {})[name] = value
+    opt.load_state_dict({"state": per_param, "param_groups": state["param_groups"]})
+    torch.set_rng_state(tensors["rng"])
+    return state["step"], state["history"], state.get("meta", {})
+
+
+def _eval_indices(n: int, k: int) -> torch.Tensor:
+    k = n if k <= 0 else min(k, n)
+    return torch.linspace(0, n - 1, k).round().long().unique()
+
+
+def run(cfg: TrainConfig) -> dict:
+    """Run the main job; returns the final metrics (also written to ``<out>/metrics.json``)."""
+    t_start = time.perf_counter()
+    ddp = Distributed(cfg.device)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    if ddp.main:
+        out.mkdir(parents=True, exist_ok=True)
+    root = prepare_data(cfg, ddp)
+    train, test = MiniSSMB(root, "train"), MiniSSMB(root, "test")
+    logger = CSVLogger(exp_name="logs", log_dir=str(out)) if ddp.main else None
+    wm_cfg = WorldModelConfig.preset(cfg.size, algebra="minigrid", context_frames=cfg.context_frames, horizon=max(cfg.horizon, 1))
+    model = CoCoWorldModel(wm_cfg, device=ddp.device)
+    meta: dict = {"config": asdict(cfg), "dataset": str(root), "world_size": ddp.world}
+
+    # ---- tokenizer (reused when already trained in this output folder)
+    tok_path = out / "tokenizer"
+    if cfg.tokenizer:
+        model.tokenizer.load_state_dict(load_checkpoint(cfg.tokenizer).tokenizer.state_dict())
+        meta["tokenizer"] = f"loaded from {cfg.tokenizer}"
+    elif (tok_path / "config.json").exists():
+        model.tokenizer.load_state_dict(load_checkpoint(tok_path).tokenizer.state_dict())
+        meta["tokenizer"] = "reused"
+    else:
+        meta.update(train_tokenizer(cfg, model, train, ddp, logger))
+        if ddp.main:
+            save_checkpoint(model, tok_path, training={"phase": "tokenizer", **meta})
+    ddp.barrier()
+    for p in model.tokenizer.parameters():
+        p.requires_grad_(False)
+    model.tokenizer.eval()
+
+    # ---- data stream and loss
+    stream = tokenize_stream(model, train, ddp.device, cfg.progress and ddp.main)
+    slice_len = cfg.context_frames - 1 + cfg.horizon
+    rb = TensorDictReplayBuffer(
+        storage=TensorStorage(stream),
+        sampler=SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=True, output_layout="batch_time", cache_values=True),
+        batch_size=cfg.batch * slice_len,
+    )
+    loss_fn = make_loss(cfg.loss, model, cfg.horizon, **_loss_kwargs(cfg))
+    params = [p for p in model.transformer.parameters()]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95))
+    state_path = out / "train_state"
+    start, history = 0, []
+    if cfg.resume and (state_path / "state.json").exists():
+        start, history, _ = _load_state(state_path, model, opt)
+        meta["resumed_from"] = start
+    torch.manual_seed(cfg.seed * 7919 + ddp.rank + start)  # per-rank batches, fresh after a resume
+    eval_idx = _eval_indices(len(test), cfg.eval_states)
+
+    def evaluate(step):
+        table = evaluate_world_model(model, test, eval_idx, progress=False)
+        history.append({"step": step, **{k: table[k] for k in TABLE_COLUMNS}})
+        for k in TABLE_COLUMNS:
+            logger.log_scalar(f"eval/{k}", table[k], step=step)
+
+    model.train()
+    t_train = time.perf_counter()
+    bar = tqdm(range(start, cfg.steps), desc=f"world model ({cfg.loss})", initial=start, total=cfg.steps,
+               disable=not (cfg.progress and ddp.main))
+    for step in bar:
+        if ddp.main and cfg.eval_every > 0 and step % cfg.eval_every == 0 and not any(h["step"] == step for h in history):
+            evaluate(step)
+            model.train()
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, cfg.steps, cfg.lr, cfg.warmup)
+        batch = rb.sample().to(ddp.device)
+        losses = loss_fn(batch)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        ddp.average_gradients(params)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        if ddp.main and (step % 25 == 0 or step == cfg.steps - 1):
+            scalars = {k: float(v.detach()) for k, v in losses.items()}
+            bar.set_postfix(loss=f"{float(total.detach()):.3f}", acc=f"{scalars['token_acc_ref']:.3f}")
+            for k, v in scalars.items():
+                logger.log_scalar(f"train/{k}", v, step=step)
+        if ddp.main and cfg.eval_every > 0 and (step + 1) % cfg.eval_every == 0:
+            _save_state(state_path, model, opt, step + 1, history, meta)
+    train_seconds = time.perf_counter() - t_train
+
+    result = {}
+    if ddp.main:
+        _save_state(state_path, model, opt, cfg.steps, history, meta)
+        final = evaluate_world_model(model, test, _eval_indices(len(test), cfg.final_eval_states), progress=cfg.progress)
+        if not history or history[-1]["step"] != cfg.steps:
+            history.append({"step": cfg.steps, **{k: final[k] for k in TABLE_COLUMNS}})
+        for k in TABLE_COLUMNS:
+            logger.log_scalar(f"final/{k}", final[k], step=cfg.steps)
+        meta.update(train_seconds=train_seconds, total_seconds=time.perf_counter() - t_start,
+                    steps=cfg.steps, loss=cfg.loss, dataset_stats=train.stats)
+        ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
+        save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on Mini-SSMB test states")
+        save_prediction_grid(model, test, _eval_indices(len(test), cfg.grid_states).tolist(), out / "predictions.png")
+        result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt)}
+        tmp = out / ".metrics.json.tmp"
+        tmp.write_text(json.dumps(result, indent=2, default=float))
+        os.replace(tmp, out / "metrics.json")
+    ddp.barrier()
+    ddp.close()
+    return result
+
+
+def _loss_kwargs(cfg: TrainConfig) -> dict:
+    if cfg.loss == "baseline":
+        return {}
+    if cfg.loss == "asc2":
+        return {"lambda_mir": cfg.lambda_mir}
+    kw = {"lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero}
+    if cfg.loss == "coco":
+        kw["lambda_mir"] = cfg.lambda_mir
+    return kw
+
+
+def format_table(final: dict) -> str:
+    head = "".join(f"{c:>13}" for c in TABLE_COLUMNS)
+    row = "".join(f"{final[c]:>13.4f}" for c in TABLE_COLUMNS)
+    return f"{head}\n{row}"
