@@ -23,7 +23,7 @@ from coco_rl.training import parse_overrides, run
 COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse", "PSNR", "SSIM")
 BUDGETS = {
     # steps per run, test states in the final evaluation, dataset
-    "cpu": {"steps": 600, "final_eval_states": 600, "data": "small", "preset": "cpu", "tokenizer_steps": 1200},
+    "cpu": {"steps": 800, "final_eval_states": 600, "data": "small", "preset": "cpu", "tokenizer_steps": 1000},
     "full": {"steps": 50_000, "final_eval_states": 0, "data": "full", "preset": "full", "tokenizer_steps": 20_000},
 }
 
@@ -93,7 +93,7 @@ def main() -> None:
 
 
 def _plot(results, path):
-    from coco_rl.viz import _pyplot
+    from coco_rl.viz import _pyplot, save_figure
 
     plt = _pyplot()
     keys = ("ARC_ref", "ARC_inv", "DE", "PSNR")
@@ -105,9 +105,7 @@ def _plot(results, path):
         ax.bar(names, means, yerr=errs, capsize=3, color=["#888", "#4a90d9", "#e0a030", "#3aa35a"][: len(names)])
         ax.set_title(key)
         ax.tick_params(axis="x", labelsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 if __name__ == "__main__":

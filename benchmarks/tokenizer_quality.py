@@ -4,7 +4,8 @@ CPU training run.
     python benchmarks/tokenizer_quality.py                    # tiny tokenizer, 1200 steps
     python benchmarks/tokenizer_quality.py --steps 3000 --size default
 
-Trains with the recipe's tokenizer phase (AdamW, warm-up + cosine, MSE + 0.1 L1) on the
+Trains like the recipe's tokenizer phase (AdamW, warm-up + cosine, MSE + 0.1 L1 + the
+worst-tile term; ``--tile-weight 0`` for the plain pixel loss) on the
 training frames and reports, on held-out test frames, PSNR and SSIM of the
 reconstruction, the codes used and their perplexity, and the wall time. Writes
 ``--grid`` with test frames and their reconstructions.
@@ -31,7 +32,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", default=None, help="an existing Mini-SSMB (default: generate 6000/1000 states)")
     parser.add_argument("--size", choices=["tiny", "default"], default="tiny")
-    parser.add_argument("--steps", type=int, default=1200)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--tile-weight", type=float, default=1.0, help="worst-tile term weight (0: plain pixel loss)")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--warmup", type=int, default=100)
@@ -42,7 +44,7 @@ def main() -> None:
     train, test = MiniSSMB(root, "train"), MiniSSMB(root, "test")
     torch.manual_seed(args.seed)
     tok = VideoTokenizer(TokenizerConfig.tiny() if args.size == "tiny" else TokenizerConfig())
-    loss_fn = TokenizerLoss(tok)
+    loss_fn = TokenizerLoss(tok, tile_weight=args.tile_weight)
     opt = torch.optim.AdamW(tok.parameters(), lr=args.lr, weight_decay=0.0)
     frames = train.data["pixels"].contiguous()
     start = time.perf_counter()
@@ -52,7 +54,7 @@ def main() -> None:
         idx = torch.randint(0, len(frames), (args.batch,))
         out = loss_fn(TensorDict(pixels=frames[idx], batch_size=[args.batch]))
         opt.zero_grad(set_to_none=True)
-        (out["loss_mse"] + out["loss_l1"]).backward()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
         opt.step()
     seconds = time.perf_counter() - start
     tok.eval()
@@ -69,6 +71,11 @@ def main() -> None:
     print(f"SSIM                   {ssim(recon, truth).mean():.4f}")
     print(f"codes used             {usage['codes_used']} / {tok.vocab_size} (perplexity {usage['perplexity']:.1f})")
     print(f"exact frames           {float((recon == truth).flatten(1).all(-1).double().mean()):.3f}")
+    state = test.data["state"][:]
+    at = state["agent_pos"][:, 1] * tok.config.grid + state["agent_pos"][:, 0]
+    agent = tokens[torch.arange(len(tokens)), at]
+    per_dir = [torch.unique(agent[state["agent_dir"] == d]).tolist()[:6] for d in range(4)]
+    print(f"agent-tile codes by direction (E, S, W, N): {per_dir}")
     pick = torch.arange(0, 8) * (len(truth) // 8)
     save_frame_grid(torch.stack([truth[pick], recon[pick]], 0), args.grid, row_labels=["truth", "recon"])
     print(f"grid -> {args.grid}")

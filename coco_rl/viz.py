@@ -17,7 +17,7 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["save_frame_grid"]
+__all__ = ["save_frame_grid", "save_figure"]
 
 
 def _pyplot():
@@ -58,11 +58,16 @@ def save_frame_grid(
                 ax.set_ylabel(row_labels[r], fontsize=8)
     if title:
         fig.suptitle(title, fontsize=9)
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
+    """Write a matplotlib figure as PNG atomically (temporary file, then rename) and close it."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    fig.savefig(tmp, dpi=dpi)
+    _pyplot().close(fig)
     os.replace(tmp, path)
     return path

@@ -195,5 +195,6 @@ def test_tokenizer_loss_gradients():
     m = model()
     loss = TokenizerLoss(m.tokenizer)
     out = loss(TensorDict(pixels=torch.randint(0, 256, (2, 3, 3, 64, 64), dtype=torch.uint8), batch_size=[2]))
-    (out["loss_mse"] + out["loss_l1"]).backward()
+    assert out["loss_tile"] >= out["loss_mse"]  # the worst tiles are at least as bad as the average
+    (out["loss_mse"] + out["loss_l1"] + out["loss_tile"]).backward()
     assert m.tokenizer.encoder[0].weight.grad.abs().sum() > 0

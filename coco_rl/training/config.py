@@ -42,7 +42,7 @@ class TrainConfig:
     """Output folder: checkpoint, metrics, plots, frame grid, resumable state."""
     steps: int = 1200
     """World-model optimisation steps."""
-    tokenizer_steps: int = 1000
+    tokenizer_steps: int = 800
     """Tokenizer optimisation steps (skipped when ``out`` already holds a trained tokenizer)."""
     tokenizer: str = ""
     """Path of a trained tokenizer checkpoint to reuse instead of training one."""

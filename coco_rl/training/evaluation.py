@@ -25,7 +25,7 @@ from tensordict import TensorDictBase
 from ..metrics.controllability import evaluate_controllability
 from ..metrics.video import psnr, ssim
 from ..models.world_model import CoCoWorldModel
-from ..viz import _pyplot, save_frame_grid
+from ..viz import _pyplot, save_figure, save_frame_grid
 
 __all__ = [
     "WorldModelPredictor",
@@ -120,11 +120,4 @@ def save_curves(history: list[dict], path: str | os.PathLike, title: str = "") -
         ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path)

@@ -117,7 +117,7 @@ def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, dd
             g["lr"] = _lr(step, cfg.tokenizer_steps, cfg.tokenizer_lr, cfg.warmup)
         idx = torch.randint(0, len(frames), (cfg.tokenizer_batch,), generator=gen)
         out = loss_fn(TensorDict(pixels=frames[idx].to(ddp.device), batch_size=[len(idx)]))
-        loss = out["loss_mse"] + out["loss_l1"]
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         ddp.average_gradients(tok.parameters())
