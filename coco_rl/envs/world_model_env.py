@@ -209,10 +209,7 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
                 return cache
         self.cache_misses += 1
         cache = tf.new_cache(ctx.shape[0])
-        if fut.shape[1]:
-            tf._run(tf.embed_sequence(ctx, fut_actions, fut), cache)
-        else:
-            tf.prefill(ctx, cache)
+        tf.prefill(ctx, cache, fut_actions, fut)
         return cache
 
     @torch.no_grad()

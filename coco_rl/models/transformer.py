@@ -314,11 +314,16 @@ class WorldTransformer(nn.Module):
         w = self.tok_emb.weight
         return KVCache(self.config, batch, device or w.device, dtype or w.dtype)
 
-    def prefill(self, context: torch.Tensor, cache: KVCache) -> None:
-        """Run the context frames ``[B, C, N]`` into an empty cache."""
+    def prefill(
+        self, context: torch.Tensor, cache: KVCache, actions: torch.Tensor | None = None, future: torch.Tensor | None = None
+    ) -> None:
+        """Run a prefix into an empty cache: context frames ``[B, C, N]`` and, optionally,
+        frames already imagined after them (``future [B, F, N]`` under ``actions [B, F, A]``)."""
         if cache.length:
             raise RuntimeError("prefill expects an empty cache")
-        self._run(self.embed_sequence(context, None, None), cache)
+        if future is not None and future.shape[1] == 0:
+            future = actions = None
+        self._run(self.embed_sequence(context, actions, future), cache)
 
     def extend_frame(
         self,
@@ -381,10 +386,7 @@ class WorldTransformer(nn.Module):
                 tok, r, term = self.extend_frame(kv, actions[:, f], c + f, temperature=temperature, top_k=top_k, generator=generator)
             elif cache == "frame":
                 kv = self.new_cache(b)
-                if f == 0:
-                    self.prefill(context, kv)
-                else:
-                    self._run(self.embed_sequence(context, actions[:, :f], torch.stack(frames, 1)), kv)
+                self.prefill(context, kv, actions[:, :f], torch.stack(frames, 1) if frames else None)
                 tok, r, term = self.extend_frame(kv, actions[:, f], c + f, temperature=temperature, top_k=top_k, generator=generator)
             elif cache == "none":
                 tok, r, term = self._generate_uncached(context, actions[:, : f + 1], frames, temperature, top_k, generator)

@@ -189,9 +189,8 @@ class CoCoWorldModel(TensorDictModuleBase):
         """``[B, T]`` clip -> tokens of all ``T + 1`` frames ``[B, T+1, N]`` and actions ``[B, T, A]``."""
         if td.batch_dims != 2:
             raise ValueError(f"expected a [B, T] clip, got batch_size {tuple(td.batch_size)}")
-        for key in ("action",):
-            if key not in td.keys():
-                raise KeyError(f"clip has no {key!r} entry; keys: {sorted(map(str, td.keys(True, True)))}")
+        if "action" not in td.keys():
+            raise KeyError(f"clip has no 'action' entry; keys: {sorted(map(str, td.keys(True, True)))}")
         if "tokens" in td.keys() and ("next", "tokens") in td.keys(True):
             tok, nxt = td["tokens"], td["next", "tokens"]
         else:
