@@ -1,10 +1,12 @@
-"""Train a CoCo world model on Mini-SSMB and report its controllability.
+"""Train a CoCo world model on Mini-SSMB (or a trajectory dataset) and report its controllability.
 
     python recipes/train_worldmodel.py                          # CoCo, CPU preset, <= 15 min on 2 cores
     python recipes/train_worldmodel.py loss=baseline seed=1     # the plain cross-entropy baseline
     python recipes/train_worldmodel.py preset=debug             # seconds: every code path
     python recipes/train_worldmodel.py preset=full device=cuda  # the paper's 30k/3k states, 50k steps
     python recipes/train_worldmodel.py resume=true              # continue after an interruption
+    python recipes/train_worldmodel.py data=data/metaworld eval_horizon=4   # MetaWorld (continuous actions)
+    python recipes/train_worldmodel.py loss=coco init=outputs/base/checkpoint  # fine-tune a pretrained model
     torchrun --nproc_per_node 2 recipes/train_worldmodel.py     # data-parallel
 
 Options are ``key=value`` (see ``coco_rl.training.config.TrainConfig``): loss, size, data,
@@ -25,9 +27,9 @@ def main(argv=None) -> dict:
     cfg = parse_overrides(argv)
     result = run(cfg)
     if result:
-        print(f"\nMini-SSMB test split, loss={cfg.loss}, {result['meta']['steps']} steps "
+        print(f"\n{result['evaluated_on']}, loss={cfg.loss}, {result['meta']['steps']} steps "
               f"({result['meta']['train_seconds']:.0f}s training, {result['meta']['total_seconds']:.0f}s total)")
-        print(format_table(result["final"]))
+        print(format_table(result["final"], result["columns"]))
         print(f"checkpoint: {result['checkpoint']}  (CoCoWorldModelEnv loads it)")
         print(f"metrics:    {cfg.out}/metrics.json, CSV under {cfg.out}/logs/")
         print(f"plots:      {cfg.out}/curves.png, {cfg.out}/predictions.png")

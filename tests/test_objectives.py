@@ -198,3 +198,20 @@ def test_tokenizer_loss_gradients():
     assert out["loss_tile"] >= out["loss_mse"]  # the worst tiles are at least as bad as the average
     (out["loss_mse"] + out["loss_l1"] + out["loss_tile"]).backward()
     assert m.tokenizer.encoder[0].weight.grad.abs().sum() > 0
+
+
+def test_cf_fraction_applies_counterfactual_branches_to_a_sub_batch():
+    m = model()
+    m.eval()  # no dropout: the two calls must see the same network
+    td = clip([[L, R], [R, L], [L, L], [R, R], [FWD, L], [L, FWD]], seed=3)
+    full = CoCoLoss(m, horizon=2, lambda_mir=0.1)
+    half = CoCoLoss(m, horizon=2, lambda_mir=0.1, cf_fraction=0.5)
+    out_half, out_sub, out_all = half(td.clone()), full(td[:3].clone()), full(td.clone())
+    # counterfactual terms are those of the first ceil(0.5 * 6) = 3 clips ...
+    for key in ("loss_zero", "loss_cyc", "loss_mir", "cycle_valid_fraction"):
+        assert out_half[key].item() == pytest.approx(out_sub[key].item(), rel=1e-5), key
+    # ... while the reference loss still uses the whole batch
+    assert out_half["loss_ref"].item() == pytest.approx(out_all["loss_ref"].item(), rel=1e-5)
+    assert abs(out_half["loss_zero"].item() - out_all["loss_zero"].item()) > 1e-4  # a different subset
+    with pytest.raises(ValueError, match="cf_fraction"):
+        CoCoLoss(m, cf_fraction=0.0)

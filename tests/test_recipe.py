@@ -91,3 +91,63 @@ def test_torchrun_two_cpu_processes(smoke, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
     assert metrics["meta"]["world_size"] == 2 and metrics["meta"]["steps"] == 4
+
+
+def test_init_warm_starts_from_a_checkpoint(smoke, tmp_path):
+    tmp, _ = smoke
+    from coco_rl.models import load_checkpoint
+
+    base = ["preset=debug", f"data_dir={tmp / 'data'}", "progress=false", "eval_every=0"]
+    pre = load_checkpoint(tmp / "out" / "checkpoint")
+    # zero steps of fine-tuning: the model is exactly the checkpoint it started from
+    res = run(parse_overrides(base + [f"out={tmp_path / 'ft0'}", f"init={tmp / 'out' / 'checkpoint'}", "steps=0"]))
+    got = load_checkpoint(res["checkpoint"])
+    for (k, a), b in zip(pre.state_dict().items(), got.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert res["meta"]["init"] == str(tmp / "out" / "checkpoint")
+    # a few steps with the counterfactual ramp and a sub-batch change the weights
+    res = run(parse_overrides(base + [f"out={tmp_path / 'ft'}", f"init={tmp / 'out' / 'checkpoint'}", "steps=3",
+                                      "cf_warmup=2", "cf_fraction=0.5"]))
+    moved = load_checkpoint(res["checkpoint"]).transformer.lm_head.weight
+    assert not torch.equal(moved, pre.transformer.lm_head.weight)
+    with pytest.raises(ValueError, match="differs"):
+        run(parse_overrides(base + [f"out={tmp_path / 'bad'}", f"init={tmp / 'out' / 'checkpoint'}", "context_frames=2"]))
+
+
+def _square_trajectories(n_episodes, steps, seed):
+    """A white square moved by the (dx, dy) of a MetaWorld-style 4-D action."""
+    from coco_rl.data.trajectories import make_trajectory
+
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(n_episodes):
+        pos = torch.randint(16, 48, (2,), generator=g)
+        actions = (torch.rand(steps, 4, generator=g) * 2 - 1)
+        frames = torch.zeros(steps + 1, 3, 64, 64, dtype=torch.uint8)
+        for t in range(steps + 1):
+            x, y = pos.tolist()
+            frames[t, :, y - 4 : y + 4, x - 4 : x + 4] = 255
+            if t < steps:
+                pos = (pos + (actions[t, :2] * 4).round().long()).clamp(8, 56)
+        out.append(make_trajectory(frames, actions))
+    return out
+
+
+def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
+    from coco_rl.data.trajectories import write_trajectories
+
+    root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
+                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld")
+    res = run(parse_overrides(["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false",
+                               "loss=coco", "eval_horizon=3", "steps=4", "eval_every=2"]))
+    final = res["final"]
+    for key in ("ARC_ref", "ARC_inv", "DE", "DE_mse", "PSNR", "SSIM"):
+        assert key in final and final[key] == final[key], key  # present and not NaN
+    assert final["horizon"] == 3 and final["n_clips"] == 6  # 2 episodes x floor(10 / 3) windows
+    assert res["columns"] == ["ARC_ref", "ARC_inv", "DE", "DE_mse", "PSNR", "SSIM"]
+    assert (tmp_path / "out" / "predictions.png").read_bytes()[:4] == b"\x89PNG"
+    env = CoCoWorldModelEnv(res["checkpoint"])
+    assert env.action_spec.shape[-1] == 4
+    with pytest.raises(ValueError, match="algebra"):
+        other = write_trajectories(tmp_path / "unknown", {"train": _square_trajectories(2, 4, 2)}, source="mystery")
+        run(parse_overrides(["preset=debug", f"data={other}", f"out={tmp_path / 'o2'}", "progress=false"]))

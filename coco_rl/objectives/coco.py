@@ -46,6 +46,8 @@ Examples:
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import torch
@@ -79,6 +81,10 @@ class CoCoLoss(LossModule):
         lambda_reward, lambda_termination: weights of the reward and termination heads.
         cycle_target: ``"all"`` trains the inverse rollout on every frame back to ``Z_t``;
             ``"last"`` only on ``Z_t`` (the paper's ``d(S~_t, S_t)``).
+        cf_fraction: share of the batch that also gets the counterfactual branches (zero,
+            inverse, mirror); the reference loss always uses the whole batch. Replay batches
+            are random, so the first ``ceil(cf_fraction * B)`` clips are a random subset. Less
+            than 1 trades counterfactual signal per step for step time.
     """
 
     @dataclass
@@ -118,8 +124,11 @@ class CoCoLoss(LossModule):
         lambda_reward: float = 1.0,
         lambda_termination: float = 0.1,
         cycle_target: str = "all",
+        cf_fraction: float = 1.0,
     ):
         super().__init__()
+        if not 0.0 < cf_fraction <= 1.0:
+            raise ValueError(f"cf_fraction must be in (0, 1], got {cf_fraction}")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         if cycle_target not in ("all", "last"):
@@ -133,6 +142,7 @@ class CoCoLoss(LossModule):
         self.lambda_reward = lambda_reward
         self.lambda_termination = lambda_termination
         self.cycle_target = cycle_target
+        self.cf_fraction = cf_fraction
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -184,20 +194,22 @@ class CoCoLoss(LossModule):
         b = frames.shape[0]
         ctx, fut, act = frames[:, :c], frames[:, c : c + K], actions[:, c - 1 : c - 1 + K]
         current = frames[:, c - 1 : c]  # Z_t, (B, 1, N)
+        m = min(b, max(1, math.ceil(self.cf_fraction * b)))  # clips with counterfactual branches
 
         # every teacher-forced branch: (context, actions, future tokens, targets)
         branches = {"ref": (ctx, act, fut)}
         if self.lambda_zero > 0:
-            branches["zero"] = (ctx, alg.zero_action(act), current.expand(-1, K, -1))
+            branches["zero"] = (ctx[:m], alg.zero_action(act[:m]), current[:m].expand(-1, K, -1))
         valid = None
         if self.lambda_cyc > 0:
-            inv_act, step_valid = inverse_sequence(act, alg)  # reversed per-step inverses
-            valid = step_valid.all(-1)  # (B,)
+            inv_act, step_valid = inverse_sequence(act[:m], alg)  # reversed per-step inverses
+            valid = step_valid.all(-1)  # (m,)
             if valid.any():
-                branches["inv"] = self._inverse_branch(ctx, act, frames, inv_act, valid, c, K)
+                branches["inv"] = self._inverse_branch(ctx[:m], act[:m], frames[:m], inv_act, valid, c, K)
         if self.uses_mirror:
-            mframes = self._frames(tensordict, k.mirror_tokens, k.next_mirror_tokens, k.pixels, k.next_pixels, mirrored=True)
-            branches["mir"] = (mframes[:, :c], alg.mirror_action(act), mframes[:, c : c + K])
+            sub = tensordict[:m] if m < b else tensordict
+            mframes = self._frames(sub, k.mirror_tokens, k.next_mirror_tokens, k.pixels, k.next_pixels, mirrored=True)
+            branches["mir"] = (mframes[:, :c], alg.mirror_action(act[:m]), mframes[:, c : c + K])
 
         sizes = [br[0].shape[0] for br in branches.values()]
         out = model.predict(
@@ -254,7 +266,7 @@ class CoCoLoss(LossModule):
                 out["ce_cyc"] = ce_cyc.detach()
             out["loss_cyc"] = self.lambda_cyc * ce_cyc
         if "mir" in branches:
-            h = ref["hidden"]  # (B, K, N, D)
+            h = ref["hidden"][: parts["mir"]["hidden"].shape[0]]  # (m, K, N, D)
             g = self.world_model.config.tokenizer.grid
             h_grid = h.reshape(*h.shape[:2], g, g, h.shape[-1])
             flipped = h_grid.flip(3).reshape(h.shape)  # F_w: reverse the width axis of the grid
@@ -278,10 +290,10 @@ class MSC2Loss(CoCoLoss):
 
     def __init__(self, world_model, horizon: int = 1, *, lambda_ref: float = 1.0, lambda_cyc: float = 1.0,
                  lambda_zero: float = 1.0, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
-                 cycle_target: str = "all"):
+                 cycle_target: str = "all", cf_fraction: float = 1.0):
         super().__init__(world_model, horizon, lambda_ref=lambda_ref, lambda_cyc=lambda_cyc, lambda_zero=lambda_zero,
                          lambda_mir=0.0, lambda_reward=lambda_reward, lambda_termination=lambda_termination,
-                         cycle_target=cycle_target)
+                         cycle_target=cycle_target, cf_fraction=cf_fraction)
 
 
 class ASC2Loss(CoCoLoss):
@@ -289,8 +301,8 @@ class ASC2Loss(CoCoLoss):
     future hidden states (paper §3.3)."""
 
     def __init__(self, world_model, horizon: int = 1, *, lambda_mir: float = 0.1, lambda_reward: float = 1.0,
-                 lambda_termination: float = 0.1):
+                 lambda_termination: float = 0.1, cf_fraction: float = 1.0):
         if lambda_mir <= 0:
             raise ValueError(f"ASC2Loss needs lambda_mir > 0, got {lambda_mir}")
         super().__init__(world_model, horizon, lambda_cyc=0.0, lambda_zero=0.0, lambda_mir=lambda_mir,
-                         lambda_reward=lambda_reward, lambda_termination=lambda_termination)
+                         lambda_reward=lambda_reward, lambda_termination=lambda_termination, cf_fraction=cf_fraction)

@@ -33,9 +33,11 @@ class TrainConfig:
     size: str = "tiny"
     """World-model size preset: ``tiny`` | ``small`` | ``medium`` | ``ivideogpt``."""
     data: str = "small"
-    """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of an existing dataset."""
+    """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of a dataset (Mini-SSMB or trajectories)."""
     data_dir: str = "data"
     """Where generated datasets live (``<data_dir>/mini_ssmb_<data>``)."""
+    algebra: str = "auto"
+    """Action algebra (``minigrid``, ``metaworld``, ``bair``, ``robonet``); ``auto`` reads it from the dataset."""
     policy: str = "state"
     """Behaviour policy when the dataset is generated (``state`` is the biased default)."""
     out: str = "outputs/train_worldmodel"
@@ -64,9 +66,17 @@ class TrainConfig:
     lambda_cyc: float = 1.0
     lambda_zero: float = 1.0
     lambda_mir: float = 0.1
+    cf_fraction: float = 1.0
+    """Share of each batch that also gets the counterfactual branches (1: all; less is faster)."""
+    cf_warmup: int = 0
+    """Steps over which the counterfactual weights ramp linearly from 0 to their value (0: no ramp)."""
+    init: str = ""
+    """Checkpoint to start from (tokenizer and transformer weights): fine-tune a pretrained model, as the paper does."""
     eval_every: int = 300
     """Steps between controllability evaluations on ``eval_states`` test states (the curves)."""
     eval_states: int = 300
+    eval_horizon: int = 0
+    """Rollout steps of the delta-form evaluation on trajectory datasets (0: ``horizon``)."""
     final_eval_states: int = 0
     """Test states of the final evaluation (0: the whole split)."""
     grid_states: int = 6

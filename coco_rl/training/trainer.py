@@ -1,13 +1,15 @@
-"""The main job: Mini-SSMB -> tokenizer -> world model (baseline / MSC2 / ASC2 / CoCo) ->
+"""The main job: Mini-SSMB (or a trajectory dataset) -> tokenizer -> world model (baseline / MSC2 / ASC2 / CoCo) ->
 controllability evaluation, with resumable state and multi-process data parallelism.
 
 Phases, each skipped when its output already exists in ``cfg.out``:
 
-1. generate Mini-SSMB if absent (``cfg.data``);
+1. generate Mini-SSMB if absent (``cfg.data``), or open a trajectory dataset
+   (MetaWorld collections, converted BAIR / RoboNet / VP2 files) given by path;
 2. train the tokenizer (``<out>/tokenizer``);
 3. tokenize the training stream (and its mirror) once, into a TorchRL replay buffer
    sampling ``[B, T]`` clips with ``SliceSampler``;
-4. train the transformer with the chosen loss, evaluating ARC / DE every
+4. train the transformer with the chosen loss, evaluating ARC / DE (branch form on
+   Mini-SSMB, delta form on trajectories) every
    ``eval_every`` steps and saving ``<out>/train_state`` atomically (``resume=true``);
 5. final evaluation, checkpoint ``<out>/checkpoint`` (loadable by ``CoCoWorldModelEnv``),
    ``metrics.json``, CSV scalars through TorchRL's ``CSVLogger``, ``curves.png`` and
@@ -34,13 +36,15 @@ from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
-from ..data import MiniSSMB, make_mini_ssmb
+from ..data import MiniSSMB, TrajectoryDataset, make_mini_ssmb
+from ..data.mini_ssmb import FORMAT as MINI_SSMB_FORMAT
 from ..data.mini_ssmb import MiniSSMBConfig
-from ..data.storage import atomic_directory
+from ..data.storage import DatasetError, atomic_directory
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
 from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_curves, save_prediction_grid
+from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
 
 __all__ = ["run", "Distributed"]
 
@@ -89,7 +93,8 @@ def _lr(step: int, total: int, peak: float, warmup: int) -> float:
 
 def _dataset_root(cfg: TrainConfig) -> Path:
     if cfg.data in ("tiny", "small", "full"):
-        return Path(cfg.data_dir) / f"mini_ssmb_{cfg.data}"
+        suffix = "" if cfg.policy == "state" else f"_{cfg.policy}"  # a different policy is a different dataset
+        return Path(cfg.data_dir) / f"mini_ssmb_{cfg.data}{suffix}"
     return Path(cfg.data)
 
 
@@ -100,6 +105,52 @@ def prepare_data(cfg: TrainConfig, ddp: Distributed) -> Path:
         make_mini_ssmb(root, sizes.n_train, sizes.n_test, seed=0, policy=cfg.policy, progress=cfg.progress)
     ddp.barrier()
     return root
+
+
+# algebra of each trajectory source (``write_trajectories(source=...)``)
+SOURCE_ALGEBRA = {"metaworld": "metaworld", "bair": "bair", "bair-npz": "bair", "robonet": "robonet"}
+
+
+class _Data:
+    """The train / test splits and how to evaluate on them."""
+
+    def __init__(self, cfg: TrainConfig, root: Path):
+        meta_path = root / "metadata.json"
+        try:
+            fmt = json.loads(meta_path.read_text()).get("format")
+        except FileNotFoundError:
+            raise DatasetError(f"data={cfg.data}: no dataset at {root} ({meta_path} not found)") from None
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{meta_path} is not valid JSON ({err})") from None
+        self.branches = fmt == MINI_SSMB_FORMAT
+        if self.branches:
+            self.train, self.test = MiniSSMB(root, "train"), MiniSSMB(root, "test")
+            self.algebra = "minigrid"
+            self.columns = TABLE_COLUMNS
+            self.name = "Mini-SSMB test split"
+        else:
+            self.train = TrajectoryDataset(root, "train")
+            splits = self.train.metadata["splits"]
+            self.test = TrajectoryDataset(root, "test" if "test" in splits else "train")
+            source = self.train.source
+            self.algebra = cfg.algebra if cfg.algebra != "auto" else SOURCE_ALGEBRA.get(source)
+            if self.algebra is None:
+                raise ValueError(f"data={cfg.data}: no action algebra known for source {source!r}; pass algebra=NAME")
+            self.columns = TRAJECTORY_COLUMNS
+            self.name = f"{source} {self.test.split} split, delta form, K={cfg.eval_horizon or cfg.horizon}"
+
+    def evaluate(self, model, cfg: TrainConfig, n: int, progress: bool) -> dict:
+        if self.branches:
+            return evaluate_world_model(model, self.test, _eval_indices(len(self.test), n), progress=progress)
+        return evaluate_trajectories(model, self.test, horizon=cfg.eval_horizon or cfg.horizon,
+                                     max_clips=n or None, progress=progress)
+
+    def save_grid(self, model, cfg: TrainConfig, path: Path) -> Path:
+        if self.branches:
+            return save_prediction_grid(model, self.test, _eval_indices(len(self.test), cfg.grid_states).tolist(), path)
+        clips = self.test.clips(model.config.context_frames - 1 + (cfg.eval_horizon or cfg.horizon))
+        pick = torch.linspace(0, len(clips) - 1, min(cfg.grid_states, len(clips))).round().long()
+        return save_rollout_grid(model, self.test, clips[pick], path)
 
 
 # ------------------------------------------------------------------ tokenizer
@@ -194,15 +245,23 @@ def run(cfg: TrainConfig) -> dict:
     if ddp.main:
         out.mkdir(parents=True, exist_ok=True)
     root = prepare_data(cfg, ddp)
-    train, test = MiniSSMB(root, "train"), MiniSSMB(root, "test")
+    data = _Data(cfg, root)
+    train = data.train
     logger = CSVLogger(exp_name="logs", log_dir=str(out)) if ddp.main else None
-    wm_cfg = WorldModelConfig.preset(cfg.size, algebra="minigrid", context_frames=cfg.context_frames, horizon=max(cfg.horizon, 1))
+    wm_cfg = WorldModelConfig.preset(cfg.size, algebra=data.algebra, context_frames=cfg.context_frames, horizon=max(cfg.horizon, 1))
     model = CoCoWorldModel(wm_cfg, device=ddp.device)
     meta: dict = {"config": asdict(cfg), "dataset": str(root), "world_size": ddp.world}
 
     # ---- tokenizer (reused when already trained in this output folder)
     tok_path = out / "tokenizer"
-    if cfg.tokenizer:
+    if cfg.init:
+        init = load_checkpoint(cfg.init)
+        if init.config != model.config:
+            raise ValueError(f"init={cfg.init}: its world-model config {init.config} differs from this run's {model.config}")
+        model.load_state_dict(init.state_dict())
+        meta["init"] = cfg.init
+        meta["tokenizer"] = f"from init {cfg.init}"
+    elif cfg.tokenizer:
         model.tokenizer.load_state_dict(load_checkpoint(cfg.tokenizer).tokenizer.state_dict())
         meta["tokenizer"] = f"loaded from {cfg.tokenizer}"
     elif (tok_path / "config.json").exists():
@@ -234,12 +293,11 @@ def run(cfg: TrainConfig) -> dict:
         start, history, _ = _load_state(state_path, model, opt)
         meta["resumed_from"] = start
     torch.manual_seed(cfg.seed * 7919 + ddp.rank + start)  # per-rank batches, fresh after a resume
-    eval_idx = _eval_indices(len(test), cfg.eval_states)
 
     def evaluate(step):
-        table = evaluate_world_model(model, test, eval_idx, progress=False)
-        history.append({"step": step, **{k: table[k] for k in TABLE_COLUMNS}})
-        for k in TABLE_COLUMNS:
+        table = data.evaluate(model, cfg, cfg.eval_states, progress=False)
+        history.append({"step": step, **{k: table[k] for k in data.columns}})
+        for k in data.columns:
             logger.log_scalar(f"eval/{k}", table[k], step=step)
 
     model.train()
@@ -254,7 +312,8 @@ def run(cfg: TrainConfig) -> dict:
             g["lr"] = _lr(step, cfg.steps, cfg.lr, cfg.warmup)
         batch = rb.sample().to(ddp.device)
         losses = loss_fn(batch)
-        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        ramp = min(1.0, (step + 1) / cfg.cf_warmup) if cfg.cf_warmup > 0 else 1.0
+        total = sum(v * (ramp if k in _COUNTERFACTUAL else 1.0) for k, v in losses.items() if k.startswith("loss_"))
         opt.zero_grad(set_to_none=True)
         total.backward()
         ddp.average_gradients(params)
@@ -272,17 +331,18 @@ def run(cfg: TrainConfig) -> dict:
     result = {}
     if ddp.main:
         _save_state(state_path, model, opt, cfg.steps, history, meta)
-        final = evaluate_world_model(model, test, _eval_indices(len(test), cfg.final_eval_states), progress=cfg.progress)
+        final = data.evaluate(model, cfg, cfg.final_eval_states, progress=cfg.progress)
         if not history or history[-1]["step"] != cfg.steps:
-            history.append({"step": cfg.steps, **{k: final[k] for k in TABLE_COLUMNS}})
-        for k in TABLE_COLUMNS:
+            history.append({"step": cfg.steps, **{k: final[k] for k in data.columns}})
+        for k in data.columns:
             logger.log_scalar(f"final/{k}", final[k], step=cfg.steps)
         meta.update(train_seconds=train_seconds, total_seconds=time.perf_counter() - t_start,
                     steps=cfg.steps, loss=cfg.loss, dataset_stats=train.stats)
         ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
-        save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on Mini-SSMB test states")
-        save_prediction_grid(model, test, _eval_indices(len(test), cfg.grid_states).tolist(), out / "predictions.png")
-        result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt)}
+        save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on the {data.name}")
+        data.save_grid(model, cfg, out / "predictions.png")
+        result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt),
+                  "columns": list(data.columns), "evaluated_on": data.name}
         tmp = out / ".metrics.json.tmp"
         tmp.write_text(json.dumps(result, indent=2, default=float))
         os.replace(tmp, out / "metrics.json")
@@ -291,18 +351,22 @@ def run(cfg: TrainConfig) -> dict:
     return result
 
 
+_COUNTERFACTUAL = ("loss_zero", "loss_cyc", "loss_mir")
+
+
 def _loss_kwargs(cfg: TrainConfig) -> dict:
     if cfg.loss == "baseline":
         return {}
     if cfg.loss == "asc2":
-        return {"lambda_mir": cfg.lambda_mir}
-    kw = {"lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero}
+        return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction}
+    kw = {"lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero,
+          "cf_fraction": cfg.cf_fraction}
     if cfg.loss == "coco":
         kw["lambda_mir"] = cfg.lambda_mir
     return kw
 
 
-def format_table(final: dict) -> str:
-    head = "".join(f"{c:>13}" for c in TABLE_COLUMNS)
-    row = "".join(f"{final[c]:>13.4f}" for c in TABLE_COLUMNS)
+def format_table(final: dict, columns=TABLE_COLUMNS) -> str:
+    head = "".join(f"{c:>13}" for c in columns)
+    row = "".join(f"{final[c]:>13.4f}" for c in columns)
     return f"{head}\n{row}"

@@ -1,0 +1,133 @@
+"""Why CoCo does or does not beat the baseline: a study of the knobs issue 4 names.
+
+    python benchmarks/controllability_study.py                 # every study, seed 0
+    python benchmarks/controllability_study.py --seeds 0 1 2 --studies warmstart
+    python benchmarks/controllability_study.py --list
+
+The controllability benchmark trains every objective from scratch. The paper instead
+fine-tunes a pretrained world model with CoCo, and from scratch our CoCo models learn to
+copy the current frame under every action. Each study here is a set of runs that share the
+data, the tokenizer and the seed; a run may start from another run's checkpoint
+(``init=``), which is how the warm start is measured: a baseline is pretrained for
+``--steps`` steps, then continued for ``--steps`` more with either the plain loss (the
+control: the same total compute) or a CoCo variant.
+
+Prints one table per study and writes ``<out>/study.json`` and ``<out>/study.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+from coco_rl.training import parse_overrides, run
+
+COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "PSNR")
+
+# name -> (runs); a run is (label, init-from label or None, overrides)
+STUDIES = {
+    "warmstart": [
+        ("pretrain: baseline", None, ["loss=baseline"]),
+        ("+ baseline", "pretrain: baseline", ["loss=baseline"]),
+        ("+ coco", "pretrain: baseline", ["loss=coco"]),
+        ("+ coco, ramp", "pretrain: baseline", ["loss=coco", "cf_warmup=400"]),
+    ],
+    "weights": [
+        ("coco, lambda_zero=0.25", None, ["loss=coco", "lambda_zero=0.25"]),
+        ("coco, lambda_cyc=0.25", None, ["loss=coco", "lambda_cyc=0.25"]),
+        ("coco, ramp 400", None, ["loss=coco", "cf_warmup=400"]),
+        ("coco, cf_fraction=0.25", None, ["loss=coco", "cf_fraction=0.25"]),
+    ],
+    "policy": [
+        ("baseline, uniform policy", None, ["loss=baseline", "policy=uniform"]),
+        ("coco, uniform policy", None, ["loss=coco", "policy=uniform"]),
+    ],
+    "horizon": [
+        ("baseline, K=2", None, ["loss=baseline", "horizon=2"]),
+        ("coco, K=2", None, ["loss=coco", "horizon=2"]),
+        ("baseline, 2 context frames", None, ["loss=baseline", "context_frames=2"]),
+        ("coco, 2 context frames", None, ["loss=coco", "context_frames=2"]),
+    ],
+}
+
+
+def fmt(values):
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"
+
+
+def _slug(label: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in label).strip("_")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--studies", nargs="+", default=list(STUDIES), choices=list(STUDIES))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--steps", type=int, default=800, help="steps per run (a warm-started run adds this many)")
+    parser.add_argument("--final-eval-states", type=int, default=600)
+    parser.add_argument("--tokenizer-steps", type=int, default=1000)
+    parser.add_argument("--out", default="outputs/controllability_study")
+    parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--list", action="store_true", help="print the studies and exit")
+    parser.add_argument("extra", nargs="*", help="more key=value options for every run")
+    args = parser.parse_args()
+    if args.list:
+        for name, runs in STUDIES.items():
+            print(name)
+            for label, init, opts in runs:
+                print(f"  {label:<32} {' '.join(opts)}" + (f"  (from '{init}')" if init else ""))
+        return
+    out = Path(args.out)
+    common = ["preset=cpu", "data=small", f"data_dir={args.data_dir}", f"steps={args.steps}",
+              f"final_eval_states={args.final_eval_states}", "eval_every=0",
+              f"tokenizer_steps={args.tokenizer_steps}", "progress=false", *args.extra]
+    results: dict[str, dict[str, list[dict]]] = {}
+    done_path = out / "study.json"
+    if done_path.exists():  # a rerun picks up where an interrupted one stopped
+        results = json.loads(done_path.read_text())["results"]
+    tokenizer = out / "tokenizer"
+    start = time.perf_counter()
+    for seed in args.seeds:
+        for study in args.studies:
+            for label, init, opts in STUDIES[study]:
+                runs = results.setdefault(study, {}).setdefault(label, [])
+                if any(r.get("seed") == seed for r in runs):
+                    continue
+                run_out = out / f"seed{seed}" / _slug(label)
+                extra = [*common, *opts, f"seed={seed}", f"out={run_out}"]
+                if init:
+                    extra.append(f"init={out / f'seed{seed}' / _slug(init) / 'checkpoint'}")
+                elif (tokenizer / "config.json").exists():
+                    extra.append(f"tokenizer={tokenizer}")
+                t0 = time.perf_counter()
+                res = run(parse_overrides(extra))
+                if not (tokenizer / "config.json").exists():
+                    # the first run's tokenizer is shared by all others (same frames for every policy)
+                    import shutil
+                    shutil.copytree(run_out / "tokenizer", tokenizer)
+                runs.append({"seed": seed, **{c: res["final"][c] for c in COLUMNS}, "seconds": time.perf_counter() - t0})
+                print(f"[{time.perf_counter() - start:6.0f}s] {study}/{label} seed {seed}: "
+                      + " ".join(f"{c}={res['final'][c]:.3f}" for c in COLUMNS)
+                      + f" ({time.perf_counter() - t0:.0f}s)", flush=True)
+                out.mkdir(parents=True, exist_ok=True)
+                tmp = out / ".study.json.tmp"
+                tmp.write_text(json.dumps({"steps": args.steps, "results": results}, indent=2))
+                tmp.replace(done_path)
+    lines = []
+    for study in args.studies:
+        lines += [f"### {study}", "", "| run | seeds | " + " | ".join(COLUMNS) + " |", "|" + "---|" * (len(COLUMNS) + 2)]
+        for label, runs in results.get(study, {}).items():
+            lines.append(f"| {label} | {len(runs)} | " + " | ".join(fmt([r[c] for r in runs]) for c in COLUMNS) + " |")
+        lines.append("")
+    table = "\n".join(lines)
+    print(f"\n{args.steps} steps per run\n{table}")
+    (out / "study.md").write_text(table)
+
+
+if __name__ == "__main__":
+    main()
