@@ -1,0 +1,193 @@
+"""``recipes/eval_worldmodel.py``: a checkpoint and a dataset -> the metrics table, JSON and a
+PNG grid of true vs predicted rollouts.
+
+Datasets: a Mini-SSMB folder (branch-form ARC, DE, PSNR, SSIM), a trajectory dataset
+folder (MetaWorld collections, converted files: delta-form ARC, DE, PSNR, SSIM, LPIPS,
+FVD), or raw BAIR / RoboNet / VP2 files (``format=...``), converted on the fly into
+``<out>/dataset`` first.
+
+Examples:
+    >>> from coco_rl.training.eval_recipe import parse_eval_args
+    >>> cfg = parse_eval_args(["checkpoint=ckpt", "data=data/metaworld", "samples=4", "aggregate=mean"])
+    >>> cfg.samples, cfg.aggregate, cfg.lpips
+    (4, 'mean', 'auto')
+    >>> parse_eval_args(["data=x"])
+    Traceback (most recent call last):
+    ...
+    ValueError: checkpoint= is required
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import typing
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from ..data import MiniSSMB, TrajectoryDataset
+from ..data.mini_ssmb import FORMAT as MINI_SSMB_FORMAT
+from ..data.storage import DatasetError
+from ..models import load_checkpoint
+from .config import _convert
+from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_prediction_grid
+from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
+
+__all__ = ["EvalConfig", "parse_eval_args", "evaluate_checkpoint"]
+
+
+@dataclass
+class EvalConfig:
+    """Options of ``recipes/eval_worldmodel.py`` (``key=value``)."""
+
+    checkpoint: str = ""
+    """World-model checkpoint folder (written by the training recipe)."""
+    data: str = ""
+    """A Mini-SSMB or trajectory dataset folder, or raw files (path or glob) with ``format=``."""
+    format: str = ""
+    """Raw input format: ``bair`` | ``bair-npz`` | ``robonet`` | ``vp2`` (empty: ``data`` is a dataset folder)."""
+    split: str = "test"
+    """Split to evaluate (falls back to ``train`` when the dataset has no test split)."""
+    horizon: int = 4
+    """Rollout steps per clip (trajectory datasets; Mini-SSMB branches are one step)."""
+    max_clips: int = 0
+    """Evaluate this many clips / states, evenly spread (0: all)."""
+    samples: int = 1
+    """Sampled rollouts per clip for the video metrics (1: the greedy rollout)."""
+    aggregate: str = "best"
+    """``best`` (best of N per video, as iVideoGPT reports) or ``mean`` over the N samples."""
+    temperature: float = 1.0
+    """Sampling temperature when ``samples > 1``."""
+    lpips: str = "auto"
+    """``alex`` | ``vgg`` | ``none`` | ``auto`` (AlexNet when its backbone weights are found)."""
+    fvd: str = "auto"
+    """``true`` | ``false`` | ``auto`` (when the I3D weights are found and clips are long enough)."""
+    image_size: int = 64
+    """Frame size raw files are resized to."""
+    grid_clips: int = 4
+    """Clips / states shown in the PNG grid."""
+    out: str = "outputs/eval_worldmodel"
+    device: str = "cpu"
+    progress: bool = True
+
+
+def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
+    cfg = EvalConfig()
+    hints = typing.get_type_hints(EvalConfig)
+    names = [f.name for f in dataclasses.fields(EvalConfig)]
+    for arg in argv:
+        if "=" not in arg:
+            raise ValueError(f"arguments are key=value, got {arg!r}")
+        key, value = (s.strip() for s in arg.split("=", 1))
+        key = key.lstrip("-").replace("-", "_")
+        if key not in names:
+            raise ValueError(f"unknown option {key!r}; options are: {', '.join(names)}")
+        setattr(cfg, key, _convert(key, value, hints[key]))
+    if not cfg.checkpoint:
+        raise ValueError("checkpoint= is required")
+    if not cfg.data:
+        raise ValueError("data= is required (a dataset folder, or raw files with format=)")
+    if cfg.aggregate not in ("best", "mean"):
+        raise ValueError(f"aggregate={cfg.aggregate!r}: choose best or mean")
+    if cfg.lpips not in ("auto", "alex", "vgg", "none"):
+        raise ValueError(f"lpips={cfg.lpips!r}: choose auto, alex, vgg or none")
+    if cfg.fvd not in ("auto", "true", "false"):
+        raise ValueError(f"fvd={cfg.fvd!r}: choose auto, true or false")
+    return cfg
+
+
+def _open(cfg: EvalConfig, out: Path):
+    root = Path(cfg.data)
+    if cfg.format:
+        from ..data.readers import convert
+
+        root = out / "dataset"
+        if not (root / "metadata.json").exists():
+            convert(cfg.format, cfg.data, root, test_fraction=0.0, image_size=cfg.image_size, progress=cfg.progress)
+        cfg.split = "train"  # every converted trajectory is evaluation data here
+    meta_path = root / "metadata.json"
+    if not meta_path.is_file():
+        raise DatasetError(f"data={cfg.data}: no dataset at {root} ({meta_path} not found); "
+                           "for raw BAIR / RoboNet / VP2 files pass format=")
+    fmt = json.loads(meta_path.read_text()).get("format")
+    if fmt == MINI_SSMB_FORMAT:
+        return MiniSSMB(root, cfg.split), True
+    splits = json.loads(meta_path.read_text()).get("splits", {})
+    split = cfg.split if cfg.split in splits else "train"
+    return TrajectoryDataset(root, split), False
+
+
+def _lpips(cfg: EvalConfig, notes: list):
+    if cfg.lpips == "none":
+        return None
+    from ..metrics.lpips import LPIPS
+
+    net = "alex" if cfg.lpips == "auto" else cfg.lpips
+    try:
+        return LPIPS(net=net, device=cfg.device)
+    except FileNotFoundError as err:
+        if cfg.lpips == "auto":
+            notes.append(f"LPIPS skipped: {err}")
+            return None
+        raise
+
+
+def _fvd(cfg: EvalConfig, notes: list, frames: int):
+    if cfg.fvd == "false":
+        return None
+    from ..metrics.fvd import I3DFeatures, fvd
+
+    try:
+        model = I3DFeatures(device=cfg.device)
+    except FileNotFoundError as err:
+        if cfg.fvd == "auto":
+            notes.append(f"FVD skipped: {err}")
+            return None
+        raise
+    return lambda real, fake: fvd(real, fake, model=model)
+
+
+def evaluate_checkpoint(cfg: EvalConfig) -> dict:
+    """Run the evaluation; writes ``<out>/metrics.json`` and ``<out>/rollouts.png``."""
+    start = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = load_checkpoint(cfg.checkpoint, device=cfg.device).eval()
+    dataset, branches = _open(cfg, out)
+    notes: list[str] = []
+    if branches:
+        if model.config.algebra != "minigrid":
+            raise ValueError(f"{cfg.checkpoint} has {model.config.algebra!r} actions; Mini-SSMB needs a minigrid model")
+        n = len(dataset)
+        idx = torch.arange(n) if not cfg.max_clips or cfg.max_clips >= n else torch.linspace(0, n - 1, cfg.max_clips).round().long()
+        table = evaluate_world_model(model, dataset, idx, progress=cfg.progress)
+        columns = TABLE_COLUMNS
+        pick = torch.linspace(0, len(idx) - 1, min(cfg.grid_clips, len(idx))).round().long()
+        grid = save_prediction_grid(model, dataset, idx[pick].tolist(), out / "rollouts.png")
+        table["form"] = "branch"
+    else:
+        if getattr(model.algebra, "dim", None) != dataset.action_dim:
+            raise ValueError(f"{cfg.checkpoint} takes {model.algebra.dim}-D actions, {dataset.root} has {dataset.action_dim}-D")
+        c = model.config.context_frames
+        clips = dataset.clips(c - 1 + cfg.horizon)
+        table = evaluate_trajectories(
+            model, dataset, horizon=cfg.horizon, clips=clips, max_clips=cfg.max_clips or None, samples=cfg.samples,
+            aggregate=cfg.aggregate, temperature=cfg.temperature, lpips=_lpips(cfg, notes),
+            fvd=_fvd(cfg, notes, c + cfg.horizon), progress=cfg.progress,
+        )
+        columns = TRAJECTORY_COLUMNS + tuple(k for k in ("LPIPS", "FVD") if k in table)
+        pick = torch.linspace(0, len(clips) - 1, min(cfg.grid_clips, len(clips))).round().long()
+        grid = save_rollout_grid(model, dataset, clips[pick], out / "rollouts.png")
+        table["form"] = "delta"
+    result = {"metrics": table, "columns": list(columns), "notes": notes, "config": asdict(cfg),
+              "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,
+              "grid": str(grid)}
+    tmp = out / ".metrics.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2, default=float))
+    os.replace(tmp, out / "metrics.json")
+    return result

@@ -1,0 +1,40 @@
+"""Evaluate a world-model checkpoint on a dataset: ARC, DE, PSNR, SSIM, LPIPS and FVD.
+
+    python recipes/eval_worldmodel.py checkpoint=outputs/train_worldmodel/checkpoint data=data/mini_ssmb_small
+    python recipes/eval_worldmodel.py checkpoint=CKPT data=data/metaworld horizon=8 samples=4 aggregate=best
+    python recipes/eval_worldmodel.py checkpoint=CKPT data='bair/softmotion30_44k/test/*.tfrecords' format=bair
+    python recipes/eval_worldmodel.py checkpoint=CKPT data=robonet/hdf5 format=robonet lpips=vgg fvd=true
+
+Mini-SSMB folders give the branch form of ARC; trajectory datasets and raw files the delta
+form (docs/metrics.md). LPIPS and FVD run when their weight files are present
+(``lpips=auto``, ``fvd=auto``); the printed notes say why one was skipped. Options are
+``key=value`` (see ``coco_rl.training.eval_recipe.EvalConfig``). Writes
+``<out>/metrics.json`` and ``<out>/rollouts.png``.
+"""
+
+import sys
+
+from coco_rl.training.eval_recipe import evaluate_checkpoint, parse_eval_args
+
+
+def main(argv=None) -> dict:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return {}
+    cfg = parse_eval_args(argv)
+    result = evaluate_checkpoint(cfg)
+    m = result["metrics"]
+    cols = result["columns"]
+    print(f"\n{result['dataset']} ({result['split']}), {m['form']} form"
+          + (f", {m['n_clips']} clips of {m['horizon']} steps, {m['samples']} sample(s) per clip ({m['aggregate']})" if m["form"] == "delta" else ""))
+    print("".join(f"{c:>13}" for c in cols))
+    print("".join(f"{m[c]:>13.4f}" for c in cols))
+    for note in result["notes"]:
+        print(f"note: {note}")
+    print(f"metrics: {cfg.out}/metrics.json   grid: {result['grid']}   ({result['seconds']:.0f}s)")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from coco_rl.data import make_mini_ssmb
+from coco_rl.data.trajectories import make_trajectory, write_trajectories
+from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
+from coco_rl.training.eval_recipe import evaluate_checkpoint, parse_eval_args
+from coco_rl.training.rollout_eval import evaluate_trajectories
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "eval_worldmodel.py"
+
+
+def _squares(n, steps, seed):
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(n):
+        frames = torch.zeros(steps + 1, 3, 64, 64, dtype=torch.uint8)
+        actions = torch.rand(steps, 4, generator=g) * 2 - 1
+        x, y = torch.randint(16, 48, (2,), generator=g).tolist()
+        for t in range(steps + 1):
+            frames[t, :, y - 4 : y + 4, x - 4 : x + 4] = 255
+            if t < steps:
+                x = min(56, max(8, x + round(4 * float(actions[t, 0]))))
+                y = min(56, max(8, y + round(4 * float(actions[t, 1]))))
+        out.append(make_trajectory(frames, actions))
+    return out
+
+
+@pytest.fixture(scope="module")
+def squares(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    root = write_trajectories(tmp / "squares", {"train": _squares(2, 9, 0), "test": _squares(3, 9, 1)}, source="metaworld")
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)), tmp / "ckpt")
+    return tmp, root, ckpt
+
+
+def test_eval_recipe_on_trajectories_writes_table_json_and_grid(squares, tmp_path):
+    _, root, ckpt = squares
+    out = subprocess.run([sys.executable, str(RECIPE), f"checkpoint={ckpt}", f"data={root}", f"out={tmp_path}",
+                          "horizon=3", "lpips=none", "fvd=false", "progress=false"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "delta form, 9 clips of 3 steps, 1 sample(s) per clip (greedy)" in out.stdout
+    result = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("ARC_ref", "ARC_inv", "DE", "DE_mse", "PSNR", "SSIM"):
+        assert key in result["metrics"]
+    assert -1.0 <= result["metrics"]["ARC_ref"] <= 1.0
+    assert (tmp_path / "rollouts.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_rollout_beyond_max_frames_slides_the_window(squares):
+    # horizon 6 > the model's 2 future frames: the evaluation slides the context window
+    _, root, ckpt = squares
+    from coco_rl.data import TrajectoryDataset
+    from coco_rl.models import load_checkpoint
+
+    table = evaluate_trajectories(load_checkpoint(ckpt), TrajectoryDataset(root, "test"), horizon=6, progress=False)
+    assert table["n_clips"] == 3 and table["horizon"] == 6
+
+
+def test_best_of_n_is_at_least_the_mean(squares):
+    _, root, ckpt = squares
+    from coco_rl.data import TrajectoryDataset
+    from coco_rl.models import load_checkpoint
+
+    model, ds = load_checkpoint(ckpt), TrajectoryDataset(root, "test")
+    best = evaluate_trajectories(model, ds, horizon=2, samples=3, aggregate="best", progress=False)
+    mean = evaluate_trajectories(model, ds, horizon=2, samples=3, aggregate="mean", progress=False)
+    assert best["aggregate"] == "best" and mean["aggregate"] == "mean"
+    assert best["PSNR"] >= mean["PSNR"] - 1e-9 and best["SSIM"] >= mean["SSIM"] - 1e-9
+    # controllability is greedy, hence the same under both aggregations
+    assert best["ARC_ref"] == mean["ARC_ref"] and best["DE"] == mean["DE"]
+
+
+def test_eval_recipe_on_mini_ssmb(tmp_path):
+    root = make_mini_ssmb(tmp_path / "d", n_train=20, n_test=30, progress=False)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)), tmp_path / "ckpt")
+    res = evaluate_checkpoint(parse_eval_args([f"checkpoint={ckpt}", f"data={root}", f"out={tmp_path / 'o'}",
+                                               "max_clips=10", "progress=false"]))
+    assert res["metrics"]["form"] == "branch" and res["metrics"]["n_states"] == 10
+    assert "ARC_motion" in res["columns"]
+
+
+def test_eval_errors(squares, tmp_path):
+    _, root, ckpt = squares
+    with pytest.raises(ValueError, match="unknown option"):
+        parse_eval_args(["checkpoint=a", "data=b", "colour=red"])
+    with pytest.raises(ValueError, match="aggregate"):
+        parse_eval_args(["checkpoint=a", "data=b", "aggregate=median"])
+    with pytest.raises(Exception, match="no dataset"):
+        evaluate_checkpoint(parse_eval_args([f"checkpoint={ckpt}", f"data={tmp_path / 'nothing'}", f"out={tmp_path}"]))
+    other = write_trajectories(tmp_path / "five", {"test": [make_trajectory(torch.zeros(4, 3, 64, 64, dtype=torch.uint8),
+                                                                             torch.zeros(3, 5))]}, source="robonet")
+    with pytest.raises(ValueError, match="4-D actions"):
+        evaluate_checkpoint(parse_eval_args([f"checkpoint={ckpt}", f"data={other}", f"out={tmp_path}", "lpips=none", "fvd=false"]))
