@@ -6,7 +6,9 @@
 Same model, same batches, same process: a full step (loss, backward, AdamW) for
 ``baseline``, ``msc2``, ``asc2`` and ``coco``, best-of-``repeats`` median over ``steps``
 steps each, interleaved so that machine noise hits every loss alike. The target is CoCo
-at most 1.6x the baseline.
+at most 1.6x the baseline. ``--cf-fractions`` adds CoCo runs whose counterfactual branches
+cover only that share of each batch (``cf_fraction``; the reference loss keeps the whole
+batch).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=1)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--cf-fractions", type=float, nargs="*", default=[0.5, 0.25])
     args = parser.parse_args()
     device = torch.device(args.device)
     root = make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=2000, n_test=10, progress=False)
@@ -53,6 +56,9 @@ def main() -> None:
         b["mirror_tokens"], b["next", "mirror_tokens"] = mtok[:, :-1], mtok[:, 1:]
         batches.append(b)
     losses = {name: make_loss(name, model, args.horizon) for name in LOSSES}
+    for f in args.cf_fractions:
+        losses[f"coco@{f:g}"] = make_loss("coco", model, args.horizon, cf_fraction=f)
+    names = list(losses)
     opt = torch.optim.AdamW(model.transformer.parameters(), lr=1e-4)
 
     def step(loss_fn, batch):
@@ -67,12 +73,12 @@ def main() -> None:
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    for name in LOSSES:  # warm-up
+    for name in names:  # warm-up
         step(losses[name], batches[0])
-    times = {name: [] for name in LOSSES}
+    times = {name: [] for name in names}
     valid = []
     for _ in range(args.repeats):
-        for name in LOSSES:
+        for name in names:
             per = []
             for batch in batches:
                 sync()
@@ -86,10 +92,10 @@ def main() -> None:
     base = min(times["baseline"])
     print(f"preset {args.size}, device {args.device}, batch {args.batch}, K={args.horizon}; "
           f"invertible share of sequences {statistics.mean(valid):.2f}")
-    print(f"{'loss':<10}{'step (ms)':>12}{'vs baseline':>14}")
-    for name in LOSSES:
+    print(f"{'loss':<12}{'step (ms)':>12}{'vs baseline':>14}")
+    for name in names:
         t = min(times[name])
-        print(f"{name:<10}{t * 1e3:>12.1f}{t / base:>13.2f}x")
+        print(f"{name:<12}{t * 1e3:>12.1f}{t / base:>13.2f}x")
 
 
 if __name__ == "__main__":

@@ -99,3 +99,40 @@ def test_eval_errors(squares, tmp_path):
                                                                              torch.zeros(3, 5))]}, source="robonet")
     with pytest.raises(ValueError, match="4-D actions"):
         evaluate_checkpoint(parse_eval_args([f"checkpoint={ckpt}", f"data={other}", f"out={tmp_path}", "lpips=none", "fvd=false"]))
+
+
+def test_write_trajectories_spills_chunks_to_disk_with_identical_result(tmp_path):
+    from coco_rl.data import TrajectoryDataset
+
+    trajs = _squares(5, 6, 7)
+    one = TrajectoryDataset(write_trajectories(tmp_path / "one", {"train": trajs}, source="metaworld"))
+    # a tiny chunk size forces a spill after every trajectory
+    many = TrajectoryDataset(write_trajectories(tmp_path / "many", {"train": trajs}, source="metaworld", chunk_bytes=1))
+    assert (one.data == many.data).all()
+    assert one.stats == many.stats and not (tmp_path / "many" / ".chunks").exists()
+
+
+def test_eval_recipe_converts_raw_bair_tfrecords(tmp_path):
+    import numpy as np
+
+    from coco_rl.data.readers import tfrecord as tfr
+
+    records = []
+    for traj in _squares(2, 7, 3):  # 8 frames, 7 actions -> BAIR's per-step features
+        frames = torch.cat([traj["pixels"], traj["next", "pixels"][-1:]]).permute(0, 2, 3, 1).numpy()
+        actions = np.concatenate([traj["action"].numpy(), np.zeros((1, 4), np.float32)])
+        feats = {}
+        for t in range(8):
+            feats[f"{t}/action"] = actions[t]
+            feats[f"{t}/endeffector_pos"] = np.zeros(3, np.float32)
+            feats[f"{t}/image_aux1/encoded"] = frames[t].tobytes()
+            feats[f"{t}/image_main/encoded"] = frames[t].tobytes()
+        records.append(feats)
+    tfr.write_tfrecord(tmp_path / "traj_0_to_1.tfrecords", records)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="bair", horizon=2)), tmp_path / "ckpt")
+    res = evaluate_checkpoint(parse_eval_args([f"checkpoint={ckpt}", f"data={tmp_path}/*.tfrecords", "format=bair",
+                                               f"out={tmp_path / 'o'}", "horizon=2", "lpips=none", "fvd=false",
+                                               "progress=false"]))
+    assert res["metrics"]["n_clips"] == 2 * 3  # 7 transitions per trajectory -> 3 windows of 2
+    assert (tmp_path / "o" / "dataset" / "metadata.json").exists()

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -156,6 +157,7 @@ def write_trajectories(
     source: str,
     info: Mapping | None = None,
     overwrite: bool = False,
+    chunk_bytes: int = 1 << 30,
 ) -> Path:
     """Write ``{split: trajectories}`` as a trajectory dataset at ``root`` (atomically).
 
@@ -166,12 +168,14 @@ def write_trajectories(
         source: where the data came from (``"metaworld"``, ``"bair"``, ...), recorded in the metadata.
         info: more JSON-serialisable metadata (collection parameters, source files, ...).
         overwrite: replace an existing dataset.
+        chunk_bytes: trajectories are gathered in memory up to about this many bytes, then
+            spilled to disk, so a split larger than memory (all of BAIR) can be written.
     """
     root = Path(root)
     with atomic_directory(root, overwrite=overwrite) as tmp:
         stats, spec = {}, None
         for split, trajectories in splits.items():
-            parts = []
+            parts, chunks, held, n_traj = [], [], 0, 0
             for i, traj in enumerate(trajectories):
                 validate_trajectory(traj, f"{split} trajectory {i}")
                 this = {k: (tuple(v.shape[1:]), v.dtype) for k, v in traj.items(include_nested=True, leaves_only=True)
@@ -185,11 +189,18 @@ def write_trajectories(
                 traj["episode"] = torch.full((t,), i, dtype=torch.long)
                 traj["step"] = torch.arange(t)
                 parts.append(traj)
-            if not parts:
+                n_traj += 1
+                held += traj.bytes()
+                if held >= chunk_bytes:
+                    chunks.append(torch.cat(parts, 0).memmap_(tmp / ".chunks" / f"{split}_{len(chunks)}"))
+                    parts, held = [], 0
+            if not n_traj:
                 raise ValueError(f"split {split!r} has no trajectories")
-            td = torch.cat(parts, 0)
-            td.memmap_(tmp / split)
-            stats[split] = _split_stats(td, len(parts))
+            if parts:
+                chunks.append(torch.cat(parts, 0))
+            td = chunks[0].memmap_(tmp / split) if len(chunks) == 1 else _concat_on_disk(chunks, tmp / split)
+            shutil.rmtree(tmp / ".chunks", ignore_errors=True)
+            stats[split] = _split_stats(td, n_traj)
         meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -200,6 +211,21 @@ def write_trajectories(
         }
         (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
     return root
+
+
+def _concat_on_disk(chunks: list[TensorDict], prefix: Path) -> TensorDict:
+    """``torch.cat(chunks)`` written into a memmap at ``prefix`` one chunk at a time."""
+    total = sum(c.batch_size[0] for c in chunks)
+    td = TensorDict({}, batch_size=[total])
+    td.memmap_(prefix)
+    for key, value in chunks[0].items(include_nested=True, leaves_only=True):
+        td.make_memmap(key, shape=(total, *value.shape[1:]), dtype=value.dtype)
+    start = 0
+    for chunk in chunks:
+        n = chunk.batch_size[0]
+        td[start : start + n].update_(chunk)
+        start += n
+    return td
 
 
 class TrajectoryDataset:

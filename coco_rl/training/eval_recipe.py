@@ -104,11 +104,12 @@ def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
 def _open(cfg: EvalConfig, out: Path):
     root = Path(cfg.data)
     if cfg.format:
-        from ..data.readers import convert
+        from ..data.readers.convert import convert
 
         root = out / "dataset"
         if not (root / "metadata.json").exists():
-            convert(cfg.format, cfg.data, root, test_fraction=0.0, image_size=cfg.image_size, progress=cfg.progress)
+            convert(cfg.format, cfg.data, root, split="random", test_fraction=0.0, image_size=cfg.image_size,
+                    progress=cfg.progress)
         cfg.split = "train"  # every converted trajectory is evaluation data here
     meta_path = root / "metadata.json"
     if not meta_path.is_file():

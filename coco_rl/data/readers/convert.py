@@ -1,0 +1,241 @@
+"""Convert downloaded BAIR / RoboNet / VP² files into a trajectory dataset.
+
+::
+
+    python -m coco_rl.data.readers convert --format bair \\
+        --input ~/data/bair_robot_pushing_dataset_v0/softmotion30_44k --out data/bair
+    python -m coco_rl.data.readers convert --format robonet --input '~/data/robonet/hdf5/*.hdf5' \\
+        --out data/robonet --test-fraction 0.05 --image-size 64
+    python -m coco_rl.data.readers convert --format vp2 --input ~/data/vp2/robosuite --out data/vp2 \\
+        --split mask
+
+Splits (``--split``):
+
+* ``path``: a file goes to ``test`` when the deepest folder of its path named ``test``,
+  ``val``, ``valid`` or ``validation`` is deeper than any named ``train``/``training``
+  (BAIR's ``softmotion30_44k/{train,test}``, iVideoGPT's preprocessed folders).
+* ``random``: a deterministic, evenly spread ``--test-fraction`` of the trajectories
+  (trajectory ``k`` in input order is a test one when ``floor((k + 1) f + u) > floor(k f + u)``,
+  ``u`` drawn from ``--seed``): exactly ``round(N f)`` (±1) test trajectories.
+* ``mask``: VP² HDF5 files' own ``mask/train`` and ``mask/valid`` lists.
+* ``auto`` (default): ``path`` when every file sits under a train or test folder and both
+  occur, else ``random``.
+
+``--test-fraction 0`` with ``random`` writes a ``train`` split only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import warnings
+from pathlib import Path
+from typing import Iterator, Sequence
+
+from tensordict import TensorDict
+
+from ..trajectories import write_trajectories
+from . import FORMATS, FormatError, check_options, expand_inputs, read_file
+
+__all__ = ["convert", "main", "split_of_path"]
+
+TEST_DIRS = {"test", "val", "valid", "validation"}
+TRAIN_DIRS = {"train", "training"}
+
+
+def split_of_path(path: str | os.PathLike) -> str | None:
+    """``"train"`` / ``"test"`` from the deepest train- or test-named folder of ``path``, else ``None``."""
+    for part in reversed(Path(path).parts[:-1]):
+        low = part.lower()
+        if low in TEST_DIRS:
+            return "test"
+        if low in TRAIN_DIRS:
+            return "train"
+    return None
+
+
+class _Splitter:
+    """Systematic sampling of test trajectories: exact fraction, spread over the input order."""
+
+    def __init__(self, fraction: float, seed: int):
+        if not 0.0 <= fraction < 1.0:
+            raise ValueError(f"test_fraction must be in [0, 1), got {fraction}")
+        self.f = fraction
+        self.u = random.Random(seed).random()
+
+    def is_test(self, k: int) -> bool:
+        return math.floor((k + 1) * self.f + self.u) > math.floor(k * self.f + self.u)
+
+
+def _progress(files, desc: str, enabled: bool):
+    if not enabled:
+        return files
+    from tqdm.auto import tqdm
+
+    return tqdm(files, desc=desc, unit="file", dynamic_ncols=True)
+
+
+def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike, *,
+            split: str = "auto", test_fraction: float = 0.1, seed: int = 0, overwrite: bool = False,
+            skip_errors: bool = False, progress: bool = True, **opts) -> Path:
+    """Read ``inputs`` with the ``format`` reader and write a trajectory dataset at ``out``.
+
+    Args:
+        format: a key of :data:`~coco_rl.data.readers.FORMATS`.
+        inputs: files, folders or glob patterns.
+        out: the dataset folder (written atomically).
+        split: ``"auto"``, ``"path"``, ``"random"`` or ``"mask"`` (see the module docstring).
+        test_fraction: the test share for ``"random"``.
+        seed: seeds the ``"random"`` split's offset.
+        overwrite: replace an existing dataset at ``out``.
+        skip_errors: warn about and skip files that raise :class:`FormatError` (listed under
+            ``info.skipped`` in the metadata) instead of stopping.
+        progress: tqdm bars (one per split).
+        **opts: reader options (``image_size``, ``camera``, ...).
+
+    Returns:
+        ``out`` as a ``Path``.
+    """
+    fmt = FORMATS.get(format)
+    if fmt is None:
+        raise ValueError(f"unknown format {format!r}; choose from {sorted(FORMATS)}")
+    check_options(format, opts)
+    files = expand_inputs(format, inputs)
+    if split == "auto":
+        sides = [split_of_path(p) for p in files]
+        split = "path" if None not in sides and {"train", "test"} <= set(sides) else "random"
+    if split not in ("path", "random", "mask"):
+        raise ValueError(f"split must be 'auto', 'path', 'random' or 'mask', got {split!r}")
+    if split == "mask" and (format != "vp2" or any(p.suffix.lower() == ".npz" for p in files)):
+        raise ValueError("split='mask' uses the mask/train and mask/valid lists of VP2 .hdf5 files only")
+    if split == "path":
+        unknown = [p for p in files if split_of_path(p) is None]
+        if unknown:
+            raise ValueError(f"split='path': cannot tell the split of {unknown[0]} (no train/test folder in its path)")
+    splitter = _Splitter(test_fraction if split == "random" else 0.0, seed)
+    skipped: list[dict] = []
+    root = os.path.commonpath([str(p.resolve().parent) for p in files])
+
+    def trajectories(which: str) -> Iterator[TensorDict]:
+        chosen = files if split != "path" else [p for p in files if split_of_path(p) == which]
+        file_opts = dict(opts)
+        if split == "mask":
+            file_opts["mask"] = "train" if which == "train" else "valid"
+        k = 0
+        for i, path in enumerate(_progress(chosen, which, progress)):
+            if split == "random" and not fmt.multi and splitter.is_test(i) != (which == "test"):
+                continue  # one trajectory per file: decided without opening it
+            try:
+                for traj in read_file(format, path, **file_opts):
+                    if split == "random" and fmt.multi:
+                        keep = splitter.is_test(k) == (which == "test")
+                        k += 1
+                        if not keep:
+                            continue
+                    yield traj
+            except FormatError as e:
+                if not skip_errors:
+                    raise
+                if not any(s["file"] == str(path) for s in skipped):
+                    skipped.append({"file": str(path), "error": str(e)})
+                    warnings.warn(f"skipped: {e}", stacklevel=2)
+
+    names = ["train"] + (["test"] if split != "random" or test_fraction > 0 else [])
+    info = {
+        "format": format,
+        "description": fmt.description,
+        "input_root": root,
+        "inputs": [os.path.relpath(str(p.resolve()), root) for p in files],
+        "reader_options": opts,
+        "split": split,
+        "test_fraction": test_fraction if split == "random" else None,
+        "seed": seed if split == "random" else None,
+        "skipped": skipped,  # filled while the splits are read (metadata is written after)
+    }
+    try:
+        return write_trajectories(out, {name: trajectories(name) for name in names}, source=format, info=info,
+                                  overwrite=overwrite)
+    except ValueError as e:
+        if "has no trajectories" in str(e):
+            raise ValueError(f"{e} (split={split!r}, {len(files)} input file(s); raise --test-fraction, "
+                             "use more files, or pick another --split)") from e
+        raise
+
+
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _image_size(text: str):
+    if "x" in text.lower():
+        h, w = text.lower().split("x", 1)
+        return (int(h), int(w))
+    n = int(text)
+    return None if n == 0 else n
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m coco_rl.data.readers",
+                                     description="Convert downloaded BAIR / RoboNet / VP2 files into a "
+                                                 "coco_rl trajectory dataset.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("convert", help="convert files to a trajectory dataset",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("--format", required=True, choices=sorted(FORMATS))
+    c.add_argument("--input", required=True, action="append",
+                   help="file, folder (searched recursively) or glob pattern; repeatable")
+    c.add_argument("--out", required=True, help="dataset folder to write")
+    c.add_argument("--test-fraction", type=float, default=0.1, help="test share for --split random (default 0.1)")
+    c.add_argument("--split", default="auto", choices=["auto", "path", "random", "mask"])
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--image-size", type=_image_size, default=64,
+                   help="frame size: 64, 48x64 (height x width), or 0 for the native size (default 64)")
+    c.add_argument("--resize", default="auto", choices=["auto", "area", "bilinear", "bicubic"])
+    c.add_argument("--camera", default=None,
+                   help="bair/bair-npz: aux1 (default) or main; robonet: camera index (default 0); "
+                        "vp2: obs key (default: auto)")
+    c.add_argument("--action-dim", type=int, default=None, help="robonet: pad/truncate actions to this size (default 5)")
+    c.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other reader option (VALUE parsed as JSON when it can be); repeatable")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    c.add_argument("--skip-errors", action="store_true", help="skip malformed files (recorded in the metadata)")
+    c.add_argument("--no-progress", action="store_true")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    opts: dict = {"image_size": args.image_size, "resize": args.resize}
+    if args.camera is not None:
+        if args.format == "robonet" and not args.camera.isdigit():
+            raise SystemExit(f"--camera for robonet is a camera index (0, 1, ...), got {args.camera!r}")
+        opts["camera"] = int(args.camera) if args.format == "robonet" else args.camera
+    if args.action_dim is not None:
+        opts["action_dim"] = args.action_dim
+    for item in args.opt:
+        if "=" not in item:
+            raise SystemExit(f"--opt expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        opts[k.strip().replace("-", "_")] = _value(v)
+    try:
+        root = convert(args.format, args.input, args.out, split=args.split, test_fraction=args.test_fraction,
+                       seed=args.seed, overwrite=args.overwrite, skip_errors=args.skip_errors,
+                       progress=not args.no_progress, **opts)
+    except (FormatError, FileNotFoundError, FileExistsError, ValueError, TypeError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    meta = json.loads((root / "metadata.json").read_text())
+    for name, st in meta["splits"].items():
+        print(f"{name}: {st['n_episodes']} trajectories, {st['n_transitions']} transitions, "
+              f"frames {st['frame_shape']}, action_dim {st['action_dim']}")
+    if meta["info"].get("skipped"):
+        print(f"skipped {len(meta['info']['skipped'])} malformed file(s); see {root / 'metadata.json'}")
+    print(f"wrote {root}")
+    return 0

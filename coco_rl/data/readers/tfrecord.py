@@ -1,0 +1,488 @@
+"""TFRecord files and ``tf.train.Example`` protos, read and written without TensorFlow.
+
+A TFRecord file is a sequence of records, each framed as::
+
+    uint64 length            (little-endian)
+    uint32 masked_crc32c(length bytes)
+    byte   data[length]
+    uint32 masked_crc32c(data)
+
+with ``masked_crc32c(x) = ((c >> 15 | c << 17) + 0xa282ead8) mod 2**32`` for
+``c = crc32c(x)`` (CRC-32C, Castagnoli polynomial). Both CRCs are checked on reading.
+
+A record of an image dataset is usually a serialized ``tf.train.Example``::
+
+    message Example   { Features features = 1; }
+    message Features  { map<string, Feature> feature = 1; }
+    message Feature   { oneof kind { BytesList bytes_list = 1; FloatList float_list = 2;
+                                     Int64List int64_list = 3; } }
+    message BytesList { repeated bytes value = 1; }
+    message FloatList { repeated float value = 1 [packed = true]; }
+    message Int64List { repeated int64 value = 1 [packed = true]; }
+
+:func:`parse_example` decodes it into ``{key: list[bytes] | float32 array | int64 array}``
+(packed and unpacked repeated fields both). A ``tf.train.SequenceExample`` keeps its context
+``Features`` in field 1 too, so :func:`parse_example` reads its context (the BAIR
+``softmotion30_44k`` records are read that way by TFDS).
+
+CRC-32C uses the ``crc32c`` or ``google-crc32c`` package when one is installed, else a
+table-driven implementation here, vectorized with numpy over 4096 interleaved lanes for long
+inputs (a BAIR record, ~0.75 MB, takes a few milliseconds).
+
+Examples:
+    >>> hex(crc32c(b"123456789"))
+    '0xe3069283'
+    >>> rec = encode_example({"a": b"xyz", "b": [1.5, 2.0], "c": [-3]})
+    >>> ex = parse_example(rec)
+    >>> ex["a"], ex["b"].tolist(), ex["c"].tolist()
+    ([b'xyz'], [1.5, 2.0], [-3])
+"""
+
+from __future__ import annotations
+
+import functools
+import gzip
+import os
+import struct
+from typing import BinaryIO, Iterable, Iterator, Mapping
+
+import numpy as np
+
+from ._common import FormatError, where
+
+__all__ = ["crc32c", "masked_crc32c", "iter_records", "parse_example", "read_examples",
+           "encode_example", "frame_record", "write_tfrecord"]
+
+# ----------------------------------------------------------------------------- CRC-32C
+
+_POLY = 0x82F63B78  # Castagnoli, reflected
+
+
+def _make_table() -> list[int]:
+    table = []
+    for n in range(256):
+        c = n
+        for _ in range(8):
+            c = (c >> 1) ^ _POLY if c & 1 else c >> 1
+        table.append(c)
+    return table
+
+
+_TABLE = _make_table()
+_TABLE_NP = np.array(_TABLE, dtype=np.uint32)
+_LANES = 4096
+
+
+def _crc_py(data, reg: int) -> int:
+    """Raw register update (no initial/final inversion), pure Python."""
+    t = _TABLE
+    for b in data:
+        reg = t[(reg ^ b) & 0xFF] ^ (reg >> 8)
+    return reg
+
+
+def _advance_one(reg: int) -> int:
+    """The register after one zero byte (linear in ``reg``)."""
+    return _TABLE[reg & 0xFF] ^ (reg >> 8)
+
+
+def _apply(cols: tuple[int, ...], v: int) -> int:
+    out, k = 0, 0
+    while v:
+        if v & 1:
+            out ^= cols[k]
+        v >>= 1
+        k += 1
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _zeros_operator(n: int) -> tuple[int, ...]:
+    """Columns of the GF(2) matrix advancing the register over ``n`` zero bytes."""
+    if n == 1:
+        return tuple(_advance_one(1 << k) for k in range(32))
+    half = _zeros_operator(n // 2)
+    sq = tuple(_apply(half, c) for c in half)
+    if n % 2:
+        one = _zeros_operator(1)
+        sq = tuple(_apply(one, c) for c in sq)
+    return sq
+
+
+@functools.lru_cache(maxsize=64)
+def _operator_tables(n: int) -> np.ndarray:
+    """``[4, 256]`` lookup tables applying :func:`_zeros_operator(n)` one byte at a time."""
+    cols = np.array(_zeros_operator(n), dtype=np.uint32)
+    bits = (np.arange(256)[:, None] >> np.arange(8)[None, :]) & 1  # [256, 8]
+    tables = np.zeros((4, 256), dtype=np.uint32)
+    for j in range(4):
+        for b in range(8):
+            tables[j] ^= np.where(bits[:, b] == 1, cols[8 * j + b], np.uint32(0)).astype(np.uint32)
+    return tables
+
+
+def _crc_np(buf: np.ndarray) -> int:
+    """Raw register (initial value 0) of ``buf`` (uint8), over interleaved lanes."""
+    n = buf.size
+    lanes = _LANES
+    while lanes > 1 and n // lanes < 64:
+        lanes //= 2
+    length = n // lanes
+    cols = np.ascontiguousarray(buf[: lanes * length].reshape(lanes, length).T)  # [length, lanes]
+    reg = np.zeros(lanes, dtype=np.uint32)
+    table = _TABLE_NP
+    for j in range(length):
+        reg = table[(reg ^ cols[j]) & 0xFF] ^ (reg >> 8)
+    size = length
+    while reg.size > 1:  # crc0(A || B) = Z_|B| crc0(A) ^ crc0(B)
+        t = _operator_tables(size)
+        a, b = reg[0::2], reg[1::2]
+        reg = (t[0][a & 0xFF] ^ t[1][(a >> 8) & 0xFF] ^ t[2][(a >> 16) & 0xFF] ^ t[3][a >> 24]) ^ b
+        size *= 2
+    return _crc_py(buf[lanes * length:].tobytes(), int(reg[0]))
+
+
+def _crc32c_fallback(data) -> int:
+    mv = memoryview(data).cast("B")
+    n = mv.nbytes
+    if n < 16384:
+        return _crc_py(mv, 0xFFFFFFFF) ^ 0xFFFFFFFF
+    buf = np.frombuffer(mv, dtype=np.uint8).copy()
+    buf[:4] ^= 0xFF  # an initial register of 0xFFFFFFFF == inverting the first 4 bytes
+    return _crc_np(buf) ^ 0xFFFFFFFF
+
+
+def _pick_crc32c():
+    try:
+        import crc32c as _pkg  # type: ignore
+
+        return lambda data: _pkg.crc32c(data)
+    except Exception:  # noqa: BLE001
+        pass
+    try:
+        import google_crc32c as _g  # type: ignore
+
+        if getattr(_g, "implementation", "c") == "c":
+            return lambda data: _g.value(bytes(data))
+    except Exception:  # noqa: BLE001
+        pass
+    return _crc32c_fallback
+
+
+_crc32c_impl = _pick_crc32c()
+
+
+def crc32c(data: bytes | bytearray | memoryview) -> int:
+    """CRC-32C (Castagnoli) of ``data``, as used by TFRecord, iSCSI and ext4."""
+    return _crc32c_impl(data) & 0xFFFFFFFF
+
+
+def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
+    """TFRecord's masked CRC: rotate right by 15 and add ``0xa282ead8``."""
+    c = crc32c(data)
+    return ((((c >> 15) | (c << 17)) & 0xFFFFFFFF) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+# ----------------------------------------------------------------------------- framing
+
+_HEADER = struct.Struct("<QI")
+_FOOTER = struct.Struct("<I")
+
+
+def _open(path: str | os.PathLike) -> BinaryIO:
+    f = open(path, "rb")
+    magic = f.read(2)
+    f.seek(0)
+    if magic == b"\x1f\x8b":  # TFRecordOptions(compression_type="GZIP")
+        return gzip.GzipFile(fileobj=f, mode="rb")
+    return f
+
+
+def _read_exact(f: BinaryIO, n: int) -> bytes:
+    chunks, got = [], 0
+    while got < n:
+        chunk = f.read(n - got)
+        if not chunk:
+            break
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
+def iter_records(path: str | os.PathLike, *, verify: bool = True) -> Iterator[bytes]:
+    """The records of a TFRecord file (GZIP-compressed files are detected and read too).
+
+    Args:
+        path: the ``.tfrecord(s)`` file.
+        verify: check both CRCs of every record.
+
+    Raises:
+        FormatError: a truncated record or a CRC mismatch (naming the file and record index).
+    """
+    with _open(path) as f:
+        index = 0
+        while True:
+            try:
+                header = _read_exact(f, _HEADER.size)
+            except (OSError, EOFError) as e:
+                raise FormatError(f"{where(path, index)}: cannot read ({e})") from e
+            if not header:
+                return
+            if len(header) < _HEADER.size:
+                raise FormatError(f"{where(path, index)}: truncated file: {len(header)} bytes of a "
+                                  f"{_HEADER.size}-byte record header")
+            length, length_crc = _HEADER.unpack(header)
+            if verify and masked_crc32c(header[:8]) != length_crc:
+                raise FormatError(f"{where(path, index)}: length CRC mismatch (stored {length_crc:#010x}, "
+                                  f"computed {masked_crc32c(header[:8]):#010x}); the file is corrupt or not a TFRecord")
+            try:
+                body = _read_exact(f, length + _FOOTER.size) if length < 1 << 34 else b""
+            except (OSError, EOFError) as e:
+                raise FormatError(f"{where(path, index)}: cannot read ({e})") from e
+            if len(body) < length + _FOOTER.size:
+                raise FormatError(f"{where(path, index)}: truncated file: the record announces {length} bytes "
+                                  f"(+4 CRC bytes), only {len(body)} remain")
+            data = body[:length]
+            if verify:
+                (data_crc,) = _FOOTER.unpack(body[length:])
+                if masked_crc32c(data) != data_crc:
+                    raise FormatError(f"{where(path, index)}: data CRC mismatch (stored {data_crc:#010x}, "
+                                      f"computed {masked_crc32c(data):#010x}); the record is corrupt")
+            yield data
+            index += 1
+
+
+def frame_record(data: bytes) -> bytes:
+    """One record in TFRecord framing (length, masked CRC of length, data, masked CRC of data)."""
+    length = struct.pack("<Q", len(data))
+    return length + struct.pack("<I", masked_crc32c(length)) + bytes(data) + struct.pack("<I", masked_crc32c(data))
+
+
+def write_tfrecord(path: str | os.PathLike, records: Iterable[bytes | Mapping]) -> int:
+    """Write records (bytes, or feature mappings encoded with :func:`encode_example`) to ``path``
+    in exact TFRecord framing (uncompressed). Returns the number of records."""
+    n = 0
+    with open(path, "wb") as f:
+        for rec in records:
+            f.write(frame_record(encode_example(rec) if isinstance(rec, Mapping) else rec))
+            n += 1
+    return n
+
+
+# ----------------------------------------------------------------------------- protobuf
+
+def _varint(buf, pos: int, end: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= end:
+            raise ValueError("truncated varint")
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+        if shift >= 70:
+            raise ValueError("varint longer than 10 bytes")
+
+
+def _fields(buf, pos: int, end: int) -> Iterator[tuple[int, int, object]]:
+    """``(field number, wire type, value)`` of a message in ``buf[pos:end]``; length-delimited
+    values come as ``(start, stop)`` offsets."""
+    while pos < end:
+        key, pos = _varint(buf, pos, end)
+        field, wire = key >> 3, key & 7
+        if field == 0:
+            raise ValueError("field number 0")
+        if wire == 0:
+            value, pos = _varint(buf, pos, end)
+        elif wire == 1:
+            if pos + 8 > end:
+                raise ValueError("truncated 64-bit field")
+            value, pos = bytes(buf[pos:pos + 8]), pos + 8
+        elif wire == 2:
+            n, pos = _varint(buf, pos, end)
+            if pos + n > end:
+                raise ValueError(f"length-delimited field {field} runs past the end of its message")
+            value, pos = (pos, pos + n), pos + n
+        elif wire == 5:
+            if pos + 4 > end:
+                raise ValueError("truncated 32-bit field")
+            value, pos = bytes(buf[pos:pos + 4]), pos + 4
+        else:
+            raise ValueError(f"unsupported wire type {wire} (field {field})")
+        yield field, wire, value
+
+
+def _to_int64(v: int) -> int:
+    v &= (1 << 64) - 1
+    return v - (1 << 64) if v >= 1 << 63 else v
+
+
+def _parse_feature(buf, start: int, end: int):
+    kind = None
+    for field, wire, value in _fields(buf, start, end):
+        if field not in (1, 2, 3) or wire != 2:
+            continue  # unknown fields are skipped, as protobuf does
+        s, e = value
+        if field == 1:
+            out = []
+            for f2, w2, v2 in _fields(buf, s, e):
+                if f2 == 1:
+                    if w2 != 2:
+                        raise ValueError(f"BytesList value with wire type {w2}")
+                    out.append(bytes(buf[v2[0]:v2[1]]))
+            kind = out
+        elif field == 2:
+            vals: list[np.ndarray] = []
+            for f2, w2, v2 in _fields(buf, s, e):
+                if f2 != 1:
+                    continue
+                if w2 == 2:  # packed
+                    if (v2[1] - v2[0]) % 4:
+                        raise ValueError("packed FloatList length is not a multiple of 4")
+                    vals.append(np.frombuffer(buf, dtype="<f4", count=(v2[1] - v2[0]) // 4, offset=v2[0]))
+                elif w2 == 5:
+                    vals.append(np.frombuffer(v2, dtype="<f4"))
+                else:
+                    raise ValueError(f"FloatList value with wire type {w2}")
+            kind = np.concatenate(vals).astype(np.float32) if vals else np.zeros(0, np.float32)
+        else:
+            ints: list[int] = []
+            for f2, w2, v2 in _fields(buf, s, e):
+                if f2 != 1:
+                    continue
+                if w2 == 2:  # packed
+                    p, q = v2
+                    while p < q:
+                        v, p = _varint(buf, p, q)
+                        ints.append(_to_int64(v))
+                elif w2 == 0:
+                    ints.append(_to_int64(v2))
+                else:
+                    raise ValueError(f"Int64List value with wire type {w2}")
+            kind = np.array(ints, dtype=np.int64)
+    return kind
+
+
+def parse_example(data: bytes | memoryview) -> dict[str, list[bytes] | np.ndarray | None]:
+    """Decode a serialized ``tf.train.Example`` (or a ``SequenceExample``'s context).
+
+    Returns:
+        ``{key: value}`` with ``list[bytes]`` for a ``bytes_list``, a float32 array for a
+        ``float_list``, an int64 array for an ``int64_list`` and ``None`` for a feature with no
+        kind set.
+
+    Raises:
+        ValueError: the bytes are not a well-formed ``Example``.
+    """
+    buf = memoryview(data).cast("B") if not isinstance(data, (bytes, bytearray)) else data
+    out: dict = {}
+    for field, wire, value in _fields(buf, 0, len(buf)):
+        if field != 1 or wire != 2:
+            continue
+        for f2, w2, v2 in _fields(buf, *value):  # Features
+            if f2 != 1 or w2 != 2:
+                continue
+            key, feat = None, (0, 0)
+            for f3, w3, v3 in _fields(buf, *v2):  # map entry
+                if f3 == 1 and w3 == 2:
+                    try:
+                        key = bytes(buf[v3[0]:v3[1]]).decode("utf-8")
+                    except UnicodeDecodeError as e:
+                        raise ValueError(f"feature key is not UTF-8: {e}") from e
+                elif f3 == 2 and w3 == 2:
+                    feat = v3
+            if key is None:
+                key = ""
+            out[key] = _parse_feature(buf, *feat)
+    return out
+
+
+def read_examples(path: str | os.PathLike, *, verify: bool = True) -> Iterator[dict]:
+    """The parsed ``tf.train.Example`` records of a TFRecord file.
+
+    Raises:
+        FormatError: framing/CRC errors, or a record that is not an ``Example`` (naming the
+            file and the record index).
+    """
+    for i, rec in enumerate(iter_records(path, verify=verify)):
+        try:
+            yield parse_example(rec)
+        except ValueError as e:
+            raise FormatError(f"{where(path, i)}: not a valid tf.train.Example ({e})") from e
+
+
+def _key(field: int, wire: int) -> bytes:
+    return _enc_varint(field << 3 | wire)
+
+
+def _enc_varint(v: int) -> bytes:
+    v &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        b = v & 0x7F
+        v >>= 7
+        if v:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _len_delim(field: int, payload: bytes) -> bytes:
+    return _key(field, 2) + _enc_varint(len(payload)) + payload
+
+
+def _encode_feature(value, packed: bool) -> bytes:
+    if isinstance(value, (bytes, bytearray, memoryview, str)):
+        value = [value]
+    if isinstance(value, np.ndarray):
+        arr = value.reshape(-1)
+        if arr.dtype.kind == "f":
+            kind = "float"
+        elif arr.dtype.kind in "iub":
+            kind = "int"
+        elif arr.dtype.kind in "SO":
+            kind, value = "bytes", list(arr)
+        else:
+            raise TypeError(f"cannot encode an array of dtype {arr.dtype}")
+    else:
+        value = list(value)
+        if all(isinstance(v, (bytes, bytearray, memoryview, str)) for v in value) and value:
+            kind = "bytes"
+        elif all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in value):
+            kind = "int"
+        else:
+            kind = "float"
+        arr = np.asarray(value) if kind != "bytes" else None
+    if kind == "bytes":
+        body = b"".join(_len_delim(1, v.encode() if isinstance(v, str) else bytes(v)) for v in value)
+        return _len_delim(1, body)
+    if kind == "float":
+        floats = np.asarray(arr, dtype="<f4")
+        if packed:
+            body = _len_delim(1, floats.tobytes()) if floats.size else b""
+        else:
+            body = b"".join(_key(1, 5) + f.tobytes() for f in floats)
+        return _len_delim(2, body)
+    ints = [int(v) for v in np.asarray(arr, dtype=np.int64)]
+    if packed:
+        body = _len_delim(1, b"".join(_enc_varint(v) for v in ints)) if ints else b""
+    else:
+        body = b"".join(_key(1, 0) + _enc_varint(v) for v in ints)
+    return _len_delim(3, body)
+
+
+def encode_example(features: Mapping[str, object], *, packed: bool = True) -> bytes:
+    """Serialize ``{key: value}`` as a ``tf.train.Example``.
+
+    Values: ``bytes``/``str`` or a list of them -> ``bytes_list``; float arrays/lists ->
+    ``float_list``; integer arrays/lists -> ``int64_list``. ``packed=False`` writes repeated
+    numbers unpacked (valid protobuf that TensorFlow also reads).
+    """
+    entries = b"".join(
+        _len_delim(1, _len_delim(1, str(k).encode("utf-8")) + _len_delim(2, _encode_feature(v, packed)))
+        for k, v in features.items()
+    )
+    return _len_delim(1, entries)
