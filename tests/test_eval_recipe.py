@@ -136,3 +136,36 @@ def test_eval_recipe_converts_raw_bair_tfrecords(tmp_path):
                                                "progress=false"]))
     assert res["metrics"]["n_clips"] == 2 * 3  # 7 transitions per trajectory -> 3 windows of 2
     assert (tmp_path / "o" / "dataset" / "metadata.json").exists()
+
+
+def test_eval_notes_and_errors_for_lpips_and_fvd(squares, tmp_path, monkeypatch):
+    import coco_rl.metrics.lpips as lpips_mod
+
+    _, root, ckpt = squares
+    env, hub = tmp_path / "env", tmp_path / "hub"
+    env.mkdir()
+    monkeypatch.setenv("COCO_RL_LPIPS_WEIGHTS", str(env))
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(hub))  # hide any cached backbone
+    lpips_mod._CACHE.clear()
+    base = [f"checkpoint={ckpt}", f"data={root}", f"out={tmp_path / 'o'}", "horizon=2", "progress=false"]
+    res = evaluate_checkpoint(parse_eval_args(base))  # auto: both skipped, each with its reason
+    notes = " ".join(res["notes"])
+    assert "LPIPS skipped" in notes and "alexnet-owt-7be5be79.pth" in notes
+    assert "FVD skipped" in notes and "at least 9 frames" in notes
+    assert "LPIPS" not in res["columns"] and "FVD" not in res["columns"]
+    with pytest.raises(ValueError, match="at least 9 frames"):
+        evaluate_checkpoint(parse_eval_args(base + ["fvd=true", "lpips=none"]))
+    with pytest.raises(FileNotFoundError):
+        evaluate_checkpoint(parse_eval_args(base + ["fvd=false", "lpips=alex"]))
+    # with a backbone file in the lookup folder LPIPS joins the table (random weights here)
+    g = torch.Generator().manual_seed(0)
+    convs = {0: (64, 3, 11, 11), 3: (192, 64, 5, 5), 6: (384, 192, 3, 3), 8: (256, 384, 3, 3), 10: (256, 256, 3, 3)}
+    sd = {}
+    for i, shape in convs.items():
+        sd[f"features.{i}.weight"] = torch.randn(shape, generator=g) * 0.05
+        sd[f"features.{i}.bias"] = torch.zeros(shape[0])
+    torch.save(sd, env / "alexnet-owt-7be5be79.pth")
+    lpips_mod._CACHE.clear()
+    res = evaluate_checkpoint(parse_eval_args(base + ["fvd=false", "samples=2", "aggregate=best"]))
+    assert "LPIPS" in res["columns"] and res["metrics"]["LPIPS"] >= 0 and res["metrics"]["aggregate"] == "best"
+    lpips_mod._CACHE.clear()

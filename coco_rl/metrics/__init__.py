@@ -9,6 +9,9 @@ from .controllability import (
     drift_energy_sums,
     evaluate_controllability,
 )
+from .fvd import I3DFeatures, InceptionI3d, feature_statistics, frechet_distance
+from .lpips import LPIPS
+from .video import aggregate_samples
 
 __all__ = [
     "arc_branch",
@@ -18,4 +21,12 @@ __all__ = [
     "drift_energy",
     "drift_energy_sums",
     "evaluate_controllability",
+    # video metrics; the functions lpips() and fvd() stay in their modules
+    # (coco_rl.metrics.lpips.lpips, coco_rl.metrics.fvd.fvd) so they do not shadow them
+    "I3DFeatures",
+    "InceptionI3d",
+    "LPIPS",
+    "aggregate_samples",
+    "feature_statistics",
+    "frechet_distance",
 ]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["psnr", "ssim", "gaussian_window"]
+__all__ = ["psnr", "ssim", "gaussian_window", "aggregate_samples"]
 
 
 def _prep(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -77,3 +77,37 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, size: int = 11, sigma: float 
     c1, c2 = 0.01**2, 0.03**2
     ssim_map = ((2 * mu_p * mu_t + c1) * (2 * s_pt + c2)) / ((mu_p**2 + mu_t**2 + c1) * (s_pp + s_tt + c2))
     return ssim_map.mean((-3, -2, -1)).reshape(lead)
+
+
+def aggregate_samples(values: torch.Tensor, mode: str = "best", higher_is_better: bool = True) -> torch.Tensor:
+    """Reduce a per-sample metric ``[N, B]`` (``N`` samples drawn for each of ``B`` videos) to ``[B]``.
+
+    - ``mode="best"``: best-of-N, the max over the samples when ``higher_is_better`` (PSNR,
+      SSIM) and the min otherwise (LPIPS, pass ``higher_is_better=False``);
+    - ``mode="mean"``: the mean over the samples (``higher_is_better`` is ignored).
+
+    Best-of-N rewards diversity and grows with ``N``, so a report must state the mode and
+    ``N`` next to the figure. Extra trailing dims (``[N, B, ...]``) are kept; NaNs propagate.
+
+    Examples:
+        >>> import torch
+        >>> v = torch.tensor([[20.0, 30.0], [25.0, 10.0], [22.0, 12.0]])  # [N=3, B=2]
+        >>> aggregate_samples(v, "best").tolist()
+        [25.0, 30.0]
+        >>> aggregate_samples(v, "best", higher_is_better=False).tolist()
+        [20.0, 10.0]
+        >>> [round(x, 3) for x in aggregate_samples(v, "mean").tolist()]
+        [22.333, 17.333]
+    """
+    if mode not in ("best", "mean"):
+        raise ValueError(f"mode must be 'best' or 'mean', got {mode!r}")
+    v = torch.as_tensor(values)
+    if v.ndim < 2:
+        raise ValueError(f"values must be [N, B] (samples first), got shape {tuple(v.shape)}")
+    if v.shape[0] == 0:
+        raise ValueError("values has no samples (N = 0)")
+    if not v.is_floating_point():
+        raise ValueError(f"values must be floating point, got {v.dtype}")
+    if mode == "mean":
+        return v.mean(0)
+    return v.amax(0) if higher_is_better else v.amin(0)

@@ -141,8 +141,15 @@ def _lpips(cfg: EvalConfig, notes: list):
 def _fvd(cfg: EvalConfig, notes: list, frames: int):
     if cfg.fvd == "false":
         return None
-    from ..metrics.fvd import I3DFeatures, fvd
+    from ..metrics.fvd import I3D_MIN_FRAMES, I3DFeatures, fvd
 
+    if frames < I3D_MIN_FRAMES:
+        msg = (f"FVD needs videos of at least {I3D_MIN_FRAMES} frames (16 by convention); context + horizon "
+               f"gives {frames}: raise horizon=")
+        if cfg.fvd == "auto":
+            notes.append(f"FVD skipped: {msg}")
+            return None
+        raise ValueError(msg)
     try:
         model = I3DFeatures(device=cfg.device)
     except FileNotFoundError as err:
