@@ -180,6 +180,9 @@ class ContinuousActionAlgebra:
     """Dims aligned with the image x axis, negated by the horizontal mirror."""
     zero_dims: tuple[int, ...]
     """Dims the zero action sets to 0 (the controlled displacements); others are kept."""
+    mirror_swap: tuple[tuple[int, int], ...] = ()
+    """Pairs of dims the mirror exchanges (before negating ``mirror_negate``): for a camera
+    whose image x axis is diagonal to the world axes, the reflection swaps them."""
     dim_names: tuple[str, ...] = ()
     """Optional names of the dims, for documentation and error messages."""
     low: float | None = None
@@ -193,6 +196,16 @@ class ContinuousActionAlgebra:
             for d in getattr(self, name):
                 if not 0 <= d < self.dim:
                     raise ValueError(f"{name} holds dim {d}, outside [0, {self.dim})")
+        swapped = [d for pair in self.mirror_swap for d in pair]
+        if any(len(pair) != 2 for pair in self.mirror_swap) or len(set(swapped)) != len(swapped):
+            raise ValueError(f"mirror_swap must hold disjoint pairs of dims, got {self.mirror_swap}")
+        for d in swapped:
+            if not 0 <= d < self.dim:
+                raise ValueError(f"mirror_swap holds dim {d}, outside [0, {self.dim})")
+        for a, b in self.mirror_swap:
+            if (a in self.mirror_negate) != (b in self.mirror_negate):
+                # otherwise mirroring twice would not give the action back
+                raise ValueError(f"mirror_swap pair {(a, b)} must be negated together or not at all")
         if self.dim_names and len(self.dim_names) != self.dim:
             raise ValueError(f"dim_names has {len(self.dim_names)} names for {self.dim} dims")
 
@@ -231,6 +244,11 @@ class ContinuousActionAlgebra:
         return action * self._sign(self.inverse_negate, action), valid
 
     def mirror_action(self, action: torch.Tensor, form: Form = "onehot") -> torch.Tensor:
+        if self.mirror_swap:
+            perm = list(range(self.dim))
+            for a, b in self.mirror_swap:
+                perm[a], perm[b] = b, a
+            action = action[..., perm]
         return action * self._sign(self.mirror_negate, action)
 
     def time_dim(self, action: torch.Tensor, form: Form) -> int:
@@ -322,16 +340,20 @@ approximation (the paper treats ASC2 as an approximate regularizer)."""
 METAWORLD = ContinuousActionAlgebra(
     dim=4,
     inverse_negate=(0, 1, 2),
-    mirror_negate=(0,),
+    mirror_negate=(),
     zero_dims=(0, 1, 2),
+    mirror_swap=((0, 1),),
     dim_names=("dx", "dy", "dz", "gripper"),
     low=-1.0,
     high=1.0,
 )
-"""MetaWorld (4-D in [-1, 1]): hand displacement ``dx, dy, dz`` and gripper effort.
-Inverse negates the displacement and keeps the gripper; zero stops the hand. The world
-x axis runs across the image of the front-facing cameras, so the mirror negates ``dx``
-(for the ``corner`` camera this is approximate)."""
+"""MetaWorld (4-D in [-1, 1]), ``corner`` camera: hand displacement ``dx, dy, dz`` and
+gripper effort. Inverse negates the displacement and keeps the gripper; zero stops the
+hand. The corner camera's image x axis is the world direction ``(-1, 1, 0) / sqrt(2)``
+(its ``xyaxes`` in MetaWorld's ``xyz_base.xml``), so the horizontal image mirror is the
+reflection in the vertical plane normal to it, which exchanges ``dx`` and ``dy`` and keeps
+``dz`` and the gripper. (The mirrored scene is not a MetaWorld scene; ASC2 uses it as an
+approximate equivariance, as for BAIR.)"""
 
 PRESETS: dict[str, ActionAlgebra] = {
     "minigrid": MINIGRID,

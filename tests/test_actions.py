@@ -74,10 +74,12 @@ def test_continuous_presets(algebra):
     for d in range(algebra.dim):
         sign_inv = -1 if d in algebra.inverse_negate else 1
         sign_mir = -1 if d in algebra.mirror_negate else 1
+        source = {x: y for pair in algebra.mirror_swap for x, y in (pair, pair[::-1])}.get(d, d)
         assert torch.equal(inv[..., d], sign_inv * a[..., d])
-        assert torch.equal(algebra.mirror_action(a)[..., d], sign_mir * a[..., d])
+        assert torch.equal(algebra.mirror_action(a)[..., d], sign_mir * a[..., source])
         expected_zero = torch.zeros_like(a[..., d]) if d in algebra.zero_dims else a[..., d]
         assert torch.equal(algebra.zero_action(a)[..., d], expected_zero)
+    assert torch.equal(algebra.mirror_action(algebra.mirror_action(a)), a)  # an involution
     # the gripper (last dim) is never negated by the inverse
     assert algebra.dim - 1 not in algebra.inverse_negate
     seq_inv, _ = inverse_sequence(a, algebra)
@@ -121,3 +123,14 @@ def test_get_algebra():
     assert get_algebra("MiniGrid") is MINIGRID
     with pytest.raises(KeyError, match="presets are"):
         get_algebra("atari")
+
+
+def test_metaworld_mirror_swaps_planar_displacement():
+    from coco_rl.actions import ContinuousActionAlgebra
+
+    a = torch.tensor([[0.1, -0.7, 0.3, 0.9]])
+    assert torch.allclose(METAWORLD.mirror_action(a), torch.tensor([[-0.7, 0.1, 0.3, 0.9]]))
+    with pytest.raises(ValueError, match="negated together"):
+        ContinuousActionAlgebra(dim=3, inverse_negate=(), mirror_negate=(0,), zero_dims=(), mirror_swap=((0, 1),))
+    with pytest.raises(ValueError, match="disjoint pairs"):
+        ContinuousActionAlgebra(dim=3, inverse_negate=(), mirror_negate=(), zero_dims=(), mirror_swap=((0, 1), (1, 2)))

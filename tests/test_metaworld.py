@@ -1,0 +1,219 @@
+"""MetaWorld pixel env, scripted experts and data collection (needs the ``metaworld`` extra
+and a working offscreen OpenGL backend: ``MUJOCO_GL=egl`` by default)."""
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("metaworld")
+
+from torchrl.envs.utils import check_env_specs  # noqa: E402
+
+from coco_rl.data import TrajectoryDataset  # noqa: E402
+from coco_rl.data.metaworld import PAPER_TASKS, collect_metaworld, episode_seed  # noqa: E402
+from coco_rl.envs import MetaWorldExpertPolicy, MetaWorldPixelEnv  # noqa: E402
+
+TASK = "button-press-topdown-wall"
+
+try:
+    _probe = MetaWorldPixelEnv(TASK, seed=0, max_steps=2)
+    _probe.reset()
+    _probe.close()
+except RuntimeError as e:  # no usable OpenGL backend on this machine
+    pytest.skip(f"MuJoCo offscreen rendering unavailable: {e}", allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = MetaWorldPixelEnv(TASK, seed=0, max_steps=5)
+    yield e
+    e.close()
+
+
+def test_check_env_specs(env):
+    check_env_specs(env, seed=0)
+
+
+def test_check_env_specs_frame_stack():
+    e = MetaWorldPixelEnv("reach", seed=0, max_steps=3, frame_stack=2, image_size=32, state=False)
+    try:
+        check_env_specs(e, seed=0)
+        td = e.rollout(3)
+        assert td["pixels"].shape == (3, 2, 3, 32, 32)
+        assert "state" not in td.keys()
+        # the reset frame is repeated, then the window slides
+        assert torch.equal(td["pixels"][0, 0], td["pixels"][0, 1])
+        assert torch.equal(td["next", "pixels"][0, 0], td["pixels"][0, 1])
+    finally:
+        e.close()
+
+
+def test_output_keys_shapes(env):
+    td = env.reset()
+    assert td["pixels"].shape == (3, 64, 64) and td["pixels"].dtype == torch.uint8
+    assert td["state"].shape == (39,) and td["state"].dtype == torch.float32
+    assert td["success"].shape == (1,) and td["success"].dtype == torch.bool
+    assert env.action_spec.shape == (4,)
+    assert float(env.action_spec.space.low.min()) == -1.0 and float(env.action_spec.space.high.max()) == 1.0
+    td = env.rand_step(td)
+    for key in ("pixels", "state", "reward", "done", "terminated", "truncated", "success"):
+        assert ("next", key) in td.keys(include_nested=True)
+    assert td["next", "success"].dtype == torch.bool and td["next", "reward"].shape == (1,)
+    assert td["pixels"].float().std() > 10  # a real image, not a blank buffer
+    # the goal is observable (MT1 setting): the last 3 state entries are not zeroed
+    assert td["next", "state"][-3:].abs().sum() > 0
+
+
+def test_upright_is_metaworld_render_flipped(env):
+    """Ours is MuJoCo's (and MetaWorld's own ``render()``) frame with the rows reversed."""
+    import mujoco
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    env.reset()
+    env.rand_step()
+    raw = env.render_raw()
+    ours = env.render()
+    assert np.array_equal(ours, raw[::-1])
+    assert torch.equal(env._frames[-1], torch.from_numpy(raw[::-1].copy()).permute(2, 0, 1))
+
+    # MetaWorld's own renderer (gymnasium's) at the same state and render settings
+    ref = ALL_V3_ENVIRONMENTS[f"{TASK}-v3"](render_mode="rgb_array", camera_name="corner", width=64, height=64)
+    src = env._mw
+    m = ref.model
+    m.vis.global_.offwidth = m.vis.global_.offheight = 64
+    m.vis.quality.shadowsize, m.vis.quality.offsamples = 0, 0
+    m.body_pos[:], m.site_pos[:] = src.model.body_pos, src.model.site_pos
+    ref.data.qpos[:], ref.data.qvel[:] = src.data.qpos, src.data.qvel
+    ref.data.mocap_pos[:], ref.data.mocap_quat[:] = src.data.mocap_pos, src.data.mocap_quat
+    mujoco.mj_forward(m, ref.data)
+    ref.data.site_xpos[:] = src.data.site_xpos
+    viewer = ref.mujoco_renderer._get_viewer("rgb_array")
+    viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    theirs = ref.render()
+    viewer.make_context_current()
+    viewer.con.free()  # in its own GL context (gymnasium leaves it to the garbage collector)
+    ref.close()
+    assert np.abs(theirs.astype(int) - raw.astype(int)).mean() < 1.0
+    assert np.abs(theirs[::-1].astype(int) - ours.astype(int)).mean() < 1.0
+
+
+def test_flip_options():
+    e = MetaWorldPixelEnv(TASK, seed=0, max_steps=2, flip="rotate180", image_size=32)
+    try:
+        e.reset()
+        assert np.array_equal(e.render(), e.render_raw()[::-1, ::-1])
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="flip"):
+        MetaWorldPixelEnv(TASK, flip="sideways")
+    with pytest.raises(ValueError, match="camera"):
+        MetaWorldPixelEnv(TASK, camera="nope")
+    with pytest.raises(ValueError, match="unknown MetaWorld task"):
+        MetaWorldPixelEnv("no-such-task")
+
+
+def test_action_out_of_range_raises(env):
+    td = env.reset()
+    td["action"] = torch.tensor([0.0, 1.5, 0.0, 0.0])
+    with pytest.raises(ValueError, match=r"outside \[-1, 1\]"):
+        env.step(td)
+    td["action"] = torch.tensor([0.0, float("nan"), 0.0, 0.0])
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(td)
+    td["action"] = torch.tensor([1.0, -1.0, 0.0, 1.0])  # the bounds themselves are fine
+    env.step(td)
+
+
+def test_truncation_at_max_steps(env):
+    td = env.rollout(20)
+    assert td.batch_size == (5,)
+    assert td["next", "truncated"].squeeze(-1).tolist() == [False] * 4 + [True]
+    assert td["next", "done"].squeeze(-1).tolist() == [False] * 4 + [True]
+    assert not td["next", "terminated"].any()
+
+
+def test_seeded_reset_reproducible(env):
+    env.set_seed(7)
+    a = env.reset()
+    b = env.reset()  # the next draw: another start
+    env.set_seed(7)
+    c = env.reset()
+    assert torch.equal(a["pixels"], c["pixels"]) and torch.equal(a["state"], c["state"])
+    assert not torch.equal(a["state"], b["state"])
+    other = MetaWorldPixelEnv(TASK, seed=7, max_steps=5)
+    try:
+        d = other.reset()
+        assert torch.equal(a["pixels"], d["pixels"]) and torch.equal(a["state"], d["state"])
+    finally:
+        other.close()
+
+
+def test_expert_succeeds_without_noise():
+    e = MetaWorldPixelEnv(TASK, seed=1, max_steps=100, image_size=16)
+    try:
+        td = e.rollout(100, MetaWorldExpertPolicy(TASK, noise=0.0))
+        assert td.batch_size == (100,)
+        assert td["next", "success"].any()
+        assert td["action"].abs().max() <= 1.0
+    finally:
+        e.close()
+
+
+def test_expert_noise_clipped_and_seeded():
+    pol = MetaWorldExpertPolicy(TASK, noise=0.5, seed=3)
+    e = MetaWorldPixelEnv(TASK, seed=0, max_steps=5, image_size=16)
+    try:
+        td = e.reset()
+        a1 = pol(td.clone())["action"]
+        pol.reseed(3)
+        a2 = pol(td.clone())["action"]
+        assert torch.equal(a1, a2) and a1.abs().max() <= 1.0
+        clean = MetaWorldExpertPolicy(TASK)(td.clone())["action"]
+        assert not torch.equal(a1, clean)
+    finally:
+        e.close()
+
+
+def test_episode_seeds_disjoint():
+    train = {episode_seed(0, k, "train", i) for k in range(6) for i in range(100)}
+    test = {episode_seed(0, k, "test", i) for k in range(6) for i in range(100)}
+    assert len(train) == 600 and len(test) == 600 and not train & test
+
+
+def test_tiny_collection(tmp_path):
+    kw = dict(tasks=["reach", TASK], episodes_per_task=1, test_episodes_per_task=1, max_steps=4,
+              image_size=32, noise=0.1, seed=0, progress=False)
+    root = collect_metaworld(tmp_path / "mw", **kw)
+    train = TrajectoryDataset(root, "train")
+    test = TrajectoryDataset(root, "test")
+    assert train.source == "metaworld" and len(train) == 8 and train.n_episodes == 2 and len(test) == 8
+    d = train.data
+    assert d["pixels"].shape == (8, 3, 32, 32) and d["pixels"].dtype == torch.uint8
+    assert d["action"].shape == (8, 4) and d["action"].abs().max() <= 1.0
+    assert d["next", "success"].shape == (8, 1) and d["next", "success"].dtype == torch.bool
+    assert d["task"].dtype == torch.int64 and d["task"].tolist() == [0] * 4 + [1] * 4
+    assert d["state"].shape == (8, 39) and d["next", "state"].shape == (8, 39)
+    assert d["next", "truncated"].squeeze(-1).tolist() == [False, False, False, True] * 2
+    # consecutive frames line up
+    assert torch.equal(d["next", "pixels"][:3], d["pixels"][1:4])
+    info = train.metadata["info"]
+    assert info["tasks"] == ["reach", TASK] and info["frames_per_second"] > 0
+    assert set(info["success_rate"]) == {"train", "test"}
+    seeds = info["episode_seeds"]
+    assert not set(sum(seeds["train"].values(), [])) & set(sum(seeds["test"].values(), []))
+    # train and test start elsewhere
+    assert not torch.equal(train.data["state"][0], test.data["state"][0])
+    assert train.replay_buffer(batch_size=2, slice_len=2).sample()["pixels"].shape == (2, 2, 3, 32, 32)
+
+    # same seed, same data; a different seed, different data
+    again = TrajectoryDataset(collect_metaworld(tmp_path / "mw2", **kw), "train")
+    assert torch.equal(again.data["pixels"], d["pixels"]) and torch.equal(again.data["action"], d["action"])
+    with pytest.raises(FileExistsError):
+        collect_metaworld(tmp_path / "mw", **kw)
+
+
+def test_paper_tasks_have_experts():
+    from metaworld.policies import ENV_POLICY_MAP
+
+    assert len(PAPER_TASKS) == 6
+    assert all(f"{t}-v3" in ENV_POLICY_MAP for t in PAPER_TASKS)
