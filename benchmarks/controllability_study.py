@@ -35,6 +35,13 @@ STUDIES = {
         ("+ coco", "pretrain: baseline", ["loss=coco"]),
         ("+ coco, ramp", "pretrain: baseline", ["loss=coco", "cf_warmup=400"]),
     ],
+    "cycle": [
+        # the cycle term starts from the model's own rollout endpoint: while that rollout is
+        # wrong (a copy of s_t), "inverse action from the copy -> s_t" teaches turns to copy
+        ("+ coco, lambda_cyc=0", "pretrain: baseline", ["loss=coco", "lambda_cyc=0"]),
+        ("+ coco, cycle from the true frame", "pretrain: baseline", ["loss=coco", "cycle_context=true"]),
+        ("coco, cycle from the true frame", None, ["loss=coco", "cycle_context=true"]),
+    ],
     "weights": [
         ("coco, lambda_zero=0.25", None, ["loss=coco", "lambda_zero=0.25"]),
         ("coco, lambda_cyc=0.25", None, ["loss=coco", "lambda_cyc=0.25"]),
@@ -73,6 +80,7 @@ def main() -> None:
     parser.add_argument("--tokenizer-steps", type=int, default=1000)
     parser.add_argument("--out", default="outputs/controllability_study")
     parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--only", nargs="+", default=None, metavar="LABEL", help="run only the runs with these labels")
     parser.add_argument("--list", action="store_true", help="print the studies and exit")
     parser.add_argument("extra", nargs="*", help="more key=value options for every run")
     args = parser.parse_args()
@@ -95,6 +103,8 @@ def main() -> None:
     for seed in args.seeds:
         for study in args.studies:
             for label, init, opts in STUDIES[study]:
+                if args.only and label not in args.only:
+                    continue
                 runs = results.setdefault(study, {}).setdefault(label, [])
                 if any(r.get("seed") == seed for r in runs):
                     continue

@@ -215,3 +215,23 @@ def test_cf_fraction_applies_counterfactual_branches_to_a_sub_batch():
     assert abs(out_half["loss_zero"].item() - out_all["loss_zero"].item()) > 1e-4  # a different subset
     with pytest.raises(ValueError, match="cf_fraction"):
         CoCoLoss(m, cf_fraction=0.0)
+
+
+def test_cycle_from_the_true_future_frame(monkeypatch):
+    m = model()
+    m.eval()
+    td = clip([[L], [R], [FWD]], seed=5)
+
+    def no_rollout(*a, **k):
+        raise AssertionError("cycle_context='true' must not roll out")
+
+    monkeypatch.setattr(m.transformer, "generate", no_rollout)
+    out = MSC2Loss(m, horizon=1, lambda_zero=0.0, cycle_context="true")(td.clone())
+    frames = m.encode(torch.cat([td["pixels"], td["next", "pixels"][:, -1:]], 1))  # (3, 2, N)
+    inv = F.one_hot(torch.tensor([[R], [L]]), 4)  # forward (clip 2) has no inverse: masked out
+    pred = m.predict(frames[:2, 1:2], inv, frames[:2, 0:1])  # from Z_{t+1} back toward Z_t
+    manual = F.cross_entropy(pred["logits"].flatten(0, 2), frames[:2, 0:1].flatten())
+    assert out["loss_cyc"].item() == pytest.approx(manual.item(), rel=1e-5)
+    assert out["cycle_valid_fraction"].item() == pytest.approx(2 / 3)
+    with pytest.raises(ValueError, match="cycle_context"):
+        CoCoLoss(m, cycle_context="dream")

@@ -81,6 +81,10 @@ class CoCoLoss(LossModule):
         lambda_reward, lambda_termination: weights of the reward and termination heads.
         cycle_target: ``"all"`` trains the inverse rollout on every frame back to ``Z_t``;
             ``"last"`` only on ``Z_t`` (the paper's ``d(S~_t, S_t)``).
+        cycle_context: where the inverse rollout starts. ``"rollout"`` (the paper): the
+            re-tokenized endpoint of the model's own greedy reference rollout. ``"true"``: the
+            true frame ``Z_{t+K}`` (and the frames before it), so the cycle term supervises the
+            inverse actions with real transitions even while the model's own rollout is wrong.
         cf_fraction: share of the batch that also gets the counterfactual branches (zero,
             inverse, mirror); the reference loss always uses the whole batch. Replay batches
             are random, so the first ``ceil(cf_fraction * B)`` clips are a random subset. Less
@@ -125,8 +129,11 @@ class CoCoLoss(LossModule):
         lambda_termination: float = 0.1,
         cycle_target: str = "all",
         cf_fraction: float = 1.0,
+        cycle_context: str = "rollout",
     ):
         super().__init__()
+        if cycle_context not in ("rollout", "true"):
+            raise ValueError(f"cycle_context must be 'rollout' or 'true', got {cycle_context!r}")
         if not 0.0 < cf_fraction <= 1.0:
             raise ValueError(f"cf_fraction must be in (0, 1], got {cf_fraction}")
         if horizon < 1:
@@ -143,6 +150,7 @@ class CoCoLoss(LossModule):
         self.lambda_termination = lambda_termination
         self.cycle_target = cycle_target
         self.cf_fraction = cf_fraction
+        self.cycle_context = cycle_context
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -225,10 +233,13 @@ class CoCoLoss(LossModule):
         """Context and targets of the inverse rollout for the invertible sequences."""
         model = self.world_model
         idx = valid.nonzero().squeeze(-1)
-        ref = model.transformer.generate(ctx[idx], act[idx])["tokens"]  # greedy, KV cache, no grad
-        # the endpoint is decoded and tokenized again, as a real frame would be
-        end = model.encode(VideoTokenizer.to_uint8(model.decode(ref[:, -1])))
-        seq = torch.cat([ctx[idx], ref[:, :-1], end[:, None]], 1)  # (b, C + K, N)
+        if self.cycle_context == "true":
+            seq = frames[idx, : c + K]  # (b, C + K, N): the real frames up to Z_{t+K}
+        else:
+            ref = model.transformer.generate(ctx[idx], act[idx])["tokens"]  # greedy, KV cache, no grad
+            # the endpoint is decoded and tokenized again, as a real frame would be
+            end = model.encode(VideoTokenizer.to_uint8(model.decode(ref[:, -1])))
+            seq = torch.cat([ctx[idx], ref[:, :-1], end[:, None]], 1)  # (b, C + K, N)
         inv_ctx = seq[:, K : K + c]
         target = frames[idx, c - 1 : c - 1 + K].flip(1)  # Z_{t+K-1}, ..., Z_t
         return inv_ctx, inv_act[idx], target
@@ -290,10 +301,10 @@ class MSC2Loss(CoCoLoss):
 
     def __init__(self, world_model, horizon: int = 1, *, lambda_ref: float = 1.0, lambda_cyc: float = 1.0,
                  lambda_zero: float = 1.0, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
-                 cycle_target: str = "all", cf_fraction: float = 1.0):
+                 cycle_target: str = "all", cf_fraction: float = 1.0, cycle_context: str = "rollout"):
         super().__init__(world_model, horizon, lambda_ref=lambda_ref, lambda_cyc=lambda_cyc, lambda_zero=lambda_zero,
                          lambda_mir=0.0, lambda_reward=lambda_reward, lambda_termination=lambda_termination,
-                         cycle_target=cycle_target, cf_fraction=cf_fraction)
+                         cycle_target=cycle_target, cf_fraction=cf_fraction, cycle_context=cycle_context)
 
 
 class ASC2Loss(CoCoLoss):

@@ -68,6 +68,8 @@ class TrainConfig:
     lambda_mir: float = 0.1
     cf_fraction: float = 1.0
     """Share of each batch that also gets the counterfactual branches (1: all; less is faster)."""
+    cycle_context: str = "rollout"
+    """Start of the inverse rollout: ``rollout`` (the model's own greedy endpoint, the paper) or ``true`` (the real frame)."""
     cf_warmup: int = 0
     """Steps over which the counterfactual weights ramp linearly from 0 to their value (0: no ramp)."""
     init: str = ""

@@ -9,7 +9,9 @@ when given, LPIPS) is measured on the reference rollout; with ``samples = N > 1`
 model also draws ``N`` sampled rollouts (temperature ``temperature``) and every per-video
 score is aggregated over them (``aggregate="best"``: best of N as iVideoGPT reports;
 ``"mean"``: the expectation). FVD compares the set of true clips with the set of first
-samples.
+samples. ``PSNR_tokenizer`` is the PSNR of the tokenizer's own reconstruction of the true
+future: the ceiling of the rollout's scores (and, since DE compares decoded frames with
+``s_t``, reconstruction error also shows up as drift).
 
 Examples:
     >>> import tempfile, torch
@@ -162,7 +164,10 @@ def evaluate_trajectories(
         else:
             sampled = [to_px(rollout(model, ctx, act, temperature=temperature, generator=gen)) for _ in range(samples)]
         per = [_video_scores(p, b["future"], lpips) for p in sampled]
-        for name in per[0]:
+        # the tokenizer's own reconstruction of the true future: the ceiling of every score
+        recon = to_px(model.encode(b["future"]))
+        scores.setdefault("PSNR_tokenizer", []).append(psnr(recon.flatten(0, 1), b["future"].flatten(0, 1)).view(len(chunk), -1).mean(1))
+        for name in per[0]:  # noqa: B007
             stack = torch.stack([s[name] for s in per])  # (N, n)
             if aggregate == "mean" or samples == 1:
                 agg = stack.mean(0)

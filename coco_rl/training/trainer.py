@@ -360,7 +360,7 @@ def _loss_kwargs(cfg: TrainConfig) -> dict:
     if cfg.loss == "asc2":
         return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction}
     kw = {"lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero,
-          "cf_fraction": cfg.cf_fraction}
+          "cf_fraction": cfg.cf_fraction, "cycle_context": cfg.cycle_context}
     if cfg.loss == "coco":
         kw["lambda_mir"] = cfg.lambda_mir
     return kw
