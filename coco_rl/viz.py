@@ -63,7 +63,9 @@ def save_frame_grid(
 
 def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
     """Write a matplotlib figure as PNG atomically (temporary file, then rename) and close it."""
-    fig.tight_layout()
+    # tight_layout ignores a suptitle: keep a strip of ~0.35 inch for it above the axes
+    top = 1.0 - 0.35 / fig.get_figheight() if fig._suptitle is not None else 1.0
+    fig.tight_layout(rect=(0, 0, 1, top))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
