@@ -54,20 +54,13 @@ from typing import Iterator, Sequence
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.data import TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from ..actions import MINIGRID
 from ..envs.minigrid import MINIGRID_ACTIONS, CoCoMiniGridEnv, forward_blocked, next_state, render_state
 from .policies import make_policy
-from .storage import (
-    DatasetError,
-    atomic_directory,
-    file_manifest,
-    load_memmap_checked,
-    read_metadata,
-    verify_manifest,
-)
+from .storage import atomic_directory, file_manifest, open_split, read_metadata, slice_replay_buffer
 
 __all__ = ["MiniSSMBConfig", "make_mini_ssmb", "MiniSSMB", "FORMAT", "FORMAT_VERSION", "main"]
 
@@ -348,15 +341,7 @@ class MiniSSMB:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         self.root = Path(root)
         self.split = split
-        self.metadata = read_metadata(self.root, FORMAT, FORMAT_VERSION)
-        if split not in self.metadata.get("splits", {}):
-            raise DatasetError(f"{self.root / 'metadata.json'} has no {split!r} split")
-        files = {k: v for k, v in self.metadata["files"].items() if k.startswith(f"{split}/")}
-        verify_manifest(self.root, files, checksums=verify)
-        self.data = load_memmap_checked(self.root / split)
-        expected = self.metadata["splits"][split]["n_states"]
-        if self.data.batch_size != torch.Size([expected]):
-            raise DatasetError(f"{self.root / split}: {self.data.batch_size[0]} states, metadata says {expected}")
+        self.metadata, self.data = open_split(self.root, split, FORMAT, FORMAT_VERSION, "n_states", verify)
 
     def __len__(self) -> int:
         return self.data.batch_size[0]
@@ -378,19 +363,7 @@ class MiniSSMB:
     ) -> TensorDictReplayBuffer:
         """A TorchRL replay buffer over the factual stream sampling ``[batch_size, slice_len]``
         clips that never cross an episode boundary (``SliceSampler``, ``batch_time`` layout)."""
-        if slice_len < 1 or batch_size < 1:
-            raise ValueError(f"batch_size and slice_len must be positive, got {batch_size}, {slice_len}")
-        sampler = SliceSampler(
-            slice_len=slice_len,
-            traj_key="episode",
-            strict_length=strict_length,
-            output_layout="batch_time",
-            cache_values=True,
-            **sampler_kwargs,
-        )
-        return TensorDictReplayBuffer(
-            storage=TensorStorage(self.factual()), sampler=sampler, batch_size=batch_size * slice_len
-        )
+        return slice_replay_buffer(self.factual(), batch_size, slice_len, strict_length, **sampler_kwargs)
 
     def context_indices(self, indices: torch.Tensor, context_frames: int) -> torch.Tensor:
         """``[n, context_frames]`` storage indices of the frames ending at each state,

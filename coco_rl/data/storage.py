@@ -18,7 +18,9 @@ import shutil
 from pathlib import Path
 from typing import Iterator
 
+import torch
 from tensordict import TensorDict
+from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
 __all__ = [
     "DatasetError",
@@ -27,6 +29,8 @@ __all__ = [
     "verify_manifest",
     "read_metadata",
     "load_memmap_checked",
+    "open_split",
+    "slice_replay_buffer",
 ]
 
 
@@ -129,3 +133,30 @@ def load_memmap_checked(path: str | os.PathLike) -> TensorDict:
         return TensorDict.load_memmap(path, allow_pickle=False)
     except Exception as err:  # tensordict raises several types for broken folders
         raise DatasetError(f"cannot load the memmap at {path}: {type(err).__name__}: {err}") from err
+
+
+def open_split(root: Path, split: str, fmt: str, version: int, count_key: str, verify: bool) -> tuple[dict, TensorDict]:
+    """Metadata and the checked memmap of one split: every file verified against the
+    manifest and the length against ``metadata["splits"][split][count_key]``."""
+    meta = read_metadata(root, fmt, version)
+    splits = meta.get("splits", {})
+    if split not in splits:
+        raise DatasetError(f"{root / 'metadata.json'} has no {split!r} split; it has {sorted(splits)}")
+    files = {k: v for k, v in meta["files"].items() if k.startswith(f"{split}/")}
+    verify_manifest(root, files, checksums=verify)
+    data = load_memmap_checked(root / split)
+    expected = splits[split][count_key]
+    if data.batch_size != torch.Size([expected]):
+        raise DatasetError(f"{root / split}: {data.batch_size[0]} entries, metadata says {expected} {count_key[2:]}")
+    return meta, data
+
+
+def slice_replay_buffer(data: TensorDict, batch_size: int, slice_len: int, strict_length: bool = True,
+                        **sampler_kwargs) -> TensorDictReplayBuffer:
+    """A TorchRL replay buffer over ``data`` sampling ``[batch_size, slice_len]`` clips that
+    never cross an episode boundary (``SliceSampler`` on ``"episode"``, ``batch_time`` layout)."""
+    if slice_len < 1 or batch_size < 1:
+        raise ValueError(f"batch_size and slice_len must be positive, got {batch_size}, {slice_len}")
+    sampler = SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=strict_length,
+                           output_layout="batch_time", cache_values=True, **sampler_kwargs)
+    return TensorDictReplayBuffer(storage=TensorStorage(data), sampler=sampler, batch_size=batch_size * slice_len)

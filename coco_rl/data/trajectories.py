@@ -46,16 +46,9 @@ from typing import Iterable, Mapping
 
 import torch
 from tensordict import TensorDict
-from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.data import TensorDictReplayBuffer
 
-from .storage import (
-    DatasetError,
-    atomic_directory,
-    file_manifest,
-    load_memmap_checked,
-    read_metadata,
-    verify_manifest,
-)
+from .storage import atomic_directory, file_manifest, open_split, slice_replay_buffer
 
 __all__ = ["make_trajectory", "validate_trajectory", "write_trajectories", "TrajectoryDataset", "FORMAT"]
 
@@ -240,15 +233,7 @@ class TrajectoryDataset:
     def __init__(self, root: str | os.PathLike, split: str = "train", *, verify: bool = True):
         self.root = Path(root)
         self.split = split
-        self.metadata = read_metadata(self.root, FORMAT, FORMAT_VERSION)
-        if split not in self.metadata.get("splits", {}):
-            raise DatasetError(f"{self.root / 'metadata.json'} has no {split!r} split; it has {sorted(self.metadata.get('splits', {}))}")
-        files = {k: v for k, v in self.metadata["files"].items() if k.startswith(f"{split}/")}
-        verify_manifest(self.root, files, checksums=verify)
-        self.data = load_memmap_checked(self.root / split)
-        expected = self.stats["n_transitions"]
-        if self.data.batch_size != torch.Size([expected]):
-            raise DatasetError(f"{self.root / split}: {self.data.batch_size[0]} transitions, metadata says {expected}")
+        self.metadata, self.data = open_split(self.root, split, FORMAT, FORMAT_VERSION, "n_transitions", verify)
         starts = torch.nonzero(self.data["step"] == 0).squeeze(-1)
         self._starts = starts  # (E,)
         self._ends = torch.cat([starts[1:], torch.tensor([len(self)])])  # (E,) exclusive
@@ -291,12 +276,7 @@ class TrajectoryDataset:
                       **sampler_kwargs) -> TensorDictReplayBuffer:
         """A TorchRL replay buffer of ``[batch_size, slice_len]`` clips inside episodes
         (``SliceSampler``, ``batch_time`` layout)."""
-        if slice_len < 1 or batch_size < 1:
-            raise ValueError(f"batch_size and slice_len must be positive, got {batch_size}, {slice_len}")
-        sampler = SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=strict_length,
-                               output_layout="batch_time", cache_values=True, **sampler_kwargs)
-        return TensorDictReplayBuffer(storage=TensorStorage(self.data), sampler=sampler,
-                                      batch_size=batch_size * slice_len)
+        return slice_replay_buffer(self.data, batch_size, slice_len, strict_length, **sampler_kwargs)
 
     def clips(self, length: int, stride: int | None = None) -> torch.Tensor:
         """``[n, length]`` storage indices of every window of ``length`` transitions inside an

@@ -126,26 +126,37 @@ def _convert(name: str, raw: str, kind) -> object:
         raise ValueError(f"option {name}={raw!r}: expected {kind.__name__}") from None
 
 
-def parse_overrides(argv: Sequence[str]) -> TrainConfig:
-    """``["key=value", ...]`` -> :class:`TrainConfig`; ``preset=`` is applied first."""
+def split_pairs(argv: Sequence[str]) -> list[tuple[str, str]]:
+    """``["key=value", ...]`` -> ``[(key, value), ...]`` (``--key`` and dashes tolerated)."""
     pairs = []
     for arg in argv:
         if "=" not in arg:
             raise ValueError(f"arguments are key=value, got {arg!r}")
         key, value = arg.split("=", 1)
         pairs.append((key.strip().lstrip("-").replace("-", "_"), value.strip()))
-    preset = dict(pairs).get("preset", "cpu")
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(PRESETS)}")
-    cfg = PRESETS[preset]()
-    hints = typing.get_type_hints(TrainConfig)
-    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    return pairs
+
+
+def apply_overrides(cfg, pairs: Sequence[tuple[str, str]], skip: tuple[str, ...] = ()):
+    """Set the dataclass ``cfg``'s fields from ``(key, value)`` strings, typed by its annotations."""
+    hints = typing.get_type_hints(type(cfg))
+    names = [f.name for f in dataclasses.fields(cfg)]
     for key, value in pairs:
-        if key == "preset":
+        if key in skip:
             continue
         if key not in names:
             raise ValueError(f"unknown option {key!r}; options are: {', '.join(names)}")
         setattr(cfg, key, _convert(key, value, hints[key]))
+    return cfg
+
+
+def parse_overrides(argv: Sequence[str]) -> TrainConfig:
+    """``["key=value", ...]`` -> :class:`TrainConfig`; ``preset=`` is applied first."""
+    pairs = split_pairs(argv)
+    preset = dict(pairs).get("preset", "cpu")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(PRESETS)}")
+    cfg = apply_overrides(PRESETS[preset](), pairs, skip=("preset",))
     if cfg.loss not in ("baseline", "msc2", "asc2", "coco"):
         raise ValueError(f"loss={cfg.loss!r}: choose baseline, msc2, asc2 or coco")
     return cfg

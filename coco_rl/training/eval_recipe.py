@@ -19,11 +19,9 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import time
-import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
@@ -34,7 +32,7 @@ from ..data import MiniSSMB, TrajectoryDataset
 from ..data.mini_ssmb import FORMAT as MINI_SSMB_FORMAT
 from ..data.storage import DatasetError
 from ..models import load_checkpoint
-from .config import _convert
+from .config import apply_overrides, split_pairs
 from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_prediction_grid
 from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
 
@@ -77,17 +75,7 @@ class EvalConfig:
 
 
 def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
-    cfg = EvalConfig()
-    hints = typing.get_type_hints(EvalConfig)
-    names = [f.name for f in dataclasses.fields(EvalConfig)]
-    for arg in argv:
-        if "=" not in arg:
-            raise ValueError(f"arguments are key=value, got {arg!r}")
-        key, value = (s.strip() for s in arg.split("=", 1))
-        key = key.lstrip("-").replace("-", "_")
-        if key not in names:
-            raise ValueError(f"unknown option {key!r}; options are: {', '.join(names)}")
-        setattr(cfg, key, _convert(key, value, hints[key]))
+    cfg = apply_overrides(EvalConfig(), split_pairs(argv))
     if not cfg.checkpoint:
         raise ValueError("checkpoint= is required")
     if not cfg.data:

@@ -117,3 +117,11 @@ def decode_image(data: bytes, what: str) -> np.ndarray:
                           "(pip install pillow, or pip install 'coco_rl[robonet]')") from e
     except Exception as e:  # noqa: BLE001 - every decoder failure is a malformed file here
         raise FormatError(f"{what}: cannot decode the encoded image ({type(e).__name__}: {e})") from e
+
+
+def open_hdf5(h5py, path: str | os.PathLike, what: str):
+    """``h5py.File(path, "r")`` with a :class:`FormatError` naming the file when it is not HDF5."""
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise FormatError(f"{what}: not a readable HDF5 file ({e})") from e

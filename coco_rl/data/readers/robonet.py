@@ -44,7 +44,7 @@ import torch
 from tensordict import TensorDict
 
 from ..trajectories import make_trajectory
-from ._common import FormatError, actions_to_tensor, decode_image, frames_to_tensor, where
+from ._common import FormatError, actions_to_tensor, decode_image, frames_to_tensor, open_hdf5, where
 
 __all__ = ["read_robonet_hdf5", "decode_mp4", "fit_actions"]
 
@@ -199,11 +199,7 @@ def read_robonet_hdf5(path: str | os.PathLike, *, camera: int = 0, image_size: i
     """
     h5py = _h5py()
     what = where(path)
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise FormatError(f"{what}: not a readable HDF5 file ({e})") from e
-    with f:
+    with open_hdf5(h5py, path, what) as f:
         if "policy/actions" not in f:
             raise FormatError(f"{what}: missing dataset 'policy/actions' (top level has {sorted(f.keys())})")
         actions = np.asarray(f["policy/actions"][()])

@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict
 
 from ..trajectories import make_trajectory
-from ._common import FormatError, actions_to_tensor, frames_to_tensor, where
+from ._common import FormatError, actions_to_tensor, frames_to_tensor, open_hdf5, where
 from .bair import _pair, load_npz
 
 __all__ = ["read_vp2", "read_vp2_hdf5", "read_vp2_npz", "KNOWN_CAMERAS"]
@@ -88,11 +88,7 @@ def read_vp2_hdf5(path: str | os.PathLike, *, camera: str | None = None, mask: s
     except ImportError as e:
         raise ImportError("reading VP2 .hdf5 files needs h5py (pip install 'coco_rl[robonet]')") from e
     what = where(path)
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise FormatError(f"{what}: not a readable HDF5 file ({e})") from e
-    with f:
+    with open_hdf5(h5py, path, what) as f:
         if "data" not in f:
             raise FormatError(f"{what}: no 'data' group (top level has {sorted(f.keys())}); not a robomimic/VP2 file")
         names = sorted(f["data"].keys(), key=_demo_key)
