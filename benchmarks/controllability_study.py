@@ -68,7 +68,8 @@ def fmt(values):
 
 
 def _slug(label: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in label).strip("_")
+    # "+ x" (warm-started) and "x" (from scratch) must not share a folder
+    return "".join(ch if ch.isalnum() else "_" for ch in label.replace("+", "plus")).strip("_")
 
 
 def main() -> None:
