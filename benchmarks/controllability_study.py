@@ -41,6 +41,13 @@ STUDIES = {
         ("+ coco, lambda_cyc=0", "pretrain: baseline", ["loss=coco", "lambda_cyc=0"]),
         ("+ coco, cycle from the true frame", "pretrain: baseline", ["loss=coco", "cycle_context=true"]),
         ("coco, cycle from the true frame", None, ["loss=coco", "cycle_context=true"]),
+        ("+ coco, lambda_cyc=0, cf_fraction=0.25", "pretrain: baseline", ["loss=coco", "lambda_cyc=0", "cf_fraction=0.25"]),
+    ],
+    "strong": [
+        # the same comparison one stage later, from the (much better) 1,600-step baseline
+        ("++ baseline", "+ baseline", ["loss=baseline"]),
+        ("++ coco", "+ baseline", ["loss=coco"]),
+        ("++ coco, lambda_cyc=0", "+ baseline", ["loss=coco", "lambda_cyc=0"]),
     ],
     "weights": [
         ("coco, lambda_zero=0.25", None, ["loss=coco", "lambda_zero=0.25"]),

@@ -58,6 +58,10 @@ def main() -> None:
     losses = {name: make_loss(name, model, args.horizon) for name in LOSSES}
     for f in args.cf_fractions:
         losses[f"coco@{f:g}"] = make_loss("coco", model, args.horizon, cf_fraction=f)
+    # the variant the controllability study recommends: no cycle term (zero + mirror only)
+    losses["coco-nocyc"] = make_loss("coco", model, args.horizon, lambda_cyc=0.0)
+    for f in args.cf_fractions:
+        losses[f"coco-nocyc@{f:g}"] = make_loss("coco", model, args.horizon, lambda_cyc=0.0, cf_fraction=f)
     names = list(losses)
     opt = torch.optim.AdamW(model.transformer.parameters(), lr=1e-4)
 
@@ -92,10 +96,10 @@ def main() -> None:
     base = min(times["baseline"])
     print(f"preset {args.size}, device {args.device}, batch {args.batch}, K={args.horizon}; "
           f"invertible share of sequences {statistics.mean(valid):.2f}")
-    print(f"{'loss':<12}{'step (ms)':>12}{'vs baseline':>14}")
+    print(f"{'loss':<16}{'step (ms)':>12}{'vs baseline':>14}")
     for name in names:
         t = min(times[name])
-        print(f"{name:<12}{t * 1e3:>12.1f}{t / base:>13.2f}x")
+        print(f"{name:<16}{t * 1e3:>12.1f}{t / base:>13.2f}x")
 
 
 if __name__ == "__main__":
