@@ -89,6 +89,8 @@ def main() -> None:
     parser.add_argument("--out", default="outputs/controllability_study")
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--only", nargs="+", default=None, metavar="LABEL", help="run only the runs with these labels")
+    parser.add_argument("--merge", nargs="+", default=None, metavar="DIR",
+                        help="print one table from the study.json of these output folders (e.g. one per seed) and exit")
     parser.add_argument("--list", action="store_true", help="print the studies and exit")
     parser.add_argument("extra", nargs="*", help="more key=value options for every run")
     args = parser.parse_args()
@@ -97,6 +99,14 @@ def main() -> None:
             print(name)
             for label, init, opts in runs:
                 print(f"  {label:<32} {' '.join(opts)}" + (f"  (from '{init}')" if init else ""))
+        return
+    if args.merge:
+        merged: dict[str, dict[str, list[dict]]] = {}
+        for folder in args.merge:
+            for study, runs in json.loads((Path(folder) / "study.json").read_text())["results"].items():
+                for label, rows in runs.items():
+                    merged.setdefault(study, {}).setdefault(label, []).extend(rows)
+        print(_tables(merged, [s for s in STUDIES if s in merged]))
         return
     out = Path(args.out)
     common = ["preset=cpu", "data=small", f"data_dir={args.data_dir}", f"steps={args.steps}",
@@ -136,15 +146,41 @@ def main() -> None:
                 tmp = out / ".study.json.tmp"
                 tmp.write_text(json.dumps({"steps": args.steps, "results": results}, indent=2))
                 tmp.replace(done_path)
-    lines = []
-    for study in args.studies:
-        lines += [f"### {study}", "", "| run | seeds | " + " | ".join(COLUMNS) + " |", "|" + "---|" * (len(COLUMNS) + 2)]
-        for label, runs in results.get(study, {}).items():
-            lines.append(f"| {label} | {len(runs)} | " + " | ".join(fmt([r[c] for r in runs]) for c in COLUMNS) + " |")
-        lines.append("")
-    table = "\n".join(lines)
+    table = _tables(results, args.studies)
     print(f"\n{args.steps} steps per run\n{table}")
     (out / "study.md").write_text(table)
+
+
+def _tables(results: dict, studies) -> str:
+    lines = []
+    for study in studies:
+        lines += [f"### {study}", "", "| run | seeds | " + " | ".join(COLUMNS) + " |", "|" + "---|" * (len(COLUMNS) + 2)]
+        for label, runs in results.get(study, {}).items():
+            if runs:
+                seeds = ",".join(str(r["seed"]) for r in runs)
+                lines.append(f"| {label} | {seeds} | " + " | ".join(fmt([r[c] for r in runs]) for c in COLUMNS) + " |")
+        lines.append("")
+    # warm-started runs against their control (same seed, same compute, no counterfactual terms)
+    flat = {label: runs for study in studies for label, runs in results.get(study, {}).items()}
+    controls = {"+ ": "+ baseline", "++ ": "++ baseline"}
+    paired = ["### paired differences: each warm-started run minus its control of the same seed", "",
+              "| run | control | seeds | " + " | ".join(f"Δ{c}" for c in COLUMNS) + " | DE change |",
+              "|" + "---|" * (len(COLUMNS) + 4)]
+    for label, runs in flat.items():
+        prefix = "++ " if label.startswith("++ ") else "+ " if label.startswith("+ ") else None
+        if prefix is None or label == controls[prefix] or controls[prefix] not in flat:
+            continue
+        base = {r["seed"]: r for r in flat[controls[prefix]]}
+        pairs = [(r, base[r["seed"]]) for r in runs if r["seed"] in base]
+        if not pairs:
+            continue
+        cells = [fmt([r[c] - b[c] for r, b in pairs]) for c in COLUMNS]
+        de = statistics.mean(r["DE"] / b["DE"] - 1 for r, b in pairs)
+        paired.append(f"| {label} | {controls[prefix]} | {','.join(str(r['seed']) for r, _ in pairs)} | "
+                      + " | ".join(cells) + f" | {100 * de:+.0f}% |")
+    if len(paired) > 4:
+        lines += paired + [""]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
