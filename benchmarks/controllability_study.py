@@ -107,6 +107,9 @@ def main() -> None:
                 for label, rows in runs.items():
                     merged.setdefault(study, {}).setdefault(label, []).extend(rows)
         print(_tables(merged, [s for s in STUDIES if s in merged]))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"plot: {_plot_paired(merged, out / 'study_paired.png')}")
         return
     out = Path(args.out)
     common = ["preset=cpu", "data=small", f"data_dir={args.data_dir}", f"steps={args.steps}",
@@ -149,6 +152,47 @@ def main() -> None:
     table = _tables(results, args.studies)
     print(f"\n{args.steps} steps per run\n{table}")
     (out / "study.md").write_text(table)
+    _plot_paired(results, out / "study_paired.png")
+
+
+def _paired(results: dict) -> dict[str, list[tuple[dict, dict]]]:
+    """Warm-started runs with their control of the same seed: ``{label: [(run, control), ...]}``."""
+    flat = {label: runs for study in results.values() for label, runs in study.items()}
+    controls = {"+ ": "+ baseline", "++ ": "++ baseline"}
+    out = {}
+    for label, runs in flat.items():
+        prefix = "++ " if label.startswith("++ ") else "+ " if label.startswith("+ ") else None
+        if prefix is None or label == controls[prefix] or controls[prefix] not in flat:
+            continue
+        base = {r["seed"]: r for r in flat[controls[prefix]]}
+        pairs = [(r, base[r["seed"]]) for r in runs if r["seed"] in base]
+        if pairs:
+            out[label] = pairs
+    return out
+
+
+def _plot_paired(results: dict, path: Path):
+    """Bars of the mean paired ΔARC_ref, ΔARC_inv and ΔPSNR of every warm-started run (one dot per seed)."""
+    from coco_rl.viz import _pyplot, save_figure
+
+    paired = _paired(results)
+    if not paired:
+        return None
+    plt = _pyplot()
+    keys = ("ARC_ref", "ARC_inv", "PSNR")
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 0.5 * len(paired) + 1.5), sharey=True)
+    labels = list(paired)
+    for ax, key in zip(axes, keys):
+        diffs = [[r[key] - b[key] for r, b in paired[label]] for label in labels]
+        ax.barh(range(len(labels)), [statistics.mean(d) for d in diffs], color="#4a90d9")
+        for i, d in enumerate(diffs):
+            ax.plot(d, [i] * len(d), "k.", markersize=4)
+        ax.axvline(0, color="grey", linewidth=0.8)
+        ax.set_title(f"Δ{key} vs control (same seed)", fontsize=9)
+    axes[0].set_yticks(range(len(labels)))
+    axes[0].set_yticklabels(labels, fontsize=8)
+    fig.suptitle("fine-tuning a pretrained baseline: counterfactual objective minus plain loss", fontsize=9)
+    return save_figure(fig, path)
 
 
 def _tables(results: dict, studies) -> str:
@@ -161,22 +205,14 @@ def _tables(results: dict, studies) -> str:
                 lines.append(f"| {label} | {seeds} | " + " | ".join(fmt([r[c] for r in runs]) for c in COLUMNS) + " |")
         lines.append("")
     # warm-started runs against their control (same seed, same compute, no counterfactual terms)
-    flat = {label: runs for study in studies for label, runs in results.get(study, {}).items()}
-    controls = {"+ ": "+ baseline", "++ ": "++ baseline"}
     paired = ["### paired differences: each warm-started run minus its control of the same seed", "",
               "| run | control | seeds | " + " | ".join(f"Δ{c}" for c in COLUMNS) + " | DE change |",
               "|" + "---|" * (len(COLUMNS) + 4)]
-    for label, runs in flat.items():
-        prefix = "++ " if label.startswith("++ ") else "+ " if label.startswith("+ ") else None
-        if prefix is None or label == controls[prefix] or controls[prefix] not in flat:
-            continue
-        base = {r["seed"]: r for r in flat[controls[prefix]]}
-        pairs = [(r, base[r["seed"]]) for r in runs if r["seed"] in base]
-        if not pairs:
-            continue
+    for label, pairs in _paired({s: results.get(s, {}) for s in studies}).items():
+        control = "++ baseline" if label.startswith("++ ") else "+ baseline"
         cells = [fmt([r[c] - b[c] for r, b in pairs]) for c in COLUMNS]
         de = statistics.mean(r["DE"] / b["DE"] - 1 for r, b in pairs)
-        paired.append(f"| {label} | {controls[prefix]} | {','.join(str(r['seed']) for r, _ in pairs)} | "
+        paired.append(f"| {label} | {control} | {','.join(str(r['seed']) for r, _ in pairs)} | "
                       + " | ".join(cells) + f" | {100 * de:+.0f}% |")
     if len(paired) > 4:
         lines += paired + [""]
