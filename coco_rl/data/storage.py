@@ -27,6 +27,7 @@ __all__ = [
     "atomic_directory",
     "file_manifest",
     "verify_manifest",
+    "load_metadata",
     "read_metadata",
     "load_memmap_checked",
     "open_split",
@@ -104,7 +105,8 @@ def verify_manifest(root: str | os.PathLike, manifest: dict, checksums: bool = T
             raise DatasetError(f"dataset file {path} fails its SHA-256 check: corrupt; regenerate the dataset")
 
 
-def read_metadata(root: str | os.PathLike, expected_format: str, version: int) -> dict:
+def load_metadata(root: str | os.PathLike) -> dict:
+    """``root/metadata.json`` parsed, with a :class:`DatasetError` when it is missing or not JSON."""
     root = Path(root)
     meta_path = root / "metadata.json"
     if not meta_path.is_file():
@@ -114,9 +116,14 @@ def read_metadata(root: str | os.PathLike, expected_format: str, version: int) -
             hint = f" (an interrupted generation left {leftovers[0]}; delete it and regenerate)"
         raise DatasetError(f"no dataset at {root}: {meta_path} not found{hint}")
     try:
-        meta = json.loads(meta_path.read_text())
+        return json.loads(meta_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DatasetError(f"{meta_path} is not valid JSON ({err}): corrupt metadata") from None
+
+
+def read_metadata(root: str | os.PathLike, expected_format: str, version: int) -> dict:
+    meta = load_metadata(root)
+    meta_path = Path(root) / "metadata.json"
     if meta.get("format") != expected_format:
         raise DatasetError(f"{meta_path}: format {meta.get('format')!r}, expected {expected_format!r}")
     if meta.get("format_version") != version:

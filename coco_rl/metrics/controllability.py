@@ -41,6 +41,9 @@ __all__ = [
     "arc_delta_sums",
     "drift_energy",
     "drift_energy_sums",
+    "arc_delta_from_sums",
+    "drift_energy_from_sums",
+    "add_sums",
     "evaluate_controllability",
 ]
 
@@ -192,7 +195,11 @@ def arc_delta(current, target, pred_ref, pred_inv) -> dict:
         ``arc_ref = mean cos(Δref, Δgt)``, ``arc_inv = mean cos(-Δinv, Δgt)`` over
         (sample, k) with a true change, ``n`` used and ``n_excluded`` (``‖Δgt‖² < 1e-8``).
     """
-    s = arc_delta_sums(current, target, pred_ref, pred_inv)
+    return arc_delta_from_sums(arc_delta_sums(current, target, pred_ref, pred_inv))
+
+
+def arc_delta_from_sums(s: Mapping[str, torch.Tensor]) -> dict:
+    """:func:`arc_delta` from (accumulated) :func:`arc_delta_sums`."""
     n = int(s["n"])
     return {
         "arc_ref": float(s["cos_ref"] / n) if n else float("nan"),
@@ -232,7 +239,8 @@ def drift_energy_sums(current, pred_zero, target) -> dict[str, torch.Tensor]:
     }
 
 
-def _drift_from_sums(s) -> dict:
+def drift_energy_from_sums(s: Mapping[str, torch.Tensor]) -> dict:
+    """:func:`drift_energy` from (accumulated) :func:`drift_energy_sums`."""
     e_zero = float(s["energy_zero"] / s["n_zero"])
     e_true = float(s["energy_true"] / s["n_true"])
     return {
@@ -257,11 +265,12 @@ def drift_energy(current, pred_zero, target) -> dict:
         action; NaN when the targets never change), ``de_mse`` (mean squared pixel drift),
         and both energies.
     """
-    return _drift_from_sums(drift_energy_sums(current, pred_zero, target))
+    return drift_energy_from_sums(drift_energy_sums(current, pred_zero, target))
 
 
 # ------------------------------------------------------------- whole-dataset run
-def _add(acc: dict, new: dict) -> dict:
+def add_sums(acc: dict, new: dict) -> dict:
+    """Accumulate the ``*_sums`` of one batch into ``acc`` (in place; ``inverse`` is kept, not summed)."""
     for k, v in new.items():
         acc[k] = v if k not in acc or k == "inverse" else acc[k] + v
     return acc
@@ -334,11 +343,11 @@ def evaluate_controllability(
         current = batch["pixels"]
         branches = batch["branches", "pixels"][:, evaluated]
         pred_stack = torch.stack([preds[a] for a in evaluated], 1)
-        _add(arc_acc, arc_branch_sums(pred_stack, branches, inverse))
-        _add(de_acc, drift_energy_sums(current, preds[algebra.zero][:, None], branches))
+        add_sums(arc_acc, arc_branch_sums(pred_stack, branches, inverse))
+        add_sums(de_acc, drift_energy_sums(current, preds[algebra.zero][:, None], branches))
         n_states += n
     arc = _arc_branch_from_sums(arc_acc, names)
-    de = _drift_from_sums(de_acc)
+    de = drift_energy_from_sums(de_acc)
     table = {"ARC_ref": arc["arc_ref"], "ARC_inv": arc["arc_inv"]}
     for group, members in groups.items():
         idx = [names.index(m) for m in members]

@@ -47,7 +47,6 @@ Examples:
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import torch

@@ -26,14 +26,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
 
-import torch
 
-from ..data import MiniSSMB, TrajectoryDataset
-from ..data.mini_ssmb import FORMAT as MINI_SSMB_FORMAT
+from ..data import MiniSSMB, open_dataset
 from ..data.storage import DatasetError
 from ..models import load_checkpoint
 from .config import apply_overrides, split_pairs
-from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_prediction_grid
+from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_prediction_grid, spread_indices
 from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
 
 __all__ = ["EvalConfig", "parse_eval_args", "evaluate_checkpoint"]
@@ -103,12 +101,8 @@ def _open(cfg: EvalConfig, out: Path):
     if not meta_path.is_file():
         raise DatasetError(f"data={cfg.data}: no dataset at {root} ({meta_path} not found); "
                            "for raw BAIR / RoboNet / VP2 files pass format=")
-    fmt = json.loads(meta_path.read_text()).get("format")
-    if fmt == MINI_SSMB_FORMAT:
-        return MiniSSMB(root, cfg.split), True
-    splits = json.loads(meta_path.read_text()).get("splits", {})
-    split = cfg.split if cfg.split in splits else "train"
-    return TrajectoryDataset(root, split), False
+    dataset = open_dataset(root, cfg.split, fallback="train")
+    return dataset, isinstance(dataset, MiniSSMB)
 
 
 def _lpips(cfg: EvalConfig, notes: list):
@@ -159,12 +153,10 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     if branches:
         if model.config.algebra != "minigrid":
             raise ValueError(f"{cfg.checkpoint} has {model.config.algebra!r} actions; Mini-SSMB needs a minigrid model")
-        n = len(dataset)
-        idx = torch.arange(n) if not cfg.max_clips or cfg.max_clips >= n else torch.linspace(0, n - 1, cfg.max_clips).round().long()
+        idx = spread_indices(len(dataset), cfg.max_clips)
         table = evaluate_world_model(model, dataset, idx, progress=cfg.progress)
         columns = TABLE_COLUMNS
-        pick = torch.linspace(0, len(idx) - 1, min(cfg.grid_clips, len(idx))).round().long()
-        grid = save_prediction_grid(model, dataset, idx[pick].tolist(), out / "rollouts.png")
+        grid = save_prediction_grid(model, dataset, idx[spread_indices(len(idx), cfg.grid_clips)].tolist(), out / "rollouts.png")
         table["form"] = "branch"
     else:
         if getattr(model.algebra, "dim", None) != dataset.action_dim:
@@ -177,8 +169,7 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
             fvd=_fvd(cfg, notes, c + cfg.horizon), progress=cfg.progress,
         )
         columns = TRAJECTORY_COLUMNS + tuple(k for k in ("LPIPS", "FVD") if k in table)
-        pick = torch.linspace(0, len(clips) - 1, min(cfg.grid_clips, len(clips))).round().long()
-        grid = save_rollout_grid(model, dataset, clips[pick], out / "rollouts.png")
+        grid = save_rollout_grid(model, dataset, clips[spread_indices(len(clips), cfg.grid_clips)], out / "rollouts.png")
         table["form"] = "delta"
     result = {"metrics": table, "columns": list(columns), "notes": notes, "config": asdict(cfg),
               "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,

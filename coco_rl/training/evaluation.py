@@ -33,10 +33,18 @@ __all__ = [
     "prediction_quality",
     "save_prediction_grid",
     "save_curves",
+    "spread_indices",
     "TABLE_COLUMNS",
 ]
 
 TABLE_COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse", "PSNR", "SSIM")
+
+
+def spread_indices(n: int, k: int) -> torch.Tensor:
+    """``k`` indices spread evenly over ``range(n)`` (all of them when ``k <= 0`` or ``k >= n``):
+    the states, clips or grid rows an evaluation looks at."""
+    k = n if k <= 0 else min(k, n)
+    return torch.linspace(0, n - 1, k).round().long().unique()
 
 
 class WorldModelPredictor:

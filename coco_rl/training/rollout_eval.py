@@ -38,11 +38,18 @@ import torch
 from tqdm.auto import tqdm
 
 from ..actions import inverse_sequence
-from ..metrics.controllability import arc_delta_sums, drift_energy_sums
-from ..metrics.video import psnr, ssim
+from ..metrics.controllability import (
+    add_sums,
+    arc_delta_from_sums,
+    arc_delta_sums,
+    drift_energy_from_sums,
+    drift_energy_sums,
+)
+from ..metrics.video import aggregate_samples, psnr, ssim
 from ..models.tokenizer import VideoTokenizer
 from ..models.world_model import CoCoWorldModel
 from ..viz import save_frame_grid
+from .evaluation import spread_indices
 
 __all__ = ["rollout", "evaluate_trajectories", "clip_batch", "save_rollout_grid", "TRAJECTORY_COLUMNS"]
 
@@ -136,8 +143,8 @@ def evaluate_trajectories(
         clips = dataset.clips(c - 1 + horizon)
     if clips.ndim != 2 or clips.shape[1] != c - 1 + horizon:
         raise ValueError(f"clips must be [n, {c - 1 + horizon}] (context {c}, horizon {horizon}), got {tuple(clips.shape)}")
-    if max_clips is not None and len(clips) > max_clips:
-        clips = clips[torch.linspace(0, len(clips) - 1, max_clips).round().long()]
+    if max_clips is not None:
+        clips = clips[spread_indices(len(clips), max_clips)]
     was_training = model.training
     model.eval()
     alg = model.algebra
@@ -155,10 +162,8 @@ def evaluate_trajectories(
         pred_ref = to_px(rollout(model, ctx, act))
         pred_inv = to_px(rollout(model, ctx, inv))
         pred_zero = to_px(rollout(model, ctx, alg.zero_action(act)))
-        for k, v in arc_delta_sums(b["current"], b["future"], pred_ref, pred_inv).items():
-            arc_acc[k] = arc_acc.get(k, 0) + v
-        for k, v in drift_energy_sums(b["current"], pred_zero, b["future"]).items():
-            de_acc[k] = de_acc.get(k, 0) + v
+        add_sums(arc_acc, arc_delta_sums(b["current"], b["future"], pred_ref, pred_inv))
+        add_sums(de_acc, drift_energy_sums(b["current"], pred_zero, b["future"]))
         if samples == 1:
             sampled = [pred_ref]
         else:
@@ -167,29 +172,24 @@ def evaluate_trajectories(
         # the tokenizer's own reconstruction of the true future: the ceiling of every score
         recon = to_px(model.encode(b["future"]))
         scores.setdefault("PSNR_tokenizer", []).append(psnr(recon.flatten(0, 1), b["future"].flatten(0, 1)).view(len(chunk), -1).mean(1))
-        for name in per[0]:  # noqa: B007
+        for name in per[0]:
             stack = torch.stack([s[name] for s in per])  # (N, n)
-            if aggregate == "mean" or samples == 1:
-                agg = stack.mean(0)
-            else:
-                agg = stack.max(0).values if _HIGHER_IS_BETTER[name] else stack.min(0).values
-            scores.setdefault(name, []).append(agg)
+            scores.setdefault(name, []).append(aggregate_samples(stack, aggregate, _HIGHER_IS_BETTER[name]))
         if fvd is not None:
             real_videos.append(torch.cat([b["context"], b["future"]], 1))
             fake_videos.append(torch.cat([b["context"], sampled[0]], 1))
     model.train(was_training)
-    n = int(arc_acc["n"])
-    e_true = float(de_acc["energy_true"] / de_acc["n_true"])
+    arc, de = arc_delta_from_sums(arc_acc), drift_energy_from_sums(de_acc)
     table = {
-        "ARC_ref": float(arc_acc["cos_ref"] / n) if n else float("nan"),
-        "ARC_inv": float(arc_acc["cos_inv"] / n) if n else float("nan"),
-        "DE": float(de_acc["energy_zero"] / de_acc["n_zero"]) / e_true if e_true > 0 else float("nan"),
-        "DE_mse": float(de_acc["mse_zero"] / de_acc["n_zero"]),
+        "ARC_ref": arc["arc_ref"],
+        "ARC_inv": arc["arc_inv"],
+        "DE": de["de"],
+        "DE_mse": de["de_mse"],
         **{name: float(torch.cat(v).mean()) for name, v in scores.items()},
         "n_clips": len(clips),
         "horizon": horizon,
-        "arc_pairs": n,
-        "arc_pairs_excluded": int(arc_acc["excluded"]),
+        "arc_pairs": arc["n"],
+        "arc_pairs_excluded": arc["n_excluded"],
         "samples": samples,
         "aggregate": "greedy" if samples == 1 else aggregate,
     }

@@ -32,18 +32,16 @@ import torch
 import torch.distributed as dist
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
-from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
-from ..data import MiniSSMB, TrajectoryDataset, make_mini_ssmb
-from ..data.mini_ssmb import FORMAT as MINI_SSMB_FORMAT
+from ..data import MiniSSMB, make_mini_ssmb, open_dataset
 from ..data.mini_ssmb import MiniSSMBConfig
-from ..data.storage import DatasetError, atomic_directory
+from ..data.storage import atomic_directory, slice_replay_buffer
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
-from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_curves, save_prediction_grid
+from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_curves, save_prediction_grid, spread_indices
 from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
 
 __all__ = ["run", "Distributed"]
@@ -115,42 +113,32 @@ class _Data:
     """The train / test splits and how to evaluate on them."""
 
     def __init__(self, cfg: TrainConfig, root: Path):
-        meta_path = root / "metadata.json"
-        try:
-            fmt = json.loads(meta_path.read_text()).get("format")
-        except FileNotFoundError:
-            raise DatasetError(f"data={cfg.data}: no dataset at {root} ({meta_path} not found)") from None
-        except json.JSONDecodeError as err:
-            raise DatasetError(f"{meta_path} is not valid JSON ({err})") from None
-        self.branches = fmt == MINI_SSMB_FORMAT
+        self.train = open_dataset(root, "train")
+        self.test = open_dataset(root, "test", fallback="train")
+        self.branches = isinstance(self.train, MiniSSMB)
+        self.horizon = cfg.eval_horizon or cfg.horizon  # rollout steps of the delta-form evaluation
         if self.branches:
-            self.train, self.test = MiniSSMB(root, "train"), MiniSSMB(root, "test")
             self.algebra = "minigrid"
             self.columns = TABLE_COLUMNS
             self.name = "Mini-SSMB test split"
         else:
-            self.train = TrajectoryDataset(root, "train")
-            splits = self.train.metadata["splits"]
-            self.test = TrajectoryDataset(root, "test" if "test" in splits else "train")
             source = self.train.source
             self.algebra = cfg.algebra if cfg.algebra != "auto" else SOURCE_ALGEBRA.get(source)
             if self.algebra is None:
                 raise ValueError(f"data={cfg.data}: no action algebra known for source {source!r}; pass algebra=NAME")
             self.columns = TRAJECTORY_COLUMNS
-            self.name = f"{source} {self.test.split} split, delta form, K={cfg.eval_horizon or cfg.horizon}"
+            self.name = f"{source} {self.test.split} split, delta form, K={self.horizon}"
 
-    def evaluate(self, model, cfg: TrainConfig, n: int, progress: bool) -> dict:
+    def evaluate(self, model, n: int, progress: bool) -> dict:
         if self.branches:
-            return evaluate_world_model(model, self.test, _eval_indices(len(self.test), n), progress=progress)
-        return evaluate_trajectories(model, self.test, horizon=cfg.eval_horizon or cfg.horizon,
-                                     max_clips=n or None, progress=progress)
+            return evaluate_world_model(model, self.test, spread_indices(len(self.test), n), progress=progress)
+        return evaluate_trajectories(model, self.test, horizon=self.horizon, max_clips=n or None, progress=progress)
 
-    def save_grid(self, model, cfg: TrainConfig, path: Path) -> Path:
+    def save_grid(self, model, rows: int, path: Path) -> Path:
         if self.branches:
-            return save_prediction_grid(model, self.test, _eval_indices(len(self.test), cfg.grid_states).tolist(), path)
-        clips = self.test.clips(model.config.context_frames - 1 + (cfg.eval_horizon or cfg.horizon))
-        pick = torch.linspace(0, len(clips) - 1, min(cfg.grid_states, len(clips))).round().long()
-        return save_rollout_grid(model, self.test, clips[pick], path)
+            return save_prediction_grid(model, self.test, spread_indices(len(self.test), rows).tolist(), path)
+        clips = self.test.clips(model.config.context_frames - 1 + self.horizon)
+        return save_rollout_grid(model, self.test, clips[spread_indices(len(clips), rows)], path)
 
 
 # ------------------------------------------------------------------ tokenizer
@@ -231,11 +219,6 @@ def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -
     return state["step"], state["history"], state.get("meta", {})
 
 
-def _eval_indices(n: int, k: int) -> torch.Tensor:
-    k = n if k <= 0 else min(k, n)
-    return torch.linspace(0, n - 1, k).round().long().unique()
-
-
 def run(cfg: TrainConfig) -> dict:
     """Run the main job; returns the final metrics (also written to ``<out>/metrics.json``)."""
     t_start = time.perf_counter()
@@ -279,11 +262,7 @@ def run(cfg: TrainConfig) -> dict:
     # ---- data stream and loss
     stream = tokenize_stream(model, train, ddp.device, cfg.progress and ddp.main)
     slice_len = cfg.context_frames - 1 + cfg.horizon
-    rb = TensorDictReplayBuffer(
-        storage=TensorStorage(stream),
-        sampler=SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=True, output_layout="batch_time", cache_values=True),
-        batch_size=cfg.batch * slice_len,
-    )
+    rb = slice_replay_buffer(stream, cfg.batch, slice_len)
     loss_fn = make_loss(cfg.loss, model, cfg.horizon, **_loss_kwargs(cfg))
     params = [p for p in model.transformer.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95))
@@ -295,7 +274,7 @@ def run(cfg: TrainConfig) -> dict:
     torch.manual_seed(cfg.seed * 7919 + ddp.rank + start)  # per-rank batches, fresh after a resume
 
     def evaluate(step):
-        table = data.evaluate(model, cfg, cfg.eval_states, progress=False)
+        table = data.evaluate(model, cfg.eval_states, progress=False)
         history.append({"step": step, **{k: table[k] for k in data.columns}})
         for k in data.columns:
             logger.log_scalar(f"eval/{k}", table[k], step=step)
@@ -331,7 +310,7 @@ def run(cfg: TrainConfig) -> dict:
     result = {}
     if ddp.main:
         _save_state(state_path, model, opt, cfg.steps, history, meta)
-        final = data.evaluate(model, cfg, cfg.final_eval_states, progress=cfg.progress)
+        final = data.evaluate(model, cfg.final_eval_states, progress=cfg.progress)
         if not history or history[-1]["step"] != cfg.steps:
             history.append({"step": cfg.steps, **{k: final[k] for k in data.columns}})
         for k in data.columns:
@@ -340,7 +319,7 @@ def run(cfg: TrainConfig) -> dict:
                     steps=cfg.steps, loss=cfg.loss, dataset_stats=train.stats)
         ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
         save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on the {data.name}")
-        data.save_grid(model, cfg, out / "predictions.png")
+        data.save_grid(model, cfg.grid_states, out / "predictions.png")
         result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt),
                   "columns": list(data.columns), "evaluated_on": data.name}
         tmp = out / ".metrics.json.tmp"
