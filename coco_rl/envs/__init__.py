@@ -13,12 +13,14 @@ __all__ = [
     "render_state",
 ]
 
-from .world_model_env import CoCoWorldModelEnv  # noqa: E402  (needs the models package)
-
-__all__ += ["CoCoWorldModelEnv"]
-
-# MetaWorld needs the optional ``metaworld`` extra (metaworld, mujoco): imported on first use
-_LAZY = {"MetaWorldPixelEnv": "metaworld", "MetaWorldExpertPolicy": "metaworld"}
+# Imported on first use. MetaWorld needs the optional ``metaworld`` extra (metaworld, mujoco);
+# the world-model env needs the models package, whose checkpoints import coco_rl.data, which
+# imports this package: importing it here would make ``import coco_rl.models`` circular.
+_LAZY = {
+    "CoCoWorldModelEnv": "world_model_env",
+    "MetaWorldPixelEnv": "metaworld",
+    "MetaWorldExpertPolicy": "metaworld",
+}
 __all__ += list(_LAZY)
 
 
@@ -28,3 +30,7 @@ def __getattr__(name: str):
 
         return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -11,7 +11,7 @@ from .controllability import (
 )
 from .fvd import I3DFeatures, InceptionI3d, feature_statistics, frechet_distance
 from .lpips import LPIPS
-from .video import aggregate_samples
+from .video import aggregate_samples, psnr, ssim
 
 __all__ = [
     "arc_branch",
@@ -29,4 +29,6 @@ __all__ = [
     "aggregate_samples",
     "feature_statistics",
     "frechet_distance",
+    "psnr",
+    "ssim",
 ]
