@@ -186,9 +186,10 @@ class ContinuousActionAlgebra:
     dim_names: tuple[str, ...] = ()
     """Optional names of the dims, for documentation and error messages."""
     low: float | None = None
-    """Optional lower bound of every dim, checked by :meth:`validate`."""
+    """Lower bound of every dim, checked by :meth:`validate` and used as the env's action
+    spec; ``low`` and ``high`` are given together or not at all (then unbounded)."""
     high: float | None = None
-    """Optional upper bound of every dim, checked by :meth:`validate`."""
+    """Upper bound of every dim (see ``low``)."""
     kind: str = field(default="continuous", init=False)
 
     def __post_init__(self):
@@ -208,6 +209,11 @@ class ContinuousActionAlgebra:
                 raise ValueError(f"mirror_swap pair {(a, b)} must be negated together or not at all")
         if self.dim_names and len(self.dim_names) != self.dim:
             raise ValueError(f"dim_names has {len(self.dim_names)} names for {self.dim} dims")
+        if (self.low is None) != (self.high is None):
+            # one-sided bounds have no Bounded spec, so the env and the check would disagree
+            raise ValueError(f"give both low and high or neither, got low={self.low}, high={self.high}")
+        if self.low is not None and not float(self.low) < float(self.high):
+            raise ValueError(f"low must be below high, got low={self.low}, high={self.high}")
 
     @property
     def n(self) -> int:
@@ -227,10 +233,17 @@ class ContinuousActionAlgebra:
             raise ValueError(f"continuous actions must be floating point, got {action.dtype}")
         if not torch.isfinite(action).all():
             raise ValueError("action holds NaN or inf values")
-        if self.low is not None and (action < self.low).any():
-            raise ValueError(f"action below the lower bound {self.low}: min {float(action.min())}")
-        if self.high is not None and (action > self.high).any():
-            raise ValueError(f"action above the upper bound {self.high}: max {float(action.max())}")
+        if self.low is not None:
+            outside = (action < self.low) | (action > self.high)
+            if outside.any():
+                where = outside.nonzero()[0].tolist()
+                value = float(action[tuple(where)])
+                side = "below the lower" if value < self.low else "above the upper"
+                dim = f" ({self.dim_names[where[-1]]})" if self.dim_names else ""
+                raise ValueError(
+                    f"action value {value:g} at index {where}{dim} is {side} bound: every dim must "
+                    f"lie in [{self.low:g}, {self.high:g}] ({int(outside.sum())} value(s) outside)"
+                )
 
     def zero_action(self, action: torch.Tensor, form: Form = "onehot") -> torch.Tensor:
         keep = torch.ones(self.dim, dtype=action.dtype, device=action.device)
@@ -316,10 +329,15 @@ BAIR = ContinuousActionAlgebra(
     mirror_negate=(1,),
     zero_dims=(0, 1),
     dim_names=("dx", "dy", "lift", "gripper"),
+    low=-1.0,
+    high=1.0,
 )
-"""BAIR robot pushing (4-D): planar end-effector displacement ``dx, dy`` plus two
-discrete-valued commands (lift, gripper) that are left alone. Inverse negates the
-planar displacement; the zero action zeroes it. The fixed camera looks along the
+"""BAIR robot pushing (4-D, bounded to [-1, 1]): planar end-effector displacement ``dx, dy``
+plus two discrete-valued commands (lift, gripper) that are left alone. Inverse negates the
+planar displacement; the zero action zeroes it. The dataset documents no action range; the
+bounds are this project's choice, wide for per-step displacements and the two commands,
+and converted files are not rescaled, so an out-of-range action raises (re-scale such data,
+or define an algebra with other bounds). The fixed camera looks along the
 robot's x axis, so the image x axis follows ``dy`` and the mirror negates ``dy``. This
 camera alignment is this project's assumption; check it on your data (delta-form ARC
 of the mirrored batch) before relying on ASC2 there."""
@@ -330,9 +348,14 @@ ROBONET = ContinuousActionAlgebra(
     mirror_negate=(1, 3),
     zero_dims=(0, 1, 2, 3),
     dim_names=("dx", "dy", "dz", "dyaw", "gripper"),
+    low=-1.0,
+    high=1.0,
 )
-"""RoboNet (5-D after padding/truncation): end-effector ``dx, dy, dz``, wrist rotation
-``dyaw`` and a gripper command. Inverse negates the four displacement dims and keeps the
+"""RoboNet (5-D after padding/truncation, bounded to [-1, 1]): end-effector ``dx, dy, dz``,
+wrist rotation ``dyaw`` and a gripper command. The files carry per-robot bounds
+(``env/low_bound``, ``env/high_bound``) that differ between robots; [-1, 1] is this
+project's single documented range for the mixed dataset (per-step displacements and
+rotations, and the gripper command), checked as for BAIR. Inverse negates the four displacement dims and keeps the
 gripper; a mirror about the camera's vertical plane negates the lateral ``dy`` and the
 rotation ``dyaw``. RoboNet mixes robots and cameras, so the mirror is a dataset-level
 approximation (the paper treats ASC2 as an approximate regularizer)."""

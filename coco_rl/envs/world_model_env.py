@@ -114,10 +114,10 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
         dev = self.device
         if alg.kind == "discrete":
             action = OneHot(alg.n, dtype=torch.long, device=dev)
-        else:
-            low = -1.0 if alg.low is None else alg.low
-            high = 1.0 if alg.high is None else alg.high
-            action = Bounded(low, high, (alg.n,), device=dev)
+        elif alg.low is None:
+            action = Unbounded((alg.n,), device=dev)
+        else:  # exactly the bounds the model's action check enforces
+            action = Bounded(alg.low, alg.high, (alg.n,), device=dev)
         self.action_spec = action
         window_action = action.clone().expand(w, *action.shape)
         state = Composite(
