@@ -68,6 +68,8 @@ _COLORS = {
     GOAL: (0, 200, 0),
     OBSTACLE: (0, 0, 0),  # an obstacle is a ball drawn on the floor
 }
+# MiniGrid object type -> cell code (any other object is drawn as a wall)
+_CELL_CODES = {"wall": WALL, "goal": GOAL, "ball": OBSTACLE}
 _BALL = (60, 90, 255)
 _AGENT = (255, 40, 40)
 
@@ -211,7 +213,8 @@ class CoCoMiniGridEnv(MiniGridEnv):
         self.max_walls = max_walls
         self.max_obstacles = max_obstacles
         self.render_tile = tile
-        self._layout: np.ndarray | None = None
+        self._has_room = False
+        self._layout_cache: tuple | None = None  # (grid size, cells, codes) of the last read
         super().__init__(
             mission_space=MissionSpace(mission_func=self._mission),
             grid_size=size,
@@ -244,31 +247,33 @@ class CoCoMiniGridEnv(MiniGridEnv):
         self.place_obj(Goal(), max_tries=1000)
         self.place_agent(max_tries=1000)  # uniform free cell and direction
         self.mission = self._mission()
-        self._layout = self._read_layout()
-
-    def _read_layout(self) -> np.ndarray:
-        codes = np.zeros((self.height, self.width), np.uint8)
-        for y in range(self.height):
-            for x in range(self.width):
-                cell = self.grid.get(x, y)
-                if cell is None:
-                    continue
-                codes[y, x] = {"wall": WALL, "goal": GOAL, "ball": OBSTACLE}.get(cell.type, WALL)
-        return codes
-
-    def step(self, action):
-        out = super().step(action)
-        if int(action) not in MINIGRID_ACTIONS:  # pickup/drop/toggle may change the grid
-            self._layout = self._read_layout()
-        return out
+        self._has_room = True
 
     # ------------------------------------------------------------- state API
     @property
     def layout(self) -> np.ndarray:
-        """The cell codes ``[y, x]`` of the current room (FLOOR, WALL, GOAL, OBSTACLE)."""
-        if self._layout is None:
+        """The cell codes ``[y, x]`` of what ``self.grid`` holds now (FLOOR, WALL, GOAL, OBSTACLE).
+
+        MiniGrid code edits ``env.grid`` directly (custom rooms, wrappers, pickup / drop), so
+        a layout cached at reset would show a stale room while the dynamics use the new one.
+        The codes are recomputed whenever the grid holds other objects than at the last
+        read (an identity test on its cells, well under 1 us; recomputing costs about 5 us).
+        An object changed in place keeps its code: only its type matters, and MiniGrid
+        objects do not change type. Objects other than balls and goals are drawn as walls.
+        """
+        if not self._has_room:
             raise RuntimeError("call reset() before reading the layout")
-        return self._layout
+        grid = self.grid
+        cells, key = grid.grid, (grid.width, grid.height)
+        cached = self._layout_cache
+        # list == tests identity first and MiniGrid objects keep object.__eq__ (identity), so
+        # this is an identity test; the cache holds the cells, so no new object reuses their ids
+        if cached is None or cached[0] != key or cells != cached[1]:
+            codes = [0 if c is None else _CELL_CODES.get(c.type, WALL) for c in cells]
+            layout = np.array(codes, np.uint8).reshape(grid.height, grid.width)
+            layout.flags.writeable = False  # shared by later reads; get_state() copies
+            cached = self._layout_cache = (key, list(cells), layout)
+        return cached[2]
 
     def get_state(self) -> MiniGridState:
         x, y = self.agent_pos
@@ -285,7 +290,7 @@ class CoCoMiniGridEnv(MiniGridEnv):
             self.grid.set(int(x), int(y), make[int(layout[y, x])]())
         self.agent_pos = tuple(int(v) for v in state.agent_pos)
         self.agent_dir = int(state.agent_dir)
-        self._layout = layout.copy()
+        self._has_room = True
         if self.carrying is None and not hasattr(self, "step_count"):
             self.step_count = 0
 
