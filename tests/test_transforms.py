@@ -104,7 +104,7 @@ def test_transforms_on_replay_batch(ssmb_train):
     mirrored = MirrorAction(MINIGRID)(batch.clone())
     assert torch.equal(mirrored["pixels"], batch["pixels"].flip(-1))
     assert torch.equal(mirrored["next", "pixels"], batch["next", "pixels"].flip(-1))
-    assert torch.equal(mirrored["action"], MINIGRID.mirror_action(batch["action"]))
+    assert torch.equal(mirrored["action"], batch["action"][..., HAND_MIRROR])
     inv = InverseAction(MINIGRID, reverse_time=True)(batch.clone())
     expect, valid = MINIGRID.inverse_action(batch["action"])
     assert torch.equal(inv["action"], expect.flip(1)) and torch.equal(inv["inverse_valid"], valid.flip(1))
@@ -112,12 +112,25 @@ def test_transforms_on_replay_batch(ssmb_train):
     assert (zero["action"].argmax(-1) == MINIGRID.zero).all()
 
 
+# the mirror's action map written out by hand: (left, right, forward, noop) -> (right, left, forward, noop)
+HAND_MIRROR = [1, 0, 2, 3]
+
+
 def test_transform_appended_to_replay_buffer(ssmb_train):
-    rb = ssmb_train.replay_buffer(batch_size=4, slice_len=2)
+    rb = ssmb_train.replay_buffer(batch_size=16, slice_len=2)
     rb.append_transform(MirrorAction(MINIGRID))
+    plain = ssmb_train.replay_buffer(batch_size=16, slice_len=2)
+    torch.manual_seed(3)
     batch = rb.sample()
-    # mirrored frames of the data are frames of mirrored states: the mirrored action's branch
-    assert batch["pixels"].shape == (4, 2, 3, 64, 64)
+    torch.manual_seed(3)  # the same slices, without the transform
+    original = plain.sample()
+    assert batch["pixels"].shape == (16, 2, 3, 64, 64)
+    assert not torch.equal(original["pixels"], original["pixels"].flip(-1))  # a flip is visible
+    turns = original["action"].argmax(-1)
+    assert ((turns == 0) | (turns == 1)).any()  # left <-> right is exercised
+    assert torch.equal(batch["pixels"], torch.flip(original["pixels"], dims=[-1]))
+    assert torch.equal(batch["next", "pixels"], torch.flip(original["next", "pixels"], dims=[-1]))
+    assert torch.equal(batch["action"], original["action"][..., HAND_MIRROR])
 
 
 def test_mirrored_dataset_frames_match_mirrored_branches(ssmb_train):
