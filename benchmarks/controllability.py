@@ -13,12 +13,14 @@ and writes ``<out>/results.json``, ``<out>/table.md`` and ``<out>/comparison.png
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
 from pathlib import Path
 
-from coco_rl.training import parse_overrides, run
+from coco_rl.training import run
+from coco_rl.training.config import PRESETS, apply_overrides, split_pairs
 
 COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse", "PSNR", "SSIM")
 BUDGETS = {
@@ -49,22 +51,25 @@ def main() -> None:
     if args.steps is not None:
         budget["steps"] = args.steps
     out = Path(args.out)
-    common = [f"preset={budget['preset']}", f"data={budget['data']}", f"data_dir={args.data_dir}",
-              f"steps={budget['steps']}", f"final_eval_states={budget['final_eval_states']}", "eval_every=0",
-              f"tokenizer_steps={budget['tokenizer_steps']}", "progress=false", *args.extra]
+    common = PRESETS[budget["preset"]]()
+    common = dataclasses.replace(common, data=budget["data"], data_dir=args.data_dir, steps=budget["steps"],
+                                 final_eval_states=budget["final_eval_states"], eval_every=0,
+                                 tokenizer_steps=budget["tokenizer_steps"], progress=False)
+    pairs = split_pairs(args.extra)
+    if any(k == "preset" for k, _ in pairs):
+        raise SystemExit("pick the preset with --budget, not preset=")
+    common = apply_overrides(common, pairs)
     if args.device:
-        common.append(f"device={args.device}")
+        common = dataclasses.replace(common, device=args.device)
     results: dict[str, list[dict]] = {loss: [] for loss in args.losses}
     tokenizer = ""
     start = time.perf_counter()
     for seed in args.seeds:
         for loss in args.losses:
             run_out = out / f"{loss}_seed{seed}"
-            opts = [*common, f"loss={loss}", f"seed={seed}", f"out={run_out}"]
-            if tokenizer:
-                opts.append(f"tokenizer={tokenizer}")
+            cfg = dataclasses.replace(common, loss=loss, seed=seed, out=str(run_out), tokenizer=tokenizer)
             t0 = time.perf_counter()
-            res = run(parse_overrides(opts))
+            res = run(cfg)
             if not tokenizer:
                 tokenizer = str(run_out / "tokenizer")
             results[loss].append(res["final"])

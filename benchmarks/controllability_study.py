@@ -13,57 +13,67 @@ data, the tokenizer and the seed; a run may start from another run's checkpoint
 control: the same total compute) or a CoCo variant.
 
 Prints one table per study and writes ``<out>/study.json`` and ``<out>/study.md``.
+
+Every row of ``study.json`` stores the full option set of its run (the ``TrainConfig``
+fields, plus the label it started from). A rerun into the same ``--out`` reuses a row only
+when its options equal the ones asked for, and ``--merge`` refuses folders whose rows
+disagree: both stop with an error naming the differing options. Rows of different runs must
+agree on every option neither run sets itself (steps, evaluation states, tokenizer steps,
+...); :data:`LOCATION_KEYS` (where files live) are not compared.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import shutil
 import statistics
 import time
 from pathlib import Path
 
-from coco_rl.training import parse_overrides, run
+from coco_rl.training import TrainConfig, run
+from coco_rl.training.config import apply_overrides, split_pairs
 
 COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "PSNR")
 
-# name -> (runs); a run is (label, init-from label or None, overrides)
+# name -> (runs); a run is (label, init-from label or None, TrainConfig fields it sets)
 STUDIES = {
     "warmstart": [
-        ("pretrain: baseline", None, ["loss=baseline"]),
-        ("+ baseline", "pretrain: baseline", ["loss=baseline"]),
-        ("+ coco", "pretrain: baseline", ["loss=coco"]),
-        ("+ coco, ramp", "pretrain: baseline", ["loss=coco", "cf_warmup=400"]),
+        ("pretrain: baseline", None, {"loss": "baseline"}),
+        ("+ baseline", "pretrain: baseline", {"loss": "baseline"}),
+        ("+ coco", "pretrain: baseline", {"loss": "coco"}),
+        ("+ coco, ramp", "pretrain: baseline", {"loss": "coco", "cf_warmup": 400}),
     ],
     "cycle": [
         # the cycle term starts from the model's own rollout endpoint: while that rollout is
         # wrong (a copy of s_t), "inverse action from the copy -> s_t" teaches turns to copy
-        ("+ coco, lambda_cyc=0", "pretrain: baseline", ["loss=coco", "lambda_cyc=0"]),
-        ("+ coco, cycle from the true frame", "pretrain: baseline", ["loss=coco", "cycle_context=true"]),
-        ("coco, cycle from the true frame", None, ["loss=coco", "cycle_context=true"]),
-        ("+ coco, lambda_cyc=0, cf_fraction=0.25", "pretrain: baseline", ["loss=coco", "lambda_cyc=0", "cf_fraction=0.25"]),
+        ("+ coco, lambda_cyc=0", "pretrain: baseline", {"loss": "coco", "lambda_cyc": 0.0}),
+        ("+ coco, cycle from the true frame", "pretrain: baseline", {"loss": "coco", "cycle_context": "true"}),
+        ("coco, cycle from the true frame", None, {"loss": "coco", "cycle_context": "true"}),
+        ("+ coco, lambda_cyc=0, cf_fraction=0.25", "pretrain: baseline", {"loss": "coco", "lambda_cyc": 0.0, "cf_fraction": 0.25}),
     ],
     "strong": [
         # the same comparison one stage later, from the (much better) 1,600-step baseline
-        ("++ baseline", "+ baseline", ["loss=baseline"]),
-        ("++ coco", "+ baseline", ["loss=coco"]),
-        ("++ coco, lambda_cyc=0", "+ baseline", ["loss=coco", "lambda_cyc=0"]),
+        ("++ baseline", "+ baseline", {"loss": "baseline"}),
+        ("++ coco", "+ baseline", {"loss": "coco"}),
+        ("++ coco, lambda_cyc=0", "+ baseline", {"loss": "coco", "lambda_cyc": 0.0}),
     ],
     "weights": [
-        ("coco, lambda_zero=0.25", None, ["loss=coco", "lambda_zero=0.25"]),
-        ("coco, lambda_cyc=0.25", None, ["loss=coco", "lambda_cyc=0.25"]),
-        ("coco, ramp 400", None, ["loss=coco", "cf_warmup=400"]),
-        ("coco, cf_fraction=0.25", None, ["loss=coco", "cf_fraction=0.25"]),
+        ("coco, lambda_zero=0.25", None, {"loss": "coco", "lambda_zero": 0.25}),
+        ("coco, lambda_cyc=0.25", None, {"loss": "coco", "lambda_cyc": 0.25}),
+        ("coco, ramp 400", None, {"loss": "coco", "cf_warmup": 400}),
+        ("coco, cf_fraction=0.25", None, {"loss": "coco", "cf_fraction": 0.25}),
     ],
     "policy": [
-        ("baseline, uniform policy", None, ["loss=baseline", "policy=uniform"]),
-        ("coco, uniform policy", None, ["loss=coco", "policy=uniform"]),
+        ("baseline, uniform policy", None, {"loss": "baseline", "policy": "uniform"}),
+        ("coco, uniform policy", None, {"loss": "coco", "policy": "uniform"}),
     ],
     "horizon": [
-        ("baseline, K=2", None, ["loss=baseline", "horizon=2"]),
-        ("coco, K=2", None, ["loss=coco", "horizon=2"]),
-        ("baseline, 2 context frames", None, ["loss=baseline", "context_frames=2"]),
-        ("coco, 2 context frames", None, ["loss=coco", "context_frames=2"]),
+        ("baseline, K=2", None, {"loss": "baseline", "horizon": 2}),
+        ("coco, K=2", None, {"loss": "coco", "horizon": 2}),
+        ("baseline, 2 context frames", None, {"loss": "baseline", "context_frames": 2}),
+        ("coco, 2 context frames", None, {"loss": "coco", "context_frames": 2}),
     ],
 }
 
@@ -77,6 +87,98 @@ def fmt(values):
 def _slug(label: str) -> str:
     # "+ x" (warm-started) and "x" (from scratch) must not share a folder
     return "".join(ch if ch.isalnum() else "_" for ch in label.replace("+", "plus")).strip("_")
+
+
+LOCATION_KEYS = ("out", "data_dir", "tokenizer", "init", "progress", "resume")
+"""``TrainConfig`` fields that say where files live, not what is trained: never compared
+(``init`` is compared as the label of the run it starts from, ``row["options"]["from"]``)."""
+
+
+def run_config(common: dict, extra: list[str], overrides: dict, seed: int, out: Path) -> TrainConfig:
+    """The ``TrainConfig`` of one run: the CPU preset, the study's ``common`` fields, the
+    command line's ``key=value`` ``extra`` options, then the run's own ``overrides``."""
+    cfg = dataclasses.replace(TrainConfig.cpu(), **common)
+    pairs = split_pairs(extra)
+    if any(k == "preset" for k, _ in pairs):
+        raise ValueError("the study runs the cpu preset; set its fields one by one instead of preset=")
+    cfg = apply_overrides(cfg, pairs)
+    return dataclasses.replace(cfg, **overrides, seed=seed, out=str(out))
+
+
+def row_options(cfg: TrainConfig, init_label: str | None) -> dict:
+    """The full option set recorded with a row: every ``TrainConfig`` field and the label of
+    the run it was initialised from."""
+    return {**dataclasses.asdict(cfg), "from": init_label}
+
+
+def differing_options(a: dict, b: dict, ignore=()) -> dict[str, tuple]:
+    """``{key: (a's value, b's value)}`` for every option other than ``ignore`` and
+    :data:`LOCATION_KEYS` where the two option sets disagree (a missing key reads ``None``)."""
+    skip = set(ignore) | set(LOCATION_KEYS) | {"seed"}
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}
+
+
+def _own_keys(label: str) -> set[str]:
+    """The options a run sets itself (its overrides and where it starts from)."""
+    for runs in STUDIES.values():
+        for name, _, overrides in runs:
+            if name == label:
+                return set(overrides) | {"from"}
+    return {"from"}
+
+
+def check_rows(rows: list[tuple[str, str, dict]]) -> None:
+    """Refuse rows that cannot share a table: ``rows`` is ``[(where, label, row)]``.
+
+    Rows of one label must have equal options (seeds aside); rows of two labels must agree on
+    every option neither label sets itself. Raises ``ValueError`` naming the differing options."""
+    for i, (where_a, label_a, a) in enumerate(rows):
+        if "options" not in a:
+            raise ValueError(f"{where_a}: row {label_a!r} seed {a.get('seed')} records no options (written before rows "
+                             "stored them); rerun it into a fresh --out")
+        for where_b, label_b, b in rows[:i]:
+            ignore = () if label_a == label_b else _own_keys(label_a) | _own_keys(label_b)
+            diff = differing_options(a["options"], b["options"], ignore)
+            if diff:
+                detail = ", ".join(f"{k}={va!r} vs {k}={vb!r}" for k, (va, vb) in diff.items())
+                raise ValueError(f"cannot mix {label_a!r} seed {a['seed']} ({where_a}) with {label_b!r} seed "
+                                 f"{b['seed']} ({where_b}): {detail}")
+
+
+def find_row(runs: list[dict], seed: int, options: dict, where: str, label: str) -> dict | None:
+    """The row of ``seed`` to reuse (its options equal ``options``), ``None`` when the seed
+    has none; a row of ``seed`` with other options raises ``ValueError`` naming them."""
+    for row in runs:
+        if row.get("seed") != seed:
+            continue
+        if "options" not in row:
+            raise ValueError(f"{where}: row {label!r} seed {seed} records no options (written before rows stored "
+                             "them); rerun it into a fresh --out")
+        diff = differing_options(row["options"], options)
+        if diff:
+            detail = ", ".join(f"{k}={old!r} (now {k}={new!r})" for k, (old, new) in diff.items())
+            raise ValueError(f"{where}: row {label!r} seed {seed} was run with other options: {detail}; "
+                             "rerun with those options, pick another --out, or delete the row")
+        return row
+    return None
+
+
+def merge_results(folders: dict[str, dict]) -> dict[str, dict[str, list[dict]]]:
+    """``{folder: study.json's results}`` -> one ``{study: {label: rows}}``, after
+    :func:`check_rows` over every row of every folder (a seed present twice is an error too)."""
+    merged: dict[str, dict[str, list[dict]]] = {}
+    tagged = []
+    for folder, results in folders.items():
+        for study, runs in results.items():
+            for label, rows in runs.items():
+                for row in rows:
+                    tagged.append((folder, label, row))
+                    have = merged.setdefault(study, {}).setdefault(label, [])
+                    if any(r["seed"] == row["seed"] for r in have):
+                        raise ValueError(f"{folder}: {study}/{label!r} seed {row['seed']} is in another folder too")
+                    have.append(row)
+    check_rows(tagged)
+    return merged
 
 
 def main() -> None:
@@ -98,23 +200,20 @@ def main() -> None:
         for name, runs in STUDIES.items():
             print(name)
             for label, init, opts in runs:
-                print(f"  {label:<32} {' '.join(opts)}" + (f"  (from '{init}')" if init else ""))
+                print(f"  {label:<32} {' '.join(f'{k}={v}' for k, v in opts.items())}" + (f"  (from '{init}')" if init else ""))
         return
     if args.merge:
-        merged: dict[str, dict[str, list[dict]]] = {}
-        for folder in args.merge:
-            for study, runs in json.loads((Path(folder) / "study.json").read_text())["results"].items():
-                for label, rows in runs.items():
-                    merged.setdefault(study, {}).setdefault(label, []).extend(rows)
+        merged = merge_results({folder: json.loads((Path(folder) / "study.json").read_text())["results"]
+                                for folder in args.merge})
         print(_tables(merged, [s for s in STUDIES if s in merged]))
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         print(f"plot: {_plot_paired(merged, out / 'study_paired.png')}")
         return
     out = Path(args.out)
-    common = ["preset=cpu", "data=small", f"data_dir={args.data_dir}", f"steps={args.steps}",
-              f"final_eval_states={args.final_eval_states}", "eval_every=0",
-              f"tokenizer_steps={args.tokenizer_steps}", "progress=false", *args.extra]
+    common = {"preset": "cpu", "data": "small", "data_dir": args.data_dir, "steps": args.steps,
+              "final_eval_states": args.final_eval_states, "eval_every": 0, "tokenizer_steps": args.tokenizer_steps,
+              "progress": False}
     results: dict[str, dict[str, list[dict]]] = {}
     done_path = out / "study.json"
     if done_path.exists():  # a rerun picks up where an interrupted one stopped
@@ -123,25 +222,29 @@ def main() -> None:
     start = time.perf_counter()
     for seed in args.seeds:
         for study in args.studies:
-            for label, init, opts in STUDIES[study]:
+            for label, init, overrides in STUDIES[study]:
                 if args.only and label not in args.only:
                     continue
                 runs = results.setdefault(study, {}).setdefault(label, [])
-                if any(r.get("seed") == seed for r in runs):
-                    continue
                 run_out = out / f"seed{seed}" / _slug(label)
-                extra = [*common, *opts, f"seed={seed}", f"out={run_out}"]
+                cfg = run_config(common, args.extra, overrides, seed, run_out)
+                options = row_options(cfg, init)
+                if find_row(runs, seed, options, str(done_path), label) is not None:
+                    continue
+                # the new row must be able to share the tables with every row already there
+                check_rows([(str(done_path), name, row) for rows in results.values() for name, rs in rows.items()
+                            for row in rs] + [("this run", label, {"seed": seed, "options": options})])
                 if init:
-                    extra.append(f"init={out / f'seed{seed}' / _slug(init) / 'checkpoint'}")
+                    cfg = dataclasses.replace(cfg, init=str(out / f"seed{seed}" / _slug(init) / "checkpoint"))
                 elif (tokenizer / "config.json").exists():
-                    extra.append(f"tokenizer={tokenizer}")
+                    cfg = dataclasses.replace(cfg, tokenizer=str(tokenizer))
                 t0 = time.perf_counter()
-                res = run(parse_overrides(extra))
+                res = run(cfg)
                 if not (tokenizer / "config.json").exists():
                     # the first run's tokenizer is shared by all others (same frames for every policy)
-                    import shutil
                     shutil.copytree(run_out / "tokenizer", tokenizer)
-                runs.append({"seed": seed, **{c: res["final"][c] for c in COLUMNS}, "seconds": time.perf_counter() - t0})
+                runs.append({"seed": seed, **{c: res["final"][c] for c in COLUMNS}, "seconds": time.perf_counter() - t0,
+                             "options": options})
                 print(f"[{time.perf_counter() - start:6.0f}s] {study}/{label} seed {seed}: "
                       + " ".join(f"{c}={res['final'][c]:.3f}" for c in COLUMNS)
                       + f" ({time.perf_counter() - t0:.0f}s)", flush=True)
