@@ -221,7 +221,7 @@ def collect_metaworld(
         "versions": {"metaworld": _version("metaworld"), "mujoco": _version("mujoco"),
                      "torchrl": _version("torchrl"), "python": platform.python_version()},
     }
-    write_trajectories(root, splits, source="metaworld", info=info, overwrite=overwrite)
+    write_trajectories(root, splits, source="metaworld", algebra="metaworld", info=info, overwrite=overwrite)
     if progress:
         print(f"MetaWorld: {n_frames} frames ({sum(len(v) for v in splits.values())} episodes) in "
               f"{elapsed:.1f}s = {fps:.1f} frames/s -> {root}")

@@ -60,11 +60,13 @@ from tqdm.auto import tqdm
 from ..actions import MINIGRID
 from ..envs.minigrid import MINIGRID_ACTIONS, CoCoMiniGridEnv, forward_blocked, next_state, render_state
 from .policies import make_policy
-from .storage import atomic_directory, file_manifest, open_split, read_metadata, slice_replay_buffer
+from .storage import DatasetError, atomic_directory, file_manifest, open_split, read_metadata, slice_replay_buffer
 
 __all__ = ["MiniSSMBConfig", "make_mini_ssmb", "MiniSSMB", "FORMAT", "FORMAT_VERSION", "main"]
 
 FORMAT = "mini-ssmb"
+ALGEBRA = "minigrid"
+"""The action algebra every Mini-SSMB holds, recorded as ``metadata["algebra"]``."""
 FORMAT_VERSION = 1
 SPLITS = ("train", "test")
 _SPLIT_BIT = {"train": 0, "test": 1}
@@ -312,6 +314,7 @@ def make_mini_ssmb(
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "generator": asdict(cfg),
+            "algebra": ALGEBRA,
             "actions": list(MINIGRID.names),
             "evaluated_actions": [MINIGRID.names[i] for i in MINIGRID.evaluated],
             "zero_action": MINIGRID.names[MINIGRID.zero],
@@ -345,6 +348,15 @@ class MiniSSMB:
 
     def __len__(self) -> int:
         return self.data.batch_size[0]
+
+    @property
+    def algebra_name(self) -> str:
+        """``"minigrid"``: the metadata's ``algebra``; datasets written before it was recorded
+        hold MiniGrid actions too (the format has no other), so its absence means ``minigrid``."""
+        name = self.metadata.get("algebra", ALGEBRA)
+        if name != ALGEBRA:
+            raise DatasetError(f"{self.root / 'metadata.json'}: algebra {name!r}, a Mini-SSMB holds {ALGEBRA!r} actions")
+        return name
 
     def __repr__(self) -> str:
         return f"MiniSSMB(root={str(self.root)!r}, split={self.split!r}, n_states={len(self)})"

@@ -2,8 +2,8 @@
 
 MetaWorld collections and converted BAIR / RoboNet / VP2 files all land in one layout: a
 folder with one TensorDict memmap per split (flat transitions ``[N]``, episodes stored
-contiguously) and ``metadata.json`` (format, source, action layout, per-split statistics,
-SHA-256 of every file). The folder is written atomically
+contiguously) and ``metadata.json`` (format, source, action algebra, action layout,
+per-split statistics, SHA-256 of every file). The folder is written atomically
 (:func:`~coco_rl.data.storage.atomic_directory`) and loading never unpickles.
 
 Per transition:
@@ -28,10 +28,10 @@ Examples:
     >>> frames = torch.zeros(6, 3, 8, 8, dtype=torch.uint8)   # T + 1 frames
     >>> traj = make_trajectory(frames, torch.zeros(5, 4))        # 5 transitions
     >>> root = tempfile.mkdtemp() + "/toy"
-    >>> _ = write_trajectories(root, {"train": [traj, traj], "test": [traj]}, source="toy")
+    >>> _ = write_trajectories(root, {"train": [traj, traj], "test": [traj]}, source="toy", algebra="metaworld")
     >>> ds = TrajectoryDataset(root, "train")
-    >>> len(ds), ds.n_episodes, ds.action_dim
-    (10, 2, 4)
+    >>> len(ds), ds.n_episodes, ds.action_dim, ds.algebra_name
+    (10, 2, 4, 'metaworld')
     >>> ds.replay_buffer(batch_size=3, slice_len=2).sample()["pixels"].shape
     torch.Size([3, 2, 3, 8, 8])
 """
@@ -48,7 +48,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
 
-from .storage import atomic_directory, file_manifest, open_split, slice_replay_buffer
+from ..actions import PRESETS as ALGEBRAS
+from .storage import DatasetError, atomic_directory, file_manifest, open_split, slice_replay_buffer
 
 __all__ = ["make_trajectory", "validate_trajectory", "write_trajectories", "TrajectoryDataset", "FORMAT"]
 
@@ -148,6 +149,7 @@ def write_trajectories(
     splits: Mapping[str, Iterable[TensorDict]],
     *,
     source: str,
+    algebra: str | None = None,
     info: Mapping | None = None,
     overwrite: bool = False,
     chunk_bytes: int = 1 << 30,
@@ -159,12 +161,18 @@ def write_trajectories(
         splits: per split, an iterable of ``[T]`` TensorDicts in the data contract
             (:func:`make_trajectory` builds one). All must share keys, frame shape and action size.
         source: where the data came from (``"metaworld"``, ``"bair"``, ...), recorded in the metadata.
+        algebra: the action algebra of the actions (a key of :data:`coco_rl.actions.PRESETS`:
+            ``"metaworld"``, ``"bair"``, ``"robonet"``), recorded as ``metadata["algebra"]`` so a
+            trainer builds the right model without a table of sources; ``None`` records that
+            no preset fits (the trainer then needs ``algebra=NAME``).
         info: more JSON-serialisable metadata (collection parameters, source files, ...).
         overwrite: replace an existing dataset.
         chunk_bytes: trajectories are gathered in memory up to about this many bytes, then
             spilled to disk, so a split larger than memory (all of BAIR) can be written.
     """
     root = Path(root)
+    if algebra is not None and algebra not in ALGEBRAS:
+        raise ValueError(f"algebra={algebra!r}: not an action algebra; presets are {sorted(ALGEBRAS)} (or None)")
     with atomic_directory(root, overwrite=overwrite) as tmp:
         stats, spec = {}, None
         for split, trajectories in splits.items():
@@ -175,6 +183,7 @@ def write_trajectories(
                         if k not in ("episode", "step")}
                 if spec is None:
                     spec = this
+                    _check_action_dim(algebra, traj["action"].shape[-1])
                 elif this != spec:
                     raise ValueError(f"{split} trajectory {i}: keys/shapes/dtypes {this} differ from the first trajectory's {spec}")
                 traj = traj.exclude("episode", "step").clone()
@@ -198,12 +207,19 @@ def write_trajectories(
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "source": source,
+            "algebra": algebra,
             "info": dict(info or {}),
             "splits": stats,
             "files": file_manifest(tmp),
         }
         (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
     return root
+
+
+def _check_action_dim(algebra: str | None, dim: int) -> None:
+    expected = getattr(ALGEBRAS[algebra], "dim", None) if algebra is not None else None
+    if expected is not None and expected != dim:
+        raise ValueError(f"algebra={algebra!r} takes {expected}-D actions, the trajectories have {dim}-D ones")
 
 
 def _concat_on_disk(chunks: list[TensorDict], prefix: Path) -> TensorDict:
@@ -252,6 +268,25 @@ class TrajectoryDataset:
     @property
     def source(self) -> str:
         return self.metadata["source"]
+
+    @property
+    def algebra_name(self) -> str:
+        """The action algebra recorded in the metadata (a key of :data:`coco_rl.actions.PRESETS`)."""
+        path = self.root / "metadata.json"
+        if "algebra" not in self.metadata:
+            # written before datasets recorded it: guessing from ``source`` would pick the wrong
+            # model for any source a table does not list, so ask instead
+            raise DatasetError(
+                f"{path} has no 'algebra' field (written before datasets recorded their action algebra; "
+                f"source {self.source!r}): add \"algebra\": NAME to it, NAME one of {sorted(ALGEBRAS)}, "
+                "or pass algebra=NAME to the trainer")
+        name = self.metadata["algebra"]
+        if name is None:
+            raise DatasetError(f"{path} records no action algebra (\"algebra\": null, source {self.source!r}): "
+                               f"pass algebra=NAME to the trainer, NAME one of {sorted(ALGEBRAS)}")
+        if name not in ALGEBRAS:
+            raise DatasetError(f"{path}: algebra {name!r} is not one of {sorted(ALGEBRAS)}")
+        return name
 
     @property
     def n_episodes(self) -> int:

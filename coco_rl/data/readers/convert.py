@@ -22,6 +22,11 @@ Splits (``--split``):
   occur, else ``random``.
 
 ``--test-fraction 0`` with ``random`` writes a ``train`` split only.
+
+The dataset records its action algebra (``metadata["algebra"]``, ``--algebra``): by default
+``bair`` for both BAIR formats and ``robonet`` for RoboNet at its 5-D action size; VP² (4-D
+robosuite, 5-D RoboDesk actions) and RoboNet padded to another size fit no preset and
+record ``null`` unless ``--algebra`` names one.
 """
 
 from __future__ import annotations
@@ -38,10 +43,14 @@ from typing import Iterator, Sequence
 
 from tensordict import TensorDict
 
+from ...actions import PRESETS as ALGEBRAS
 from ..trajectories import write_trajectories
 from . import FORMATS, FormatError, check_options, expand_inputs, read_file
 
 __all__ = ["convert", "main", "split_of_path"]
+
+FORMAT_ALGEBRA = {"bair": "bair", "bair-npz": "bair", "robonet": "robonet"}
+"""The action algebra each format's actions follow at their native size."""
 
 TEST_DIRS = {"test", "val", "valid", "validation"}
 TRAIN_DIRS = {"train", "training"}
@@ -81,7 +90,7 @@ def _progress(files, desc: str, enabled: bool):
 
 def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike, *,
             split: str = "auto", test_fraction: float = 0.1, seed: int = 0, overwrite: bool = False,
-            skip_errors: bool = False, progress: bool = True, **opts) -> Path:
+            skip_errors: bool = False, progress: bool = True, algebra: str | None = "auto", **opts) -> Path:
     """Read ``inputs`` with the ``format`` reader and write a trajectory dataset at ``out``.
 
     Args:
@@ -95,6 +104,8 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
         skip_errors: warn about and skip files that raise :class:`FormatError` (listed under
             ``info.skipped`` in the metadata) instead of stopping.
         progress: tqdm bars (one per split).
+        algebra: the action algebra recorded in the metadata; ``"auto"``:
+            :data:`FORMAT_ALGEBRA`'s, ``None`` when the format or its ``action_dim`` fits no preset.
         **opts: reader options (``image_size``, ``camera``, ...).
 
     Returns:
@@ -104,6 +115,10 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
     if fmt is None:
         raise ValueError(f"unknown format {format!r}; choose from {sorted(FORMATS)}")
     check_options(format, opts)
+    if algebra == "auto":
+        algebra = FORMAT_ALGEBRA.get(format)
+        if algebra is not None and opts.get("action_dim", ALGEBRAS[algebra].dim) != ALGEBRAS[algebra].dim:
+            algebra = None  # padded or truncated to another size: the preset's dims no longer apply
     files = expand_inputs(format, inputs)
     if split == "auto":
         sides = [split_of_path(p) for p in files]
@@ -157,8 +172,8 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
         "skipped": skipped,  # filled while the splits are read (metadata is written after)
     }
     try:
-        return write_trajectories(out, {name: trajectories(name) for name in names}, source=format, info=info,
-                                  overwrite=overwrite)
+        return write_trajectories(out, {name: trajectories(name) for name in names}, source=format, algebra=algebra,
+                                  info=info, overwrite=overwrite)
     except ValueError as e:
         if "has no trajectories" in str(e):
             raise ValueError(f"{e} (split={split!r}, {len(files)} input file(s); raise --test-fraction, "
@@ -202,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bair/bair-npz: aux1 (default) or main; robonet: camera index (default 0); "
                         "vp2: obs key (default: auto)")
     c.add_argument("--action-dim", type=int, default=None, help="robonet: pad/truncate actions to this size (default 5)")
+    c.add_argument("--algebra", default="auto", choices=["auto", "none", *sorted(ALGEBRAS)],
+                   help="action algebra recorded in the metadata (default: the format's; none: no preset fits)")
     c.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE",
                    help="any other reader option (VALUE parsed as JSON when it can be); repeatable")
     c.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
@@ -227,7 +244,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         root = convert(args.format, args.input, args.out, split=args.split, test_fraction=args.test_fraction,
                        seed=args.seed, overwrite=args.overwrite, skip_errors=args.skip_errors,
-                       progress=not args.no_progress, **opts)
+                       progress=not args.no_progress, algebra=None if args.algebra == "none" else args.algebra,
+                       **opts)
     except (FormatError, FileNotFoundError, FileExistsError, ValueError, TypeError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
