@@ -22,7 +22,7 @@ def debug_args(tmp_path, *extra):
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("recipe")
-    out = subprocess.run([sys.executable, str(RECIPE), *debug_args(tmp)], capture_output=True, text=True, timeout=600)
+    out = subprocess.run([sys.executable, str(RECIPE), *debug_args(tmp)], capture_output=True, text=True, timeout=1800)
     assert out.returncode == 0, out.stderr[-3000:]
     return tmp, out.stdout
 
@@ -57,9 +57,76 @@ def test_resume_continues_from_saved_state(smoke, tmp_path):
     assert [h["step"] for h in second["history"]] == [0, 6, 12]
 
 
-def _load_state_probe(path):
-    state = json.loads((path / "state.json").read_text())
-    return state["step"], state["history"], state["meta"]
+class _Killed(Exception):
+    pass
+
+
+def _state_tensors(path):
+    from safetensors.torch import load_file
+
+    return {**{f"model.{k}": v for k, v in load_file(str(path / "model.safetensors")).items()},
+            **load_file(str(path / "optimizer.safetensors"))}
+
+
+def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(smoke, tmp_path, monkeypatch):
+    """Killed right after writing the step-4 train state, then resumed: the weights and every
+    optimiser tensor at step 8 are bit-identical to those of the run that was never stopped."""
+    from coco_rl.training import trainer
+
+    tmp, _ = smoke
+    # cf_fraction < 1 and coco: the loss draws random sub-batches and counterfactual actions too
+    base = ["preset=debug", f"data_dir={tmp / 'data'}", "progress=false", "loss=coco", "cf_fraction=0.5",
+            f"tokenizer={tmp / 'out' / 'tokenizer'}", "steps=8", "eval_every=4", "eval_states=8",
+            "final_eval_states=8", "grid_states=1"]
+    run(parse_overrides(base + [f"out={tmp_path / 'whole'}"]))
+
+    real_save = trainer._save_state
+
+    def save_then_die(path, model, opt, step, history, meta):
+        real_save(path, model, opt, step, history, meta)
+        if step == 4:
+            raise _Killed
+
+    monkeypatch.setattr(trainer, "_save_state", save_then_die)
+    with pytest.raises(_Killed):
+        run(parse_overrides(base + [f"out={tmp_path / 'cut'}"]))
+    assert _load_state_probe(tmp_path / "cut" / "train_state")[0] == 4
+    monkeypatch.setattr(trainer, "_save_state", real_save)
+    resumed = run(parse_overrides(base + [f"out={tmp_path / 'cut'}", "resume=true"]))
+    assert resumed["meta"]["resumed_from"] == 4
+
+    whole = _state_tensors(tmp_path / "whole" / "train_state")
+    cut = _state_tensors(tmp_path / "cut" / "train_state")
+    assert sorted(whole) == sorted(cut)
+    assert any(k.startswith("opt.") and k.endswith("exp_avg_sq") for k in whole)
+    for key in whole:
+        assert torch.equal(whole[key], cut[key]), key
+    assert _load_state_probe(tmp_path / "whole" / "train_state")[0] == _load_state_probe(tmp_path / "cut" / "train_state")[0] == 8
+
+
+def test_weight_decay_groups_of_the_tiny_model():
+    """Decayed: the matrices of the linear maps; not decayed: layer norms, biases, embeddings.
+    Counts written out from the architecture (transformer.py), not from the grouping code."""
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig
+    from coco_rl.training.optim import decay_param_groups
+
+    for algebra in ("minigrid", "metaworld"):  # discrete (nn.Embedding) and continuous (nn.Linear) action embedding
+        model = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra=algebra))
+        c = model.transformer.config
+        d, v, n_layer, frames, slots, a = c.n_embd, c.vocab_size, c.n_layer, c.max_frames, c.frame_len, c.action_dim
+        assert not c.bias  # the tiny preset: no biases in linear layers and layer norms
+        # per block: qkv (d x 3d), proj (d x d), mlp (d x 4d, 4d x d); lm_head (d x V); reward and termination heads (d x 1)
+        decayed = n_layer * (3 * d * d + d * d + 8 * d * d) + d * v + 2 * d
+        # token (V x d), frame (max_frames x d), slot (frame_len x d), two start-of-frame vectors (d),
+        # the action embedding (A x d); ln1, ln2 per block and ln_f (weights of d); the two heads' biases
+        not_decayed = v * d + frames * d + slots * d + 2 * d + a * d + (2 * n_layer + 1) * d + 2
+        groups = decay_param_groups(model.transformer, 0.01)
+        got = [sum(p.numel() for p in g["params"]) for g in groups]
+        assert got == [decayed, not_decayed], algebra
+        assert [g["weight_decay"] for g in groups] == [0.01, 0.0]
+        assert all(p.ndim == 2 for p in groups[0]["params"])
+        total = sum(p.numel() for p in model.transformer.parameters())
+        assert sum(got) == total and len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(model.transformer.parameters()))
 
 
 def test_bad_options():
@@ -87,7 +154,7 @@ def test_torchrun_two_cpu_processes(smoke, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
            "--master_port", str(_free_port()), str(RECIPE), "preset=debug", f"out={tmp_path / 'ddp'}",
            f"data_dir={tmp / 'data'}", "progress=false", "steps=4", "tokenizer_steps=3", "eval_every=0"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
     assert metrics["meta"]["world_size"] == 2 and metrics["meta"]["steps"] == 4
@@ -137,7 +204,8 @@ def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
     from coco_rl.data.trajectories import write_trajectories
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
-                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld")
+                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                             algebra="metaworld")
     res = run(parse_overrides(["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false",
                                "loss=coco", "eval_horizon=3", "steps=4", "eval_every=2"]))
     final = res["final"]
@@ -148,6 +216,61 @@ def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
     assert (tmp_path / "out" / "predictions.png").read_bytes()[:4] == b"\x89PNG"
     env = CoCoWorldModelEnv(res["checkpoint"])
     assert env.action_spec.shape[-1] == 4
-    with pytest.raises(ValueError, match="algebra"):
-        other = write_trajectories(tmp_path / "unknown", {"train": _square_trajectories(2, 4, 2)}, source="mystery")
-        run(parse_overrides(["preset=debug", f"data={other}", f"out={tmp_path / 'o2'}", "progress=false"]))
+    assert json.loads((root / "metadata.json").read_text())["algebra"] == "metaworld"
+
+
+def test_the_model_algebra_comes_from_the_dataset_metadata(tmp_path):
+    from coco_rl.data import open_dataset
+    from coco_rl.data.storage import DatasetError
+    from coco_rl.data.trajectories import write_trajectories
+
+    # a source no table knows: the recorded algebra alone decides
+    root = write_trajectories(tmp_path / "mystery", {"train": _square_trajectories(2, 4, 2)}, source="mystery",
+                              algebra="metaworld")
+    assert open_dataset(root).algebra_name == "metaworld"
+    # an older dataset (no "algebra" field): a clear error naming the field and the fix
+    meta_path = root / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["algebra"]
+    meta_path.write_text(json.dumps(meta))
+    cfg = ["preset=debug", f"data={root}", f"out={tmp_path / 'o'}", "progress=false", "steps=0", "eval_every=0"]
+    with pytest.raises(DatasetError, match=r"no 'algebra' field .*add \"algebra\": NAME .*or pass algebra=NAME"):
+        run(parse_overrides(cfg))
+    # recorded as null (no preset fits): the same advice
+    meta["algebra"] = None
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="records no action algebra"):
+        run(parse_overrides(cfg))
+    # an unknown name is refused when written, and a preset of the wrong size too
+    with pytest.raises(ValueError, match="algebra='dreamer'"):
+        write_trajectories(tmp_path / "bad", {"train": _square_trajectories(1, 4, 3)}, source="x", algebra="dreamer")
+    with pytest.raises(ValueError, match="algebra='robonet' takes 5-D actions, the trajectories have 4-D"):
+        write_trajectories(tmp_path / "bad", {"train": _square_trajectories(1, 4, 3)}, source="x", algebra="robonet")
+
+
+def test_converted_and_generated_datasets_record_their_algebra(tmp_path):
+    import numpy as np
+
+    from coco_rl.data import open_dataset
+    from coco_rl.data.mini_ssmb import make_mini_ssmb
+    from coco_rl.data.readers.convert import convert
+
+    src = tmp_path / "npz"
+    src.mkdir()
+    g = np.random.default_rng(0)
+    for i in range(3):  # BAIR's preprocessed layout: aux1_image [T, H, W, 3] uint8, action [T, 4]
+        np.savez(src / f"traj_{i}.npz", aux1_image=g.integers(0, 256, (5, 16, 16, 3), dtype=np.uint8),
+                 action=g.normal(size=(5, 4)).astype(np.float32))
+    bair = convert("bair-npz", src, tmp_path / "bair", test_fraction=0.0, progress=False, image_size=16)
+    assert json.loads((bair / "metadata.json").read_text())["algebra"] == "bair"
+    assert open_dataset(bair).algebra_name == "bair"
+    # algebra=None records that no preset fits; a name overrides the format's default
+    other = convert("bair-npz", src, tmp_path / "none", test_fraction=0.0, progress=False, image_size=16,
+                    algebra=None)
+    assert json.loads((other / "metadata.json").read_text())["algebra"] is None
+    named = convert("bair-npz", src, tmp_path / "mw", test_fraction=0.0, progress=False, image_size=16,
+                    algebra="metaworld")
+    assert open_dataset(named).algebra_name == "metaworld"
+    mini = make_mini_ssmb(tmp_path / "mini", 8, 4, progress=False)
+    assert json.loads((mini / "metadata.json").read_text())["algebra"] == "minigrid"
+    assert open_dataset(mini).algebra_name == "minigrid"

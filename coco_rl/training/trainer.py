@@ -1,19 +1,23 @@
 """The main job: Mini-SSMB (or a trajectory dataset) -> tokenizer -> world model (baseline / MSC2 / ASC2 / CoCo) ->
 controllability evaluation, with resumable state and multi-process data parallelism.
 
-Phases, each skipped when its output already exists in ``cfg.out``:
+:func:`run` prepares the data (generates Mini-SSMB if absent, or opens a trajectory dataset
+given by path: MetaWorld collections, converted BAIR / RoboNet / VP2 files; the model's
+action algebra is the one the dataset's metadata records), builds the model, then chains
+four phases, each a function:
 
-1. generate Mini-SSMB if absent (``cfg.data``), or open a trajectory dataset
-   (MetaWorld collections, converted BAIR / RoboNet / VP2 files) given by path;
-2. train the tokenizer (``<out>/tokenizer``);
-3. tokenize the training stream (and its mirror) once, into a TorchRL replay buffer
-   sampling ``[B, T]`` clips with ``SliceSampler``;
-4. train the transformer with the chosen loss, evaluating ARC / DE (branch form on
-   Mini-SSMB, delta form on trajectories) every
-   ``eval_every`` steps and saving ``<out>/train_state`` atomically (``resume=true``);
-5. final evaluation, checkpoint ``<out>/checkpoint`` (loadable by ``CoCoWorldModelEnv``),
-   ``metrics.json``, CSV scalars through TorchRL's ``CSVLogger``, ``curves.png`` and
-   ``predictions.png``.
+1. :func:`fit_tokenizer` -> a frozen tokenizer (from ``init``, ``tokenizer=``, reused from
+   ``<out>/tokenizer``, or trained and saved there);
+2. :func:`tokenize_stream` -> the training stream (and its mirror) as tokens, sampled as
+   ``[B, T]`` clips by a TorchRL replay buffer (``SliceSampler``);
+3. :func:`fit_world_model` -> the transformer trained with the chosen loss, evaluating ARC /
+   DE (branch form on Mini-SSMB, delta form on trajectories) every ``eval_every`` steps and
+   saving ``<out>/train_state`` atomically (``resume=true`` continues from it and ends with
+   the weights and optimiser state of the uninterrupted run: every step reseeds the global
+   RNG from ``(seed, rank, step)``, see :func:`step_seed`);
+4. :func:`finalise` -> final evaluation, ``<out>/checkpoint`` (loadable by
+   ``CoCoWorldModelEnv``), ``metrics.json``, CSV scalars through TorchRL's ``CSVLogger``,
+   ``curves.png`` and ``predictions.png``.
 
 Under ``torchrun`` every process samples its own batches (seed + rank) and gradients are
 averaged with ``torch.distributed.all_reduce`` (gloo on CPU, nccl on GPU); rank 0 writes.
@@ -21,6 +25,7 @@ averaged with ``torch.distributed.all_reduce`` (gloo on CPU, nccl on GPU); rank 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -42,9 +47,10 @@ from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_che
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
 from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_curves, save_prediction_grid, spread_indices
+from .optim import decay_param_groups
 from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
 
-__all__ = ["run", "Distributed"]
+__all__ = ["run", "Distributed", "fit_tokenizer", "tokenize_stream", "fit_world_model", "finalise", "step_seed"]
 
 
 class Distributed:
@@ -105,10 +111,6 @@ def prepare_data(cfg: TrainConfig, ddp: Distributed) -> Path:
     return root
 
 
-# algebra of each trajectory source (``write_trajectories(source=...)``)
-SOURCE_ALGEBRA = {"metaworld": "metaworld", "bair": "bair", "bair-npz": "bair", "robonet": "robonet"}
-
-
 class _Data:
     """The train / test splits and how to evaluate on them."""
 
@@ -117,17 +119,17 @@ class _Data:
         self.test = open_dataset(root, "test", fallback="train")
         self.branches = isinstance(self.train, MiniSSMB)
         self.horizon = cfg.eval_horizon or cfg.horizon  # rollout steps of the delta-form evaluation
+        # the dataset's metadata names its action algebra; ``algebra=`` overrides it where a
+        # dataset may hold several (trajectories), never for Mini-SSMB's fixed MiniGrid actions
+        self.algebra = self.train.algebra_name if self.branches or cfg.algebra == "auto" else cfg.algebra
+        if self.branches and cfg.algebra not in ("auto", self.algebra):
+            raise ValueError(f"algebra={cfg.algebra!r}: {root} is a Mini-SSMB, its actions are {self.algebra!r}")
         if self.branches:
-            self.algebra = "minigrid"
             self.columns = TABLE_COLUMNS
             self.name = "Mini-SSMB test split"
         else:
-            source = self.train.source
-            self.algebra = cfg.algebra if cfg.algebra != "auto" else SOURCE_ALGEBRA.get(source)
-            if self.algebra is None:
-                raise ValueError(f"data={cfg.data}: no action algebra known for source {source!r}; pass algebra=NAME")
             self.columns = TRAJECTORY_COLUMNS
-            self.name = f"{source} {self.test.split} split, delta form, K={self.horizon}"
+            self.name = f"{self.train.source} {self.test.split} split, delta form, K={self.horizon}"
 
     def evaluate(self, model, n: int, progress: bool) -> dict:
         if self.branches:
@@ -141,7 +143,23 @@ class _Data:
         return save_rollout_grid(model, self.test, clips[spread_indices(len(clips), rows)], path)
 
 
-# ------------------------------------------------------------------ tokenizer
+def step_seed(seed: int, rank: int, step: int) -> int:
+    """The seed of the global RNG at world-model step ``step`` of process ``rank``.
+
+    Everything random in a step (the replay buffer's ``SliceSampler``, the loss's
+    counterfactual actions, dropout) draws from the global generator, reseeded from
+    ``(seed, rank, step)`` alone: a resumed run draws what the uninterrupted one drew, with
+    no RNG state to save, whatever an evaluation consumed in between.
+
+    Examples:
+        >>> step_seed(0, 0, 5) == step_seed(0, 0, 5), step_seed(0, 0, 5) == step_seed(0, 1, 5)
+        (True, False)
+    """
+    digest = hashlib.blake2b(f"{seed}/{rank}/{step}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") >> 1  # torch.manual_seed takes < 2**63 without wrapping
+
+
+# ------------------------------------------------------------------ phase 1: tokenizer
 def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, ddp: Distributed, logger) -> dict:
     tok = model.tokenizer.train()
     loss_fn = TokenizerLoss(tok)
@@ -169,10 +187,49 @@ def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, dd
     return {"tokenizer_steps": cfg.tokenizer_steps, "tokenizer_seconds": time.perf_counter() - start}
 
 
-# -------------------------------------------------------------- world model
+def build_model(cfg: TrainConfig, data: _Data, ddp: Distributed) -> tuple[CoCoWorldModel, dict]:
+    """The world model of ``cfg`` for ``data``'s algebra, warm-started from ``cfg.init`` when given."""
+    wm_cfg = WorldModelConfig.preset(cfg.size, algebra=data.algebra, context_frames=cfg.context_frames,
+                                     horizon=max(cfg.horizon, 1))
+    model = CoCoWorldModel(wm_cfg, device=ddp.device)
+    meta = {}
+    if cfg.init:
+        init = load_checkpoint(cfg.init)
+        if init.config != model.config:
+            raise ValueError(f"init={cfg.init}: its world-model config {init.config} differs from this run's {model.config}")
+        model.load_state_dict(init.state_dict())
+        meta["init"] = cfg.init
+    return model, meta
+
+
+def fit_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, ddp: Distributed, logger) -> dict:
+    """Phase 1: a trained, frozen ``model.tokenizer``: from ``init``, from ``cfg.tokenizer``,
+    reused from ``<out>/tokenizer``, or trained (and saved there). Returns its metadata."""
+    tok_path = Path(cfg.out) / "tokenizer"
+    meta: dict = {}
+    if cfg.init:
+        meta["tokenizer"] = f"from init {cfg.init}"
+    elif cfg.tokenizer:
+        model.tokenizer.load_state_dict(load_checkpoint(cfg.tokenizer).tokenizer.state_dict())
+        meta["tokenizer"] = f"loaded from {cfg.tokenizer}"
+    elif (tok_path / "config.json").exists():
+        model.tokenizer.load_state_dict(load_checkpoint(tok_path).tokenizer.state_dict())
+        meta["tokenizer"] = "reused"
+    else:
+        meta.update(train_tokenizer(cfg, model, data.train, ddp, logger))
+        if ddp.main:
+            save_checkpoint(model, tok_path, training={"phase": "tokenizer", **meta})
+    ddp.barrier()
+    for p in model.tokenizer.parameters():
+        p.requires_grad_(False)
+    model.tokenizer.eval()
+    return meta
+
+
+# ------------------------------------------------------------------ phase 2: token stream
 @torch.no_grad()
 def tokenize_stream(model: CoCoWorldModel, ds: MiniSSMB, device, progress: bool, batch: int = 512) -> TensorDict:
-    """The factual stream with tokens of every frame and of its width-flipped mirror."""
+    """Phase 2: the factual stream with tokens of every frame and of its width-flipped mirror."""
     n = len(ds)
     keys = {"tokens": "pixels", ("next", "tokens"): ("next", "pixels")}
     out = {k: torch.empty(n, model.tokens_per_frame, dtype=torch.long) for k in keys}
@@ -190,11 +247,12 @@ def tokenize_stream(model: CoCoWorldModel, ds: MiniSSMB, device, progress: bool,
     return td
 
 
+# ------------------------------------------------------------------ phase 3: world model
 def _save_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer, step: int, history: list, meta: dict) -> None:
     with atomic_directory(path, overwrite=True) as tmp:
         save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
         sd = opt.state_dict()
-        tensors = {"rng": torch.get_rng_state()}
+        tensors = {}
         for idx, state in sd["state"].items():
             for name, value in state.items():
                 tensors[f"opt.{idx}.{name}"] = value.detach().contiguous().cpu() if torch.is_tensor(value) else torch.tensor(value)
@@ -214,64 +272,30 @@ def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -
         if key.startswith("opt."):
             _, idx, name = key.split(".", 2)
             per_param.setdefault(int(idx), {})[name] = value
+    saved = [len(g["params"]) for g in state["param_groups"]]
+    wanted = [len(g["params"]) for g in opt.param_groups]
+    if saved != wanted:
+        raise ValueError(f"{path}: its optimiser has parameter groups of sizes {saved}, this run's has {wanted} "
+                         "(written by a trainer without the no-weight-decay group?); resume=false or delete it")
     opt.load_state_dict({"state": per_param, "param_groups": state["param_groups"]})
-    torch.set_rng_state(tensors["rng"])
     return state["step"], state["history"], state.get("meta", {})
 
 
-def run(cfg: TrainConfig) -> dict:
-    """Run the main job; returns the final metrics (also written to ``<out>/metrics.json``)."""
-    t_start = time.perf_counter()
-    ddp = Distributed(cfg.device)
-    torch.manual_seed(cfg.seed)
-    out = Path(cfg.out)
-    if ddp.main:
-        out.mkdir(parents=True, exist_ok=True)
-    root = prepare_data(cfg, ddp)
-    data = _Data(cfg, root)
-    train = data.train
-    logger = CSVLogger(exp_name="logs", log_dir=str(out)) if ddp.main else None
-    wm_cfg = WorldModelConfig.preset(cfg.size, algebra=data.algebra, context_frames=cfg.context_frames, horizon=max(cfg.horizon, 1))
-    model = CoCoWorldModel(wm_cfg, device=ddp.device)
-    meta: dict = {"config": asdict(cfg), "dataset": str(root), "world_size": ddp.world}
-
-    # ---- tokenizer (reused when already trained in this output folder)
-    tok_path = out / "tokenizer"
-    if cfg.init:
-        init = load_checkpoint(cfg.init)
-        if init.config != model.config:
-            raise ValueError(f"init={cfg.init}: its world-model config {init.config} differs from this run's {model.config}")
-        model.load_state_dict(init.state_dict())
-        meta["init"] = cfg.init
-        meta["tokenizer"] = f"from init {cfg.init}"
-    elif cfg.tokenizer:
-        model.tokenizer.load_state_dict(load_checkpoint(cfg.tokenizer).tokenizer.state_dict())
-        meta["tokenizer"] = f"loaded from {cfg.tokenizer}"
-    elif (tok_path / "config.json").exists():
-        model.tokenizer.load_state_dict(load_checkpoint(tok_path).tokenizer.state_dict())
-        meta["tokenizer"] = "reused"
-    else:
-        meta.update(train_tokenizer(cfg, model, train, ddp, logger))
-        if ddp.main:
-            save_checkpoint(model, tok_path, training={"phase": "tokenizer", **meta})
-    ddp.barrier()
-    for p in model.tokenizer.parameters():
-        p.requires_grad_(False)
-    model.tokenizer.eval()
-
-    # ---- data stream and loss
-    stream = tokenize_stream(model, train, ddp.device, cfg.progress and ddp.main)
+def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream: TensorDict, ddp: Distributed,
+                    logger, meta: dict) -> dict:
+    """Phase 3: ``cfg.steps`` optimisation steps of ``model.transformer`` on clips of ``stream``,
+    evaluating every ``eval_every`` steps and saving ``<out>/train_state`` (resumed from when
+    ``cfg.resume``). Returns ``{"history", "train_seconds"}`` and ``"resumed_from"`` on a resume."""
     slice_len = cfg.context_frames - 1 + cfg.horizon
     rb = slice_replay_buffer(stream, cfg.batch, slice_len)
     loss_fn = make_loss(cfg.loss, model, cfg.horizon, **_loss_kwargs(cfg))
     params = [p for p in model.transformer.parameters()]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95))
-    state_path = out / "train_state"
-    start, history = 0, []
+    opt = torch.optim.AdamW(decay_param_groups(model.transformer, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
+    state_path = Path(cfg.out) / "train_state"
+    start, history, info = 0, [], {}
     if cfg.resume and (state_path / "state.json").exists():
         start, history, _ = _load_state(state_path, model, opt)
-        meta["resumed_from"] = start
-    torch.manual_seed(cfg.seed * 7919 + ddp.rank + start)  # per-rank batches, fresh after a resume
+        info["resumed_from"] = start
 
     def evaluate(step):
         table = data.evaluate(model, cfg.eval_states, progress=False)
@@ -287,6 +311,7 @@ def run(cfg: TrainConfig) -> dict:
         if ddp.main and cfg.eval_every > 0 and step % cfg.eval_every == 0 and not any(h["step"] == step for h in history):
             evaluate(step)
             model.train()
+        torch.manual_seed(step_seed(cfg.seed, ddp.rank, step))  # per-rank batches, the same after a resume
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg.steps, cfg.lr, cfg.warmup)
         batch = rb.sample().to(ddp.device)
@@ -305,26 +330,57 @@ def run(cfg: TrainConfig) -> dict:
                 logger.log_scalar(f"train/{k}", v, step=step)
         if ddp.main and cfg.eval_every > 0 and (step + 1) % cfg.eval_every == 0:
             _save_state(state_path, model, opt, step + 1, history, meta)
-    train_seconds = time.perf_counter() - t_train
-
-    result = {}
+    info["train_seconds"] = time.perf_counter() - t_train
     if ddp.main:
         _save_state(state_path, model, opt, cfg.steps, history, meta)
-        final = data.evaluate(model, cfg.final_eval_states, progress=cfg.progress)
-        if not history or history[-1]["step"] != cfg.steps:
-            history.append({"step": cfg.steps, **{k: final[k] for k in data.columns}})
-        for k in data.columns:
-            logger.log_scalar(f"final/{k}", final[k], step=cfg.steps)
-        meta.update(train_seconds=train_seconds, total_seconds=time.perf_counter() - t_start,
-                    steps=cfg.steps, loss=cfg.loss, dataset_stats=train.stats)
-        ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
-        save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on the {data.name}")
-        data.save_grid(model, cfg.grid_states, out / "predictions.png")
-        result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt),
-                  "columns": list(data.columns), "evaluated_on": data.name}
-        tmp = out / ".metrics.json.tmp"
-        tmp.write_text(json.dumps(result, indent=2, default=float))
-        os.replace(tmp, out / "metrics.json")
+    info["history"] = history
+    return info
+
+
+# ------------------------------------------------------------------ phase 4: finalise
+def finalise(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, history: list, meta: dict, logger) -> dict:
+    """Phase 4 (rank 0): the final evaluation, ``<out>/checkpoint``, the plots and
+    ``<out>/metrics.json``; returns what ``metrics.json`` holds."""
+    out = Path(cfg.out)
+    final = data.evaluate(model, cfg.final_eval_states, progress=cfg.progress)
+    if not history or history[-1]["step"] != cfg.steps:
+        history.append({"step": cfg.steps, **{k: final[k] for k in data.columns}})
+    for k in data.columns:
+        logger.log_scalar(f"final/{k}", final[k], step=cfg.steps)
+    ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
+    save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on the {data.name}")
+    data.save_grid(model, cfg.grid_states, out / "predictions.png")
+    result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt),
+              "columns": list(data.columns), "evaluated_on": data.name}
+    tmp = out / ".metrics.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2, default=float))
+    os.replace(tmp, out / "metrics.json")
+    return result
+
+
+def run(cfg: TrainConfig) -> dict:
+    """Run the main job; returns the final metrics (also written to ``<out>/metrics.json``)."""
+    t_start = time.perf_counter()
+    ddp = Distributed(cfg.device)
+    torch.manual_seed(cfg.seed)  # the model's initial weights
+    out = Path(cfg.out)
+    if ddp.main:
+        out.mkdir(parents=True, exist_ok=True)
+    root = prepare_data(cfg, ddp)
+    data = _Data(cfg, root)
+    logger = CSVLogger(exp_name="logs", log_dir=str(out)) if ddp.main else None
+    model, meta = build_model(cfg, data, ddp)
+    meta = {"config": asdict(cfg), "dataset": str(root), "world_size": ddp.world, **meta}
+    meta.update(fit_tokenizer(cfg, model, data, ddp, logger))
+    stream = tokenize_stream(model, data.train, ddp.device, cfg.progress and ddp.main)
+    fit = fit_world_model(cfg, model, data, stream, ddp, logger, meta)
+    if "resumed_from" in fit:
+        meta["resumed_from"] = fit["resumed_from"]
+    result = {}
+    if ddp.main:
+        meta.update(train_seconds=fit["train_seconds"], total_seconds=time.perf_counter() - t_start,
+                    steps=cfg.steps, loss=cfg.loss, dataset_stats=data.train.stats)
+        result = finalise(cfg, model, data, fit["history"], meta, logger)
     ddp.barrier()
     ddp.close()
     return result
