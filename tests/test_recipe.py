@@ -57,6 +57,11 @@ def test_resume_continues_from_saved_state(smoke, tmp_path):
     assert [h["step"] for h in second["history"]] == [0, 6, 12]
 
 
+def _load_state_probe(path):
+    state = json.loads((path / "state.json").read_text())
+    return state["step"], state["history"], state["meta"]
+
+
 class _Killed(Exception):
     pass
 
