@@ -17,6 +17,9 @@ from typing import Sequence
 
 import torch
 
+from .frames import to_uint8
+from .io import atomic_file
+
 __all__ = ["save_frame_grid", "save_figure"]
 
 
@@ -41,9 +44,7 @@ def save_frame_grid(
     if frames.ndim != 5 or frames.shape[2] != 3:
         raise ValueError(f"frames must be [rows, cols, 3, H, W], got {tuple(frames.shape)}")
     rows, cols = frames.shape[:2]
-    if frames.dtype != torch.uint8:
-        frames = (frames.detach().float().clamp(0, 1) * 255).round().to(torch.uint8)
-    images = frames.permute(0, 1, 3, 4, 2).cpu().numpy()
+    images = to_uint8(frames).permute(0, 1, 3, 4, 2).cpu().numpy()
     plt = _pyplot()
     fig, axes = plt.subplots(rows, cols, figsize=(cols * scale, rows * scale), squeeze=False)
     for r in range(rows):
@@ -67,9 +68,9 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
     top = 1.0 - 0.35 / fig.get_figheight() if fig._suptitle is not None else 1.0
     fig.tight_layout(rect=(0, 0, 1, top))
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=dpi)
-    _pyplot().close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_file(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        _pyplot().close(fig)
     return path

@@ -15,17 +15,11 @@ import pytest
 import torch
 
 from coco_rl.metrics import fvd as fvd_mod
+from coco_rl.metrics import i3d as i3d_mod
 from coco_rl.metrics import lpips as lpips_mod
-from coco_rl.metrics.fvd import (
-    I3DFeatures,
-    InceptionI3d,
-    feature_statistics,
-    frechet_distance,
-    fvd,
-    i3d_state_dict_from_flax,
-    load_i3d_state_dict,
-    read_numpy_pickle,
-)
+from coco_rl.metrics.fvd import feature_statistics, frechet_distance, fvd
+from coco_rl.metrics.i3d import I3DFeatures, InceptionI3d, i3d_state_dict_from_flax, load_i3d_state_dict
+from coco_rl.metrics.safe_weights import read_numpy_pickle
 from coco_rl.metrics.lpips import LPIPS, alexnet_features, load_lpips_heads, lpips, vgg16_features
 from coco_rl.metrics.video import aggregate_samples
 
@@ -395,11 +389,11 @@ def test_restricted_unpickler_refuses_code_and_objects():
 
 def test_same_padding_rule():
     # TF/Flax SAME: out = ceil(n / s); the smaller half of the padding goes in front
-    assert fvd_mod._same_pads([224], [7], [2]) == [2, 3]
-    assert fvd_mod._same_pads([16], [7], [2]) == [2, 3]
-    assert fvd_mod._same_pads([112], [3], [2]) == [0, 1]
-    assert fvd_mod._same_pads([7], [3], [1]) == [1, 1]
-    assert fvd_mod._same_pads([4, 5], [2, 2], [2, 2]) == [0, 1, 0, 0]  # F.pad order: last dim first
+    assert i3d_mod._same_pads([224], [7], [2]) == [2, 3]
+    assert i3d_mod._same_pads([16], [7], [2]) == [2, 3]
+    assert i3d_mod._same_pads([112], [3], [2]) == [0, 1]
+    assert i3d_mod._same_pads([7], [3], [1]) == [1, 1]
+    assert i3d_mod._same_pads([4, 5], [2, 2], [2, 2]) == [0, 1, 0, 0]  # F.pad order: last dim first
 
 
 def test_i3d_endpoint_shapes_random_weights():

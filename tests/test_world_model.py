@@ -119,7 +119,7 @@ def test_checkpoint_errors(tmp_path, model):
     meta["model"]["transformer"]["n_layer"] = 4
     meta["model"]["transformer"]["n_embd"] = 64
     config.write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="has shape"):
+    with pytest.raises(CheckpointError, match=r"wrong shapes: transformer\.sof_context: expected \(64,\), got \(128,\)"):
         load_checkpoint(path)
     meta["model"]["colour"] = "red"
     config.write_text(json.dumps(meta))

@@ -59,8 +59,9 @@ from tqdm.auto import tqdm
 
 from ..actions import MINIGRID
 from ..envs.minigrid import MINIGRID_ACTIONS, CoCoMiniGridEnv, forward_blocked, next_state, render_state
+from ..io import atomic_directory, write_json
 from .policies import make_policy
-from .storage import atomic_directory, file_manifest, open_split, read_metadata, slice_replay_buffer
+from .storage import file_manifest, open_split, read_metadata, slice_replay_buffer
 
 __all__ = ["MiniSSMBConfig", "make_mini_ssmb", "MiniSSMB", "FORMAT", "FORMAT_VERSION", "main"]
 
@@ -318,7 +319,7 @@ def make_mini_ssmb(
             "splits": splits,
             "files": file_manifest(tmp),
         }
-        (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+        write_json(tmp / "metadata.json", meta, sort_keys=True)
     if progress:
         elapsed = time.perf_counter() - start
         print(f"Mini-SSMB: {cfg.n_train + cfg.n_test} states in {elapsed:.1f}s -> {root}")

@@ -2,29 +2,26 @@
 
 Every dataset the library writes (Mini-SSMB, later MetaWorld trajectories) is a folder
 holding a TensorDict memmap plus ``metadata.json``. The folder is built under a
-temporary name next to its target and renamed only when complete, so an interrupted
-run never leaves something that looks like a dataset. Loading checks the metadata, the
+temporary name next to its target and renamed only when complete
+(:func:`coco_rl.io.atomic_directory`), so an interrupted run never leaves something that
+looks like a dataset. Loading checks the metadata, the
 size and (by default) the SHA-256 of every file before mapping it, and never unpickles
 (``allow_pickle=False``).
 """
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
-import json
 import os
-import shutil
 from pathlib import Path
-from typing import Iterator
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
+from ..io import read_json, sha256_file
+
 __all__ = [
     "DatasetError",
-    "atomic_directory",
     "file_manifest",
     "verify_manifest",
     "load_metadata",
@@ -39,43 +36,6 @@ class DatasetError(RuntimeError):
     """A dataset on disk is missing, partial or corrupt; the message names the file."""
 
 
-@contextlib.contextmanager
-def atomic_directory(target: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a fresh temporary folder that becomes ``target`` on success.
-
-    On an exception the temporary folder is removed and ``target`` is untouched.
-    """
-    target = Path(target)
-    if target.exists() and not overwrite:
-        raise FileExistsError(f"{target} already exists; pass overwrite=True to replace it")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if target.exists():
-        # move the old copy aside first so the swap leaves either the old or the new one
-        old = target.parent / f".{target.name}.old-{os.getpid()}"
-        os.replace(target, old)
-        os.replace(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, target)
-
-
-def _sha256(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 def file_manifest(root: str | os.PathLike, exclude: tuple[str, ...] = ("metadata.json",)) -> dict:
     """``{relative path: {"bytes": n, "sha256": hex}}`` for every file under ``root``."""
     root = Path(root)
@@ -84,7 +44,7 @@ def file_manifest(root: str | os.PathLike, exclude: tuple[str, ...] = ("metadata
         rel = path.relative_to(root).as_posix()
         if rel in exclude:
             continue
-        out[rel] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+        out[rel] = {"bytes": path.stat().st_size, "sha256": sha256_file(path)}
     return out
 
 
@@ -101,7 +61,7 @@ def verify_manifest(root: str | os.PathLike, manifest: dict, checksums: bool = T
                 f"dataset file {path} has {size} bytes, the metadata records {info['bytes']}: "
                 "partial or truncated; regenerate the dataset"
             )
-        if checksums and _sha256(path) != info["sha256"]:
+        if checksums and sha256_file(path) != info["sha256"]:
             raise DatasetError(f"dataset file {path} fails its SHA-256 check: corrupt; regenerate the dataset")
 
 
@@ -115,10 +75,7 @@ def load_metadata(root: str | os.PathLike) -> dict:
         if leftovers:
             hint = f" (an interrupted generation left {leftovers[0]}; delete it and regenerate)"
         raise DatasetError(f"no dataset at {root}: {meta_path} not found{hint}")
-    try:
-        return json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{meta_path} is not valid JSON ({err}): corrupt metadata") from None
+    return read_json(meta_path, error=DatasetError)
 
 
 def read_metadata(root: str | os.PathLike, expected_format: str, version: int) -> dict:

@@ -38,7 +38,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -48,7 +47,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
 
-from .storage import atomic_directory, file_manifest, open_split, slice_replay_buffer
+from ..io import atomic_directory, write_json
+from .storage import file_manifest, open_split, slice_replay_buffer
 
 __all__ = ["make_trajectory", "validate_trajectory", "write_trajectories", "TrajectoryDataset", "FORMAT"]
 
@@ -202,7 +202,7 @@ def write_trajectories(
             "splits": stats,
             "files": file_manifest(tmp),
         }
-        (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
+        write_json(tmp / "metadata.json", meta, sort_keys=True, default=str)
     return root
 
 

@@ -9,7 +9,8 @@ from .controllability import (
     drift_energy_sums,
     evaluate_controllability,
 )
-from .fvd import I3DFeatures, InceptionI3d, feature_statistics, frechet_distance
+from .fvd import feature_statistics, frechet_distance
+from .i3d import I3DFeatures, InceptionI3d
 from .lpips import LPIPS
 from .video import aggregate_samples
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..frames import to_float
+
 __all__ = ["psnr", "ssim", "gaussian_window", "aggregate_samples"]
 
 
@@ -27,15 +29,7 @@ def _prep(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
         raise ValueError(f"frames must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
     if x.ndim < 3:
         raise ValueError(f"frames must be [..., C, H, W], got shape {tuple(x.shape)}")
-
-    def f(t):
-        if t.dtype == torch.uint8:
-            return t.to(torch.float64) / 255.0
-        if not t.is_floating_point():
-            raise ValueError(f"frames must be uint8 or float in [0, 1], got {t.dtype}")
-        return t.to(torch.float64)
-
-    return f(x), f(y)
+    return to_float(x, torch.float64), to_float(y, torch.float64)
 
 
 def psnr(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:

@@ -23,8 +23,6 @@ Examples:
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -33,7 +31,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from ..data.storage import atomic_directory
+from ..io import atomic_directory, check_state_dict, read_json, sha256_file, write_json
 from .world_model import CoCoWorldModel, WorldModelConfig
 
 __all__ = ["save_checkpoint", "load_checkpoint", "read_checkpoint_config", "CheckpointError", "FORMAT_VERSION"]
@@ -46,14 +44,6 @@ CONFIG = "config.json"
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, truncated, tampered with or does not match its config."""
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 22):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_checkpoint(
@@ -69,9 +59,9 @@ def save_checkpoint(
             "format_version": FORMAT_VERSION,
             "model": model.config.to_dict(),
             "training": training or {},
-            "weights_sha256": _sha256(tmp / WEIGHTS),
+            "weights_sha256": sha256_file(tmp / WEIGHTS),
         }
-        (tmp / CONFIG).write_text(json.dumps(meta, indent=2, sort_keys=True))
+        write_json(tmp / CONFIG, meta, sort_keys=True)
     return path
 
 
@@ -83,12 +73,7 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
     if not path.is_dir():
         raise CheckpointError(f"{path} is a file; a checkpoint is a folder with {WEIGHTS} and {CONFIG}")
     cfg_path = path / CONFIG
-    if not cfg_path.is_file():
-        raise CheckpointError(f"checkpoint config missing: {cfg_path}")
-    try:
-        meta = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{cfg_path} is not valid JSON ({err})") from None
+    meta = read_json(cfg_path, error=CheckpointError, what="checkpoint config")
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{cfg_path} is not a coco_rl world-model config (format {meta.get('format') if isinstance(meta, dict) else None!r})")
     if meta.get("format_version") != FORMAT_VERSION:
@@ -103,7 +88,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str | Non
     weights = path / WEIGHTS
     if not weights.is_file():
         raise CheckpointError(f"checkpoint weights missing: {weights}")
-    digest = _sha256(weights)
+    digest = sha256_file(weights)
     if digest != meta.get("weights_sha256"):
         raise CheckpointError(f"{weights} fails its SHA-256 check (truncated or altered); the config records {meta.get('weights_sha256')}")
     try:
@@ -115,19 +100,7 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str | Non
     except (SafetensorError, OSError) as err:
         raise CheckpointError(f"{weights} is not a readable safetensors file: {err}") from None
     model = CoCoWorldModel(config)
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{weights} does not match its config: missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
-            f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}"
-        )
-    for name, tensor in expected.items():
-        if state[name].shape != tensor.shape:
-            raise CheckpointError(
-                f"{weights}: tensor {name} has shape {tuple(state[name].shape)}, the config needs {tuple(tensor.shape)}"
-            )
+    check_state_dict(state, model.state_dict(), str(weights), target="its config", error=CheckpointError)
     model.load_state_dict(state)
     model.training_metadata = meta.get("training", {})
     if device is not None:

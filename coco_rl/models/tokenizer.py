@@ -31,6 +31,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 from einops import rearrange
 
+from ..frames import to_float, to_uint8
+
+# the objectives import the conversion from here; the one definition is coco_rl.frames
+frames_to_float = to_float
+
 __all__ = ["TokenizerConfig", "FSQ", "VideoTokenizer", "frames_to_float"]
 
 
@@ -78,15 +83,6 @@ class TokenizerConfig:
         for level in self.levels:
             out *= level
         return out
-
-
-def frames_to_float(pixels: torch.Tensor) -> torch.Tensor:
-    """uint8 frames -> float in [0, 1]; float frames are checked to be in range."""
-    if pixels.dtype == torch.uint8:
-        return pixels.float() / 255.0
-    if not pixels.is_floating_point():
-        raise ValueError(f"frames must be uint8 or float in [0, 1], got dtype {pixels.dtype}")
-    return pixels
 
 
 class FSQ(nn.Module):
@@ -193,7 +189,7 @@ class VideoTokenizer(nn.Module):
     def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Training pass on ``[B, 3, H, W]``: ``(reconstruction, tokens [B, h*w])``."""
         self._check(pixels)
-        q = self.quantized_latents(frames_to_float(pixels).to(self._dtype))
+        q = self.quantized_latents(to_float(pixels, self._dtype))
         return self._decode_codes(q), self.fsq.codes_to_indices(q).flatten(1)
 
     @torch.no_grad()
@@ -201,7 +197,7 @@ class VideoTokenizer(nn.Module):
         """Frames ``[..., 3, H, W]`` (uint8 or float in [0, 1]) -> tokens ``[..., h*w]`` int64."""
         self._check(pixels)
         lead = pixels.shape[:-3]
-        flat = frames_to_float(pixels.reshape(-1, *pixels.shape[-3:])).to(self._dtype)
+        flat = to_float(pixels.reshape(-1, *pixels.shape[-3:]), self._dtype)
         q = self.quantized_latents(flat)
         return self.fsq.codes_to_indices(q).reshape(*lead, -1)
 
@@ -217,9 +213,7 @@ class VideoTokenizer(nn.Module):
         out = self._decode_codes(q).clamp(0, 1)
         return out.reshape(*lead, *out.shape[-3:])
 
-    @staticmethod
-    def to_uint8(frames: torch.Tensor) -> torch.Tensor:
-        return (frames.clamp(0, 1) * 255).round().to(torch.uint8)
+    to_uint8 = staticmethod(to_uint8)  # kept for callers of VideoTokenizer.to_uint8: coco_rl.frames.to_uint8
 
     def codebook_usage(self, tokens: torch.Tensor) -> dict:
         """Share of the codebook used and the code perplexity over a batch of tokens."""

@@ -19,8 +19,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +27,7 @@ from typing import Sequence
 
 from ..data import MiniSSMB, open_dataset
 from ..data.storage import DatasetError
+from ..io import write_json
 from ..models import load_checkpoint
 from .config import apply_overrides, split_pairs
 from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_prediction_grid, spread_indices
@@ -123,7 +122,8 @@ def _lpips(cfg: EvalConfig, notes: list):
 def _fvd(cfg: EvalConfig, notes: list, frames: int):
     if cfg.fvd == "false":
         return None
-    from ..metrics.fvd import I3D_MIN_FRAMES, I3DFeatures, fvd
+    from ..metrics.fvd import fvd
+    from ..metrics.i3d import I3D_MIN_FRAMES, I3DFeatures
 
     if frames < I3D_MIN_FRAMES:
         msg = (f"FVD needs videos of at least {I3D_MIN_FRAMES} frames (16 by convention); context + horizon "
@@ -174,7 +174,5 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     result = {"metrics": table, "columns": list(columns), "notes": notes, "config": asdict(cfg),
               "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,
               "grid": str(grid)}
-    tmp = out / ".metrics.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2, default=float))
-    os.replace(tmp, out / "metrics.json")
+    write_json(out / "metrics.json", result, default=float)
     return result

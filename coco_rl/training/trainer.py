@@ -37,7 +37,8 @@ from tqdm.auto import tqdm
 
 from ..data import MiniSSMB, make_mini_ssmb, open_dataset
 from ..data.mini_ssmb import MiniSSMBConfig
-from ..data.storage import atomic_directory, slice_replay_buffer
+from ..data.storage import slice_replay_buffer
+from ..io import atomic_directory
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
