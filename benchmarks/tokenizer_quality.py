@@ -21,6 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from coco_rl.data import MiniSSMB, make_mini_ssmb
+from coco_rl.frames import to_uint8
 from coco_rl.metrics.video import psnr, ssim
 from coco_rl.models import TokenizerConfig, VideoTokenizer
 from coco_rl.objectives import TokenizerLoss
@@ -61,7 +62,7 @@ def main() -> None:
     truth = test.data["pixels"][:]
     with torch.no_grad():
         tokens = tok.encode(truth)
-        recon = VideoTokenizer.to_uint8(tok.decode(tokens))
+        recon = to_uint8(tok.decode(tokens))
     usage = tok.codebook_usage(tokens)
     params = sum(p.numel() for p in tok.parameters())
     print(f"tokenizer {args.size} ({params / 1e6:.2f} M parameters), {args.steps} steps of {args.batch} frames in {seconds:.0f}s "

@@ -92,7 +92,7 @@ def _hwc(frames):
 
 # ----------------------------------------------------------------------------- TFRecord
 
-def test_crc32c_vectors_and_fast_path():
+def test_crc32c_vectors():
     # RFC 3720 B.4 test vectors and the classic check value
     assert tfr.crc32c(b"123456789") == 0xE3069283
     assert tfr.crc32c(bytes(32)) == 0x8A9136AA
@@ -100,13 +100,10 @@ def test_crc32c_vectors_and_fast_path():
     assert tfr.crc32c(bytes(range(32))) == 0x46DD794E
     assert tfr.crc32c(bytes(range(31, -1, -1))) == 0x113FDB5C
     rng = np.random.default_rng(0)
-    for n in (0, 1, 17, 5000, 20000, 123457):
+    for n in (0, 1, 17, 5000):
         data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
-        expected = tfr._crc_py(data, 0xFFFFFFFF) ^ 0xFFFFFFFF  # table-driven, one byte at a time
-        assert tfr._crc32c_fallback(data) == expected
-        assert tfr.crc32c(data) == expected
-        if n <= 5000:
-            assert expected == _bitwise_crc32c(data)
+        assert tfr.crc32c(data) == _bitwise_crc32c(data)
+        assert tfr.crc32c(memoryview(bytearray(data))) == _bitwise_crc32c(data)  # the reader hands views
 
 
 def test_tfrecord_framing_is_byte_exact(tmp_path):

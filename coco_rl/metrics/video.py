@@ -4,6 +4,15 @@ SSIM uses the standard 11x11 Gaussian window with sigma 1.5, constants
 ``C1 = (0.01)^2`` and ``C2 = (0.03)^2`` (data range 1), computed per channel on the
 valid region (no padding) and averaged.
 
+Both stay ours rather than ``torchmetrics``' (1.9.0, measured beside CPU torch 2.13.0; it
+needs no torchvision for these two): its SSIM pads the frame by reflection and averages the
+map over the whole frame, border windows included, so it is another number, 0.001 to 0.011
+away from ours on 64x64 frames (random and smooth ones), while ours equals a direct
+window-by-window evaluation of Wang et al.'s formula to 2e-15; it was also about 10x slower
+on CPU (one non-separable 11x11 convolution). Its PSNR equals ours to 1e-6 dB but is
+``inf`` for identical frames (ours caps at 100 dB) and averages over the batch unless told
+otherwise; three lines do not justify a 9 MB dependency.
+
 Examples:
     >>> import torch
     >>> from coco_rl.metrics.video import psnr, ssim

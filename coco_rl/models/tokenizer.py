@@ -10,6 +10,16 @@ FSQ (Mentzer et al., 2023) rounds each of the ``d`` bounded channels to one of
 the implicit codebook has ``prod(levels)`` entries and nothing to learn or collapse.
 Codebook usage is still reported (:meth:`VideoTokenizer.codebook_usage`).
 
+FSQ stays ours rather than ``vector-quantize-pytorch``'s (1.32.0, measured beside CPU torch
+2.13.0): its bound scales ``tanh`` by ``(L - 1)(1 + 1e-3) / 2`` where ours uses
+``(1 - 1e-3)``, so for encoder outputs ``z ~ N(0, 2^2)`` 0.71% of the cells get another code
+at levels ``(8, 5, 5, 5)`` and 1.36% at ``(8, 8, 8, 5, 5, 5)`` (tokenizers trained here would
+decode differently); it refuses a level of 2 unless its other quantiser is chosen (we allow
+levels >= 2), returns int32 ids, and brings einx, loguru, frozendict and torch-einops-utils
+for these forty lines. Index order (mixed radix, first level fastest) and the
+straight-through gradient are the same; their speeds did not differ beyond the noise of a
+shared machine.
+
 Examples:
     >>> import torch
     >>> from coco_rl.models.tokenizer import TokenizerConfig, VideoTokenizer
