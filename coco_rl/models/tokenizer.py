@@ -10,6 +10,16 @@ FSQ (Mentzer et al., 2023) rounds each of the ``d`` bounded channels to one of
 the implicit codebook has ``prod(levels)`` entries and nothing to learn or collapse.
 Codebook usage is still reported (:meth:`VideoTokenizer.codebook_usage`).
 
+FSQ stays ours rather than ``vector-quantize-pytorch``'s (1.32.0, measured beside CPU torch
+2.13.0): its bound scales ``tanh`` by ``(L - 1)(1 + 1e-3) / 2`` where ours uses
+``(1 - 1e-3)``, so for encoder outputs ``z ~ N(0, 2^2)`` 0.71% of the cells get another code
+at levels ``(8, 5, 5, 5)`` and 1.36% at ``(8, 8, 8, 5, 5, 5)`` (tokenizers trained here would
+decode differently); it refuses a level of 2 unless its other quantiser is chosen (we allow
+levels >= 2), returns int32 ids, and brings einx, loguru, frozendict and torch-einops-utils
+for these forty lines. Index order (mixed radix, first level fastest) and the
+straight-through gradient are the same; their speeds did not differ beyond the noise of a
+shared machine.
+
 Examples:
     >>> import torch
     >>> from coco_rl.models.tokenizer import TokenizerConfig, VideoTokenizer
@@ -30,6 +40,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from einops import rearrange
+
+from ..frames import to_float, to_uint8
+
+# the objectives import the conversion from here; the one definition is coco_rl.frames
+frames_to_float = to_float
 
 __all__ = ["TokenizerConfig", "FSQ", "VideoTokenizer", "frames_to_float"]
 
@@ -78,15 +93,6 @@ class TokenizerConfig:
         for level in self.levels:
             out *= level
         return out
-
-
-def frames_to_float(pixels: torch.Tensor) -> torch.Tensor:
-    """uint8 frames -> float in [0, 1]; float frames are checked to be in range."""
-    if pixels.dtype == torch.uint8:
-        return pixels.float() / 255.0
-    if not pixels.is_floating_point():
-        raise ValueError(f"frames must be uint8 or float in [0, 1], got dtype {pixels.dtype}")
-    return pixels
 
 
 class FSQ(nn.Module):
@@ -193,7 +199,7 @@ class VideoTokenizer(nn.Module):
     def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Training pass on ``[B, 3, H, W]``: ``(reconstruction, tokens [B, h*w])``."""
         self._check(pixels)
-        q = self.quantized_latents(frames_to_float(pixels).to(self._dtype))
+        q = self.quantized_latents(to_float(pixels, self._dtype))
         return self._decode_codes(q), self.fsq.codes_to_indices(q).flatten(1)
 
     @torch.no_grad()
@@ -201,7 +207,7 @@ class VideoTokenizer(nn.Module):
         """Frames ``[..., 3, H, W]`` (uint8 or float in [0, 1]) -> tokens ``[..., h*w]`` int64."""
         self._check(pixels)
         lead = pixels.shape[:-3]
-        flat = frames_to_float(pixels.reshape(-1, *pixels.shape[-3:])).to(self._dtype)
+        flat = to_float(pixels.reshape(-1, *pixels.shape[-3:]), self._dtype)
         q = self.quantized_latents(flat)
         return self.fsq.codes_to_indices(q).reshape(*lead, -1)
 
@@ -217,9 +223,7 @@ class VideoTokenizer(nn.Module):
         out = self._decode_codes(q).clamp(0, 1)
         return out.reshape(*lead, *out.shape[-3:])
 
-    @staticmethod
-    def to_uint8(frames: torch.Tensor) -> torch.Tensor:
-        return (frames.clamp(0, 1) * 255).round().to(torch.uint8)
+    to_uint8 = staticmethod(to_uint8)  # kept for callers of VideoTokenizer.to_uint8: coco_rl.frames.to_uint8
 
     def codebook_usage(self, tokens: torch.Tensor) -> dict:
         """Share of the codebook used and the code perplexity over a batch of tokens."""
