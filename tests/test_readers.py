@@ -106,6 +106,16 @@ def test_crc32c_vectors():
         assert tfr.crc32c(memoryview(bytearray(data))) == _bitwise_crc32c(data)  # the reader hands views
 
 
+def test_crc32c_without_the_package_says_how_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "crc32c", None)  # what an environment without it sees
+    tfr._crc32c_package.cache_clear()
+    try:
+        with pytest.raises(ImportError, match="pip install crc32c"):
+            tfr.crc32c(b"x")
+    finally:
+        tfr._crc32c_package.cache_clear()  # the next call imports the real package again
+
+
 def test_tfrecord_framing_is_byte_exact(tmp_path):
     recs = [b"", b"hello", bytes(range(256)) * 3]
     path = tmp_path / "x.tfrecord"

@@ -367,6 +367,8 @@ def load_i3d_state_dict(weights=None) -> dict[str, torch.Tensor]:
     return sd
 
 
+# ----------------------------------------------------------------------------- features
+
 
 def _check_videos(videos: torch.Tensor) -> torch.Tensor:
     if videos.ndim != 5 or videos.shape[2] != 3:

@@ -48,12 +48,12 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import gzip
 import os
 import struct
 from typing import BinaryIO, Iterable, Iterator, Mapping
 
-import crc32c as _crc32c_pkg
 import numpy as np
 
 from ._common import FormatError, where
@@ -64,9 +64,19 @@ __all__ = ["crc32c", "masked_crc32c", "iter_records", "parse_example", "read_exa
 # ----------------------------------------------------------------------------- CRC-32C
 
 
+@functools.lru_cache(maxsize=None)
+def _crc32c_package():
+    # imported on first use, so the other readers (RoboNet, VP2, npz) work without it
+    try:
+        import crc32c as package
+    except ImportError as err:
+        raise ImportError("TFRecord CRCs need the crc32c package, a dependency of coco_rl: pip install crc32c") from err
+    return package
+
+
 def crc32c(data: bytes | bytearray | memoryview) -> int:
     """CRC-32C (Castagnoli) of ``data``, as used by TFRecord, iSCSI and ext4."""
-    return _crc32c_pkg.crc32c(data)
+    return _crc32c_package().crc32c(data)
 
 
 def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
