@@ -36,19 +36,113 @@ def clip(actions, b=None, seed=0, continuous=False):
     )
 
 
-def uniform_logits(m):
-    torch.nn.init.zeros_(m.transformer.lm_head.weight)  # every token equally likely
+def position_only(m, slot_vectors):
+    """Hand-set weights: every block is the identity (attention and MLP outputs zeroed) and
+    every embedding but the slot's is zero, so the hidden state that predicts token ``j`` is
+    ``LayerNorm(slot_vectors[j])`` whatever the frames and actions."""
+    tf = m.transformer
+    with torch.no_grad():
+        for p in (tf.tok_emb.weight, tf.frame_emb.weight, tf.sof_context, tf.sof_future, tf.action_emb.weight):
+            p.zero_()
+        for block in tf.blocks:
+            block.attn.proj.weight.zero_()
+            block.mlp[2].weight.zero_()
+        tf.slot_emb.weight.copy_(slot_vectors)
+    m.eval()
+    return m
 
 
-def test_known_values_with_uniform_logits():
-    m = model()
-    uniform_logits(m)
-    logv = math.log(m.config.tokenizer.vocab_size)
-    out = CoCoLoss(m, horizon=2, lambda_ref=1.0, lambda_cyc=0.5, lambda_zero=2.0, lambda_mir=0.0)(clip([[L, R], [R, R]]))
-    assert out["loss_ref"].item() == pytest.approx(logv, rel=1e-5)
-    assert out["loss_cyc"].item() == pytest.approx(0.5 * logv, rel=1e-5)
-    assert out["loss_zero"].item() == pytest.approx(2.0 * logv, rel=1e-5)
+def layer_norm(x, eps=1e-5):
+    """LayerNorm without affine parameters, from its definition."""
+    mean = x.mean(-1, keepdim=True)
+    var = ((x - mean) ** 2).mean(-1, keepdim=True)
+    return (x - mean) / torch.sqrt(var + eps)
+
+
+# the constant logits of ``constant_logits``: token v scores ELL[v] (0 for v > 4)
+ELL = {1: 1.0, 2: 2.0, 3: 3.0, 4: 4.0}
+
+
+def constant_logits(m):
+    """Every position's logits are the vector ``ELL`` (0 elsewhere): the hidden state is
+    ``s (e_0 - e_1)`` everywhere and ``lm_head`` maps ``e_0`` to ``ELL / s``."""
+    d, n = m.config.transformer.n_embd, m.config.transformer.frame_len
+    u = torch.zeros(d)
+    u[0], u[1] = 1.0, -1.0
+    position_only(m, u.expand(n, d))
+    s = 1.0 / math.sqrt(2.0 / d + 1e-5)  # LayerNorm of e_0 - e_1: mean 0, variance 2 / d
+    with torch.no_grad():
+        w = m.transformer.lm_head.weight
+        w.zero_()
+        for v, value in ELL.items():
+            w[v, 0] = value / s
+    return m
+
+
+def ce_of(token, vocab):
+    """Cross-entropy of ``token`` under the constant logits, by hand: log sum exp - logit."""
+    lse = math.log(vocab - len(ELL) + sum(math.exp(x) for x in ELL.values()))
+    return lse - ELL.get(token, 0.0)
+
+
+def token_clip(frame_ids, actions, n):
+    """A [B, T] clip of precomputed tokens: frame ``i`` of every row is all ``frame_ids[i]``."""
+    actions = F.one_hot(torch.as_tensor(actions), 4)
+    b, t = actions.shape[:2]
+    frames = torch.as_tensor(frame_ids).view(1, t + 1, 1).expand(b, t + 1, n).clone()
+    return TensorDict(tokens=frames[:, :-1], action=actions,
+                      next=TensorDict(tokens=frames[:, 1:], batch_size=[b, t]), batch_size=[b, t])
+
+
+@pytest.mark.parametrize("cycle_target, cyc_frames", [("start", [1]), ("all", [2, 1])])
+def test_known_cross_entropies_with_non_uniform_logits(cycle_target, cyc_frames):
+    m = constant_logits(model())
+    vocab, n = m.config.tokenizer.vocab_size, m.config.tokenizer.tokens_per_frame
+    # Z_t = 1, Z_{t+1} = 2, Z_{t+2} = 4: each branch's target frames give a different value
+    td = token_clip([1, 2, 4], [[L, R], [R, R]], n)
+    loss = CoCoLoss(m, horizon=2, lambda_ref=1.0, lambda_cyc=0.5, lambda_zero=2.0, lambda_mir=0.0,
+                    lambda_reward=0.0, lambda_termination=0.0, cycle_target=cycle_target)
+    out = loss(td)
+    assert out["loss_ref"].item() == pytest.approx((ce_of(2, vocab) + ce_of(4, vocab)) / 2, rel=1e-5)
+    assert out["loss_zero"].item() == pytest.approx(2.0 * ce_of(1, vocab), rel=1e-5)
+    # "start": only Z_t (the paper's d(S~_t, S_t)); "all": Z_{t+1} then Z_t
+    expected_cyc = sum(ce_of(z, vocab) for z in ([1] if cycle_target == "start" else [2, 1])) / len(cyc_frames)
+    assert out["loss_cyc"].item() == pytest.approx(0.5 * expected_cyc, rel=1e-5)
     assert out["cycle_valid_fraction"].item() == 1.0
+
+
+def test_cycle_target_default_and_config():
+    from coco_rl.training.config import TrainConfig, parse_overrides
+    from coco_rl.training.trainer import _loss_kwargs
+
+    m = model()
+    assert CoCoLoss(m).cycle_target == "start" and MSC2Loss(m).cycle_target == "start"
+    assert TrainConfig().cycle_target == "start"
+    cfg = parse_overrides(["preset=debug", "loss=msc2", "cycle_target=all", "cf_warmup=5"])
+    built = make_loss(cfg.loss, m, cfg.horizon, **_loss_kwargs(cfg))
+    assert (built.cycle_target, built.cf_warmup) == ("all", 5)
+    with pytest.raises(ValueError, match="cycle_target must be 'start' or 'all', got 'last'"):
+        CoCoLoss(m, cycle_target="last")
+
+
+def test_counterfactual_ramp_is_applied_by_the_loss():
+    m = constant_logits(model())
+    vocab, n = m.config.tokenizer.vocab_size, m.config.tokenizer.tokens_per_frame
+    td = token_clip([1, 2], [[L], [R]], n)
+    loss = CoCoLoss(m, horizon=1, lambda_cyc=0.5, lambda_zero=2.0, lambda_mir=0.0, cf_warmup=4)
+    # step s weighs the counterfactual terms (s + 1) / 4, capped at 1
+    for step, weight in ((0, 0.25), (1, 0.5), (3, 1.0), (9, 1.0)):
+        assert loss.set_step(step) == weight
+        out = loss(td.clone())
+        assert out["loss_ref"].item() == pytest.approx(ce_of(2, vocab), rel=1e-5)  # never ramped
+        assert out["loss_zero"].item() == pytest.approx(weight * 2.0 * ce_of(1, vocab), rel=1e-5)
+        assert out["loss_cyc"].item() == pytest.approx(weight * 0.5 * ce_of(1, vocab), rel=1e-5)
+        assert out["cf_weight"].item() == weight
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        assert total.item() == pytest.approx(ce_of(2, vocab) + weight * 2.5 * ce_of(1, vocab), rel=1e-5)
+    assert CoCoLoss(m).set_step(0) == 1.0  # no ramp by default
+    with pytest.raises(ValueError, match="cf_warmup must be >= 0, got -1"):
+        CoCoLoss(m, cf_warmup=-1)
 
 
 def test_reference_loss_matches_manual_cross_entropy():
@@ -130,22 +224,47 @@ def test_mirror_loss_matches_manual():
     assert out2["loss_mir"].item() == pytest.approx(out["loss_mir"].item(), rel=1e-5)
 
 
-def test_mirror_loss_zero_for_equivariant_hidden_states(monkeypatch):
-    """If the mirrored branch's hidden states are the flipped original ones, L_mir is 0."""
+def _grid_slots(m, cell):
+    """Slot vectors ``[N + 1, D]``: token ``j`` (grid row ``r``, column ``w``) gets ``cell(r, w)``."""
+    g, d = m.config.tokenizer.grid, m.config.transformer.n_embd
+    slots = torch.zeros(m.config.transformer.frame_len, d)
+    for j in range(g * g):
+        slots[j, :3] = torch.tensor(cell(j // g, j % g), dtype=torch.float32)
+    return slots
+
+
+def _smooth_l1(a, b):
+    d = (a - b).abs()
+    return torch.where(d < 1, 0.5 * d**2, d - 0.5).mean()
+
+
+def test_mirror_loss_through_the_forward_of_a_hand_set_transformer():
+    """The hidden state at grid cell (r, w) is LayerNorm(cell(r, w)) for the original and the
+    mirrored branch alike (position-only weights), so L_mir compares cell(r, g-1-w) with cell(r, w)."""
+    g = model().config.tokenizer.grid
+    td = clip([[L], [FWD], [R]])
+    # symmetric in w: the hidden states are exactly mirror-equivariant, L_mir = 0
     m = model()
-    loss = ASC2Loss(m, horizon=1, lambda_mir=1.0)
-    original = m.predict
+    position_only(m, _grid_slots(m, lambda r, w: (abs(w - (g - 1) / 2), 2.0 * r, 1.0)))
+    assert ASC2Loss(m, horizon=1, lambda_mir=1.0)(td.clone())["loss_mir"].item() == 0.0
+    # asymmetric in w and in r: the hand value of SmoothL1 between the width-flipped grid and the grid
+    m = model()
+    cell = lambda r, w: (float(w), 2.0 * r, 0.0)  # noqa: E731
+    position_only(m, _grid_slots(m, cell))
+    grid = layer_norm(torch.stack([torch.stack([_pad(cell(r, w), m) for w in range(g)]) for r in range(g)]))
+    expected = _smooth_l1(grid.flip(1), grid).item()  # flip the width axis only
+    # clearly non-zero, and not what flipping the height (or the whole token order) would give
+    assert expected > 0.01 and abs(expected - _smooth_l1(grid.flip(0), grid).item()) > 0.01
+    assert abs(expected - _smooth_l1(grid.flip(0).flip(1), grid).item()) > 0.01
+    out = ASC2Loss(m, horizon=1, lambda_mir=0.5, cf_warmup=2)(td.clone())  # step 0: ramp weight 1/2
+    assert out["mirror_l1"].item() == pytest.approx(expected, rel=1e-4)
+    assert out["loss_mir"].item() == pytest.approx(0.25 * expected, rel=1e-4)
 
-    def equivariant(ctx, act, fut):
-        out = original(ctx, act, fut)
-        b = ctx.shape[0] // 2
-        h = out["hidden"]
-        mirrored = h[:b].reshape(b, 1, 8, 8, -1).flip(3).reshape(h[:b].shape)
-        out["hidden"] = torch.cat([h[:b], mirrored])
-        return out
 
-    monkeypatch.setattr(m, "predict", equivariant)
-    assert loss(clip([[L], [R]]))["loss_mir"].item() == 0.0
+def _pad(values, m):
+    x = torch.zeros(m.config.transformer.n_embd)
+    x[:3] = torch.tensor(values, dtype=torch.float32)
+    return x
 
 
 def test_coco_equals_sum_of_parts():
@@ -235,3 +354,63 @@ def test_cycle_from_the_true_future_frame(monkeypatch):
     assert out["cycle_valid_fraction"].item() == pytest.approx(2 / 3)
     with pytest.raises(ValueError, match="cycle_context"):
         CoCoLoss(m, cycle_context="dream")
+
+
+PREDICTED = 100  # token id of the model's prediction of the frame at time tau: PREDICTED + tau
+
+
+@pytest.mark.parametrize("cycle_context", ["rollout", "true"])
+@pytest.mark.parametrize("cycle_target", ["start", "all"])
+@pytest.mark.parametrize("c", [1, 2, 3])
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_inverse_context_never_holds_a_cycle_target(monkeypatch, c, k, cycle_target, cycle_context):
+    """Every frame has its own token id (true frame at time tau: tau; the rollout's prediction
+    of it: 100 + tau); a spy on the transformer's forward records what the inverse branch is fed."""
+    torch.manual_seed(0)
+    m = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=3, context_frames=c))
+    m.eval()
+    n, t = m.config.tokenizer.tokens_per_frame, c - 1  # t: time of the current frame Z_t
+    steps = c - 1 + k
+    td = token_clip(list(range(c + k)), [([L, R] * 3)[:steps], ([R, R] * 3)[:steps]], n)
+
+    def fake_generate(context, actions, **kw):  # the reference rollout: predictions of t+1..t+K
+        assert (context[:, :, 0] == torch.arange(c)).all()  # it starts from the true Z_{<=t}
+        tokens = (PREDICTED + t + 1 + torch.arange(k)).view(1, k, 1).expand(context.shape[0], k, n)
+        return TensorDict(tokens=tokens.clone(), batch_size=[context.shape[0], k])
+
+    monkeypatch.setattr(m.transformer, "generate", fake_generate)
+    # decoding and re-tokenizing the endpoint gives back the prediction of time t + K
+    monkeypatch.setattr(m, "decode", lambda tok: torch.zeros(*tok.shape[:-1], 3, 64, 64))
+    monkeypatch.setattr(m, "encode", lambda px: torch.full((*px.shape[:-3], n), PREDICTED + t + k))
+    fed = []
+    forward = m.transformer.forward
+
+    def spy(context, actions, future):
+        fed.append((context[:, :, 0].clone(), future[:, :, 0].clone()))
+        assert all((x == x[..., :1]).all() for x in (context, future))  # whole frames, never mixed
+        return forward(context, actions, future)
+
+    monkeypatch.setattr(m.transformer, "forward", spy)
+    loss = MSC2Loss(m, horizon=k, lambda_zero=0.0, cycle_target=cycle_target, cycle_context=cycle_context)
+    loss(td)
+
+    def time(token_id):
+        return token_id - PREDICTED if token_id >= PREDICTED else token_id
+
+    # the reference rows have the context Z_0..Z_t; the inverse rows hold a later frame
+    inverse = [(ctx, fut) for ctxs, futs in fed for ctx, fut in zip(ctxs.tolist(), futs.tolist())
+               if any(time(i) > t for i in ctx)]
+    assert len(inverse) == 2
+    targets = {t} if cycle_target == "start" else set(range(t, t + k))  # the paper's S_t, or every reversed frame
+    for ctx, fut in inverse:
+        times = [time(i) for i in ctx]
+        assert not set(times) & targets, (times, targets)
+        assert times[-1] == t + k  # the inverse rollout starts from the endpoint S^_{t+K}
+        if cycle_context == "rollout":
+            assert all(i >= PREDICTED for i in ctx)  # the model's own rollout
+        else:
+            assert all(i < PREDICTED for i in ctx)
+        # the documented choice: the last min(C, K) frames after t ("start"), the endpoint ("all")
+        width = min(c, k) if cycle_target == "start" else 1
+        assert times == list(range(t + k - width + 1, t + k + 1))
+        assert fut == list(range(t + k - 1, t - 1, -1))  # teacher-forced Z_{t+K-1}, ..., Z_t (true frames)

@@ -10,9 +10,12 @@ with ``C`` context frames the window is: context ``Z_{<=t}`` (the first ``C`` fr
 * MSC2 (``MSC2Loss``):
   - cycle: a greedy K-step reference rollout under stop-gradient (KV-cached generation)
     whose endpoint is decoded and re-tokenized; from there the reversed inverse actions
-    ``I(A)`` are trained with teacher forcing toward ``Z_{t+K-1}, ..., Z_t``. Sequences
-    holding an action without an inverse are masked out (the algebra's validity mask);
-    they are not even rolled out.
+    ``I(A)`` are teacher-forced back in time and trained toward ``Z_t`` (the paper's
+    ``d(S~_t, S_t)``, ``cycle_target="start"``) or toward every frame
+    ``Z_{t+K-1}, ..., Z_t`` (``cycle_target="all"``). The inverse rollout's context holds
+    only frames *after* the latest cycle target (see ``CoCoLoss``), so no target can be
+    copied from it. Sequences holding an action without an inverse are masked out (the
+    algebra's validity mask); they are not even rolled out.
   - zero: the zero action ``K`` times, trained toward ``Z_t`` at every step.
   ``L_MSC2 = lambda_ref L_ref + lambda_cyc L_cyc + lambda_zero L_zero``.
 * ASC2 (``ASC2Loss``): the mirrored branch (width-flipped context and future, mirrored
@@ -22,8 +25,10 @@ with ``C`` context frames the window is: context ``Z_{<=t}`` (the first ``C`` fr
 * ``CoCoLoss``: both, with every teacher-forced branch (reference, zero, inverse,
   mirrored) in one batched forward pass.
 
-Outputs: a TensorDict whose ``loss_*`` entries sum to the training loss; the other
-entries (``ce_*``, ``token_acc_ref``, ``cycle_valid_fraction``) are diagnostics.
+Outputs: a TensorDict whose ``loss_*`` entries sum to the training loss (the
+counterfactual ramp ``cf_warmup`` is already applied to ``loss_zero``, ``loss_cyc`` and
+``loss_mir``); the other entries (``ce_*``, ``token_acc_ref``, ``cycle_valid_fraction``,
+``cf_weight``) are diagnostics.
 
 Examples:
     >>> import torch
@@ -78,16 +83,38 @@ class CoCoLoss(LossModule):
         lambda_ref, lambda_cyc, lambda_zero: MSC2 weights (0 disables a branch).
         lambda_mir: ASC2 mirror-equivariance weight (0 disables the mirrored branch).
         lambda_reward, lambda_termination: weights of the reward and termination heads.
-        cycle_target: ``"all"`` trains the inverse rollout on every frame back to ``Z_t``;
-            ``"last"`` only on ``Z_t`` (the paper's ``d(S~_t, S_t)``).
+        cycle_target: ``"start"`` (default, the paper's ``d(S~_t, S_t)``): the inverse rollout
+            is trained toward ``Z_t`` only; ``"all"``: toward every reversed frame
+            ``Z_{t+K-1}, ..., Z_t``.
         cycle_context: where the inverse rollout starts. ``"rollout"`` (the paper): the
-            re-tokenized endpoint of the model's own greedy reference rollout. ``"true"``: the
-            true frame ``Z_{t+K}`` (and the frames before it), so the cycle term supervises the
-            inverse actions with real transitions even while the model's own rollout is wrong.
+            model's own greedy reference rollout, its endpoint re-tokenized. ``"true"``: the
+            true frames, so the cycle term supervises the inverse actions with real
+            transitions even while the model's own rollout is wrong.
         cf_fraction: share of the batch that also gets the counterfactual branches (zero,
             inverse, mirror); the reference loss always uses the whole batch. Replay batches
             are random, so the first ``ceil(cf_fraction * B)`` clips are a random subset. Less
             than 1 trades counterfactual signal per step for step time.
+        cf_warmup: ``N > 0`` weights ``loss_zero``, ``loss_cyc`` and ``loss_mir`` by
+            ``min(1, (step + 1) / N)``, the step being the last one given to :meth:`set_step`
+            (0 until then); 0 disables the ramp.
+
+    The inverse rollout's context. It ends at the rollout's endpoint ``t + K`` and holds only
+    frames later than the latest cycle target, because a target frame (or the model's own
+    prediction of it) in the context lets the term be met by copying instead of by the
+    inverse actions: with ``C = 2, K = 1`` a context ``[Z_t, Z^_{t+1}]`` contains the
+    target ``Z_t`` itself. So the context is ``Z^_{t+K-C'+1..t+K}`` with
+    ``C' = min(C, K)`` for ``"start"`` (every frame after ``t`` may serve) and ``C' = 1``
+    (the endpoint alone, as in the paper's ``f(S^_{t+K}, I(A))``) for ``"all"``. A context
+    shorter than ``C`` is not padded (padding would invent a history): the transformer
+    takes any context length, and such an inverse branch runs in a forward pass of its own
+    beside the batched one.
+
+    Examples:
+        >>> import torch
+        >>> from coco_rl.models import CoCoWorldModel, WorldModelConfig
+        >>> loss = CoCoLoss(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)), cf_warmup=4)
+        >>> [loss.set_step(s) for s in (0, 1, 3, 10)]
+        [0.25, 0.5, 1.0, 1.0]
     """
 
     @dataclass
@@ -126,9 +153,10 @@ class CoCoLoss(LossModule):
         lambda_mir: float = 0.1,
         lambda_reward: float = 1.0,
         lambda_termination: float = 0.1,
-        cycle_target: str = "all",
+        cycle_target: str = "start",
         cf_fraction: float = 1.0,
         cycle_context: str = "rollout",
+        cf_warmup: int = 0,
     ):
         super().__init__()
         if cycle_context not in ("rollout", "true"):
@@ -137,8 +165,10 @@ class CoCoLoss(LossModule):
             raise ValueError(f"cf_fraction must be in (0, 1], got {cf_fraction}")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
-        if cycle_target not in ("all", "last"):
-            raise ValueError(f"cycle_target must be 'all' or 'last', got {cycle_target!r}")
+        if cycle_target not in ("start", "all"):
+            raise ValueError(f"cycle_target must be 'start' or 'all', got {cycle_target!r}")
+        if cf_warmup < 0:
+            raise ValueError(f"cf_warmup must be >= 0, got {cf_warmup}")
         self.world_model = world_model
         self.horizon = horizon
         self.lambda_ref = lambda_ref
@@ -150,6 +180,14 @@ class CoCoLoss(LossModule):
         self.cycle_target = cycle_target
         self.cf_fraction = cf_fraction
         self.cycle_context = cycle_context
+        self.cf_warmup = cf_warmup
+        self.cf_weight = self.set_step(0)
+
+    def set_step(self, step: int) -> float:
+        """Set the optimisation step about to run; returns the counterfactual weight
+        ``min(1, (step + 1) / cf_warmup)`` (1 without a ramp) that the next calls apply."""
+        self.cf_weight = min(1.0, (step + 1) / self.cf_warmup) if self.cf_warmup > 0 else 1.0
+        return self.cf_weight
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -218,28 +256,33 @@ class CoCoLoss(LossModule):
             mframes = self._frames(sub, k.mirror_tokens, k.next_mirror_tokens, k.pixels, k.next_pixels, mirrored=True)
             branches["mir"] = (mframes[:, :c], alg.mirror_action(act[:m]), mframes[:, c : c + K])
 
-        sizes = [br[0].shape[0] for br in branches.values()]
-        out = model.predict(
-            torch.cat([br[0] for br in branches.values()]),
-            torch.cat([br[1].to(act.dtype) for br in branches.values()]),
-            torch.cat([br[2] for br in branches.values()]),
-        )
-        parts = dict(zip(branches, out.split(sizes)))
+        parts = {}
+        # one teacher-forced pass per context length: all branches but a short inverse context
+        for length in sorted({br[0].shape[1] for br in branches.values()}, reverse=True):
+            group = [name for name, br in branches.items() if br[0].shape[1] == length]
+            out = model.predict(
+                torch.cat([branches[n][0] for n in group]),
+                torch.cat([branches[n][1].to(act.dtype) for n in group]),
+                torch.cat([branches[n][2] for n in group]),
+            )
+            parts.update(zip(group, out.split([branches[n][0].shape[0] for n in group])))
         return self._losses(tensordict, parts, branches, fut, current, valid, b, K)
 
     @torch.no_grad()
     def _inverse_branch(self, ctx, act, frames, inv_act, valid, c, K):
-        """Context and targets of the inverse rollout for the invertible sequences."""
+        """Context, actions and teacher-forced frames of the inverse rollout for the
+        invertible sequences (the context rule is in the class docstring)."""
         model = self.world_model
         idx = valid.nonzero().squeeze(-1)
+        n_ctx = min(c, K) if self.cycle_target == "start" else 1
         if self.cycle_context == "true":
-            seq = frames[idx, : c + K]  # (b, C + K, N): the real frames up to Z_{t+K}
+            after = frames[idx, c : c + K]  # Z_{t+1..t+K}
         else:
             ref = model.transformer.generate(ctx[idx], act[idx])["tokens"]  # greedy, KV cache, no grad
             # the endpoint is decoded and tokenized again, as a real frame would be
             end = model.encode(VideoTokenizer.to_uint8(model.decode(ref[:, -1])))
-            seq = torch.cat([ctx[idx], ref[:, :-1], end[:, None]], 1)  # (b, C + K, N)
-        inv_ctx = seq[:, K : K + c]
+            after = torch.cat([ref[:, :-1], end[:, None]], 1)  # Z^_{t+1..t+K}
+        inv_ctx = after[:, K - n_ctx :]
         target = frames[idx, c - 1 : c - 1 + K].flip(1)  # Z_{t+K-1}, ..., Z_t
         return inv_ctx, inv_act[idx], target
 
@@ -260,13 +303,13 @@ class CoCoLoss(LossModule):
             out["loss_termination"] = self.lambda_termination * F.binary_cross_entropy_with_logits(ref["termination_logit"], target)
         if "zero" in branches:
             ce_zero = _ce(parts["zero"]["logits"], branches["zero"][2]).mean()
-            out["loss_zero"] = self.lambda_zero * ce_zero
+            out["loss_zero"] = self.cf_weight * self.lambda_zero * ce_zero
             out["ce_zero"] = ce_zero.detach()
         if self.lambda_cyc > 0:
             out["cycle_valid_fraction"] = valid.float().mean()
             if "inv" in parts:
                 logits, target = parts["inv"]["logits"], branches["inv"][2]
-                if self.cycle_target == "last":
+                if self.cycle_target == "start":  # the last inverse step predicts Z_t
                     logits, target = logits[:, -1:], target[:, -1:]
                 # mean over the invertible sequences only (the others are masked out)
                 ce_cyc = _ce(logits, target).mean()
@@ -274,15 +317,17 @@ class CoCoLoss(LossModule):
             else:
                 ce_cyc = ref["logits"].sum() * 0.0  # keeps the graph connected
                 out["ce_cyc"] = ce_cyc.detach()
-            out["loss_cyc"] = self.lambda_cyc * ce_cyc
+            out["loss_cyc"] = self.cf_weight * self.lambda_cyc * ce_cyc
         if "mir" in branches:
             h = ref["hidden"][: parts["mir"]["hidden"].shape[0]]  # (m, K, N, D)
             g = self.world_model.config.tokenizer.grid
             h_grid = h.reshape(*h.shape[:2], g, g, h.shape[-1])
             flipped = h_grid.flip(3).reshape(h.shape)  # F_w: reverse the width axis of the grid
             l_mir = F.smooth_l1_loss(flipped, parts["mir"]["hidden"])
-            out["loss_mir"] = self.lambda_mir * l_mir
+            out["loss_mir"] = self.cf_weight * self.lambda_mir * l_mir
             out["mirror_l1"] = l_mir.detach()
+        if any(key in out for key in ("loss_zero", "loss_cyc", "loss_mir")):
+            out["cf_weight"] = torch.tensor(self.cf_weight, device=ref["logits"].device)
         return TensorDict(out, batch_size=[])
 
 
@@ -300,10 +345,12 @@ class MSC2Loss(CoCoLoss):
 
     def __init__(self, world_model, horizon: int = 1, *, lambda_ref: float = 1.0, lambda_cyc: float = 1.0,
                  lambda_zero: float = 1.0, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
-                 cycle_target: str = "all", cf_fraction: float = 1.0, cycle_context: str = "rollout"):
+                 cycle_target: str = "start", cf_fraction: float = 1.0, cycle_context: str = "rollout",
+                 cf_warmup: int = 0):
         super().__init__(world_model, horizon, lambda_ref=lambda_ref, lambda_cyc=lambda_cyc, lambda_zero=lambda_zero,
                          lambda_mir=0.0, lambda_reward=lambda_reward, lambda_termination=lambda_termination,
-                         cycle_target=cycle_target, cf_fraction=cf_fraction, cycle_context=cycle_context)
+                         cycle_target=cycle_target, cf_fraction=cf_fraction, cycle_context=cycle_context,
+                         cf_warmup=cf_warmup)
 
 
 class ASC2Loss(CoCoLoss):
@@ -311,8 +358,9 @@ class ASC2Loss(CoCoLoss):
     future hidden states (paper §3.3)."""
 
     def __init__(self, world_model, horizon: int = 1, *, lambda_mir: float = 0.1, lambda_reward: float = 1.0,
-                 lambda_termination: float = 0.1, cf_fraction: float = 1.0):
+                 lambda_termination: float = 0.1, cf_fraction: float = 1.0, cf_warmup: int = 0):
         if lambda_mir <= 0:
             raise ValueError(f"ASC2Loss needs lambda_mir > 0, got {lambda_mir}")
         super().__init__(world_model, horizon, lambda_cyc=0.0, lambda_zero=0.0, lambda_mir=lambda_mir,
-                         lambda_reward=lambda_reward, lambda_termination=lambda_termination, cf_fraction=cf_fraction)
+                         lambda_reward=lambda_reward, lambda_termination=lambda_termination, cf_fraction=cf_fraction,
+                         cf_warmup=cf_warmup)

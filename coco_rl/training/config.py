@@ -70,6 +70,8 @@ class TrainConfig:
     """Share of each batch that also gets the counterfactual branches (1: all; less is faster)."""
     cycle_context: str = "rollout"
     """Start of the inverse rollout: ``rollout`` (the model's own greedy endpoint, the paper) or ``true`` (the real frame)."""
+    cycle_target: str = "start"
+    """What the inverse rollout is trained toward: ``start`` (``Z_t`` only, the paper's ``d(S~_t, S_t)``) or ``all`` (every reversed frame)."""
     cf_warmup: int = 0
     """Steps over which the counterfactual weights ramp linearly from 0 to their value (0: no ramp)."""
     init: str = ""

@@ -290,9 +290,9 @@ def run(cfg: TrainConfig) -> dict:
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg.steps, cfg.lr, cfg.warmup)
         batch = rb.sample().to(ddp.device)
+        loss_fn.set_step(step)  # the loss ramps its counterfactual terms (cf_warmup)
         losses = loss_fn(batch)
-        ramp = min(1.0, (step + 1) / cfg.cf_warmup) if cfg.cf_warmup > 0 else 1.0
-        total = sum(v * (ramp if k in _COUNTERFACTUAL else 1.0) for k, v in losses.items() if k.startswith("loss_"))
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
         opt.zero_grad(set_to_none=True)
         total.backward()
         ddp.average_gradients(params)
@@ -330,16 +330,14 @@ def run(cfg: TrainConfig) -> dict:
     return result
 
 
-_COUNTERFACTUAL = ("loss_zero", "loss_cyc", "loss_mir")
-
-
 def _loss_kwargs(cfg: TrainConfig) -> dict:
     if cfg.loss == "baseline":
         return {}
     if cfg.loss == "asc2":
-        return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction}
+        return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction, "cf_warmup": cfg.cf_warmup}
     kw = {"lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero,
-          "cf_fraction": cfg.cf_fraction, "cycle_context": cfg.cycle_context}
+          "cf_fraction": cfg.cf_fraction, "cycle_context": cfg.cycle_context, "cycle_target": cfg.cycle_target,
+          "cf_warmup": cfg.cf_warmup}
     if cfg.loss == "coco":
         kw["lambda_mir"] = cfg.lambda_mir
     return kw
