@@ -1,14 +1,24 @@
 """Training-step time of the CoCo objectives relative to the cross-entropy baseline.
 
     python benchmarks/loss_step_time.py                 # tiny preset, Mini-SSMB clips, CPU
-    python benchmarks/loss_step_time.py --size small --device cuda --batch 16
+    python benchmarks/loss_step_time.py --size small --device cuda --batch 16 --repeats 15
 
-Same model, same batches, same process: a full step (loss, backward, AdamW) for
-``baseline``, ``msc2``, ``asc2`` and ``coco``, best-of-``repeats`` median over ``steps``
-steps each, interleaved so that machine noise hits every loss alike. The target is CoCo
-at most 1.6x the baseline. ``--cf-fractions`` adds CoCo runs whose counterfactual branches
-cover only that share of each batch (``cf_fraction``; the reference loss keeps the whole
-batch).
+Same model, same pre-tokenized batches, same process. One *step* is what the training
+recipe times per iteration: the loss forward (for MSC2/CoCo including the greedy reference
+rollout of the cycle term), backward and the AdamW update; tokenization is excluded (the
+recipe tokenizes the stream once). Each *repeat* runs one block of ``--steps`` steps per
+loss, the blocks of all losses back to back in an order rotated from repeat to repeat, so
+that slow phases of a shared machine hit every loss alike; a block's figure is the median
+of its step times. The ratio of a loss is taken within each repeat (its block median over
+the baseline's block median of the same repeat), and the table reports the median of these
+per-repeat ratios with their min-max spread over the repeats. A wide spread means the
+machine was not quiet enough for the ratio to be trusted; add repeats.
+
+The target (the issue's) is full CoCo (``coco``: all terms on the whole batch) at most
+1.6x the baseline. The other rows are variants and are labelled as such: ``coco@f``
+gives the counterfactual branches only the share ``f`` of each batch (``cf_fraction``),
+``coco-nocyc`` drops the cycle term (``lambda_cyc=0``), which is then no longer the
+objective the paper specifies.
 """
 
 from __future__ import annotations
@@ -33,12 +43,13 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--horizon", type=int, default=1)
-    parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=10, help="steps per block (one block per loss and repeat)")
+    parser.add_argument("--repeats", type=int, default=7, help="interleaved repeats; the ratios are per-repeat medians")
     parser.add_argument("--cf-fractions", type=float, nargs="*", default=[0.5, 0.25])
+    parser.add_argument("--states", type=int, default=2000, help="Mini-SSMB training states the clips come from")
     args = parser.parse_args()
     device = torch.device(args.device)
-    root = make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=2000, n_test=10, progress=False)
+    root = make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=args.states, n_test=10, progress=False)
     train = MiniSSMB(root, "train")
     rb = train.replay_buffer(batch_size=args.batch, slice_len=args.horizon)
     torch.manual_seed(0)
@@ -77,12 +88,13 @@ def main() -> None:
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    for name in names:  # warm-up
-        step(losses[name], batches[0])
-    times = {name: [] for name in names}
+    for name in names:  # warm-up: allocator, kernels, AdamW state
+        for batch in batches[:2]:
+            step(losses[name], batch)
+    block = {name: [] for name in names}  # block medians, one per repeat
     valid = []
-    for _ in range(args.repeats):
-        for name in names:
+    for r in range(args.repeats):
+        for name in names[r % len(names):] + names[: r % len(names)]:
             per = []
             for batch in batches:
                 sync()
@@ -92,14 +104,31 @@ def main() -> None:
                 per.append(time.perf_counter() - start)
                 if name == "msc2":
                     valid.append(float(out["cycle_valid_fraction"]))
-            times[name].append(statistics.median(per))
-    base = min(times["baseline"])
-    print(f"preset {args.size}, device {args.device}, batch {args.batch}, K={args.horizon}; "
-          f"invertible share of sequences {statistics.mean(valid):.2f}")
-    print(f"{'loss':<16}{'step (ms)':>12}{'vs baseline':>14}")
+            block[name].append(statistics.median(per))
+    print(report(args, names, block, valid))
+
+
+def report(args, names, block, valid) -> str:
+    """The table, with what each column measures."""
+    lines = [
+        f"preset {args.size}, device {args.device}, batch {args.batch}, K={args.horizon}, "
+        f"{args.repeats} interleaved repeats of {args.steps} steps per loss; "
+        f"invertible share of sequences {statistics.mean(valid):.2f}",
+        "step (ms): median over repeats of the block median of one training step (loss forward incl. the",
+        "  cycle's greedy rollout, backward, AdamW; batches pre-tokenized)",
+        "ratio: median over repeats of (block median / baseline block median of the same repeat);",
+        "  spread: min-max of those per-repeat ratios",
+        f"{'loss':<18}{'step (ms)':>11}{'ratio':>9}{'spread':>16}",
+    ]
     for name in names:
-        t = min(times[name])
-        print(f"{name:<16}{t * 1e3:>12.1f}{t / base:>13.2f}x")
+        ratios = [t / base for t, base in zip(block[name], block["baseline"])]
+        lines.append(f"{name:<18}{statistics.median(block[name]) * 1e3:>11.1f}{statistics.median(ratios):>8.2f}x"
+                     f"{f'[{min(ratios):.2f}, {max(ratios):.2f}]':>16}")
+    ratios = [t / base for t, base in zip(block["coco"], block["baseline"])]
+    verdict = "met" if max(ratios) <= 1.6 else ("not met" if min(ratios) > 1.6 else "undecided (the spread straddles 1.6)")
+    lines.append(f"target (full coco <= 1.6x baseline, in every repeat): {verdict}; "
+                 f"coco ratio {statistics.median(ratios):.2f}x [{min(ratios):.2f}, {max(ratios):.2f}]")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
