@@ -105,8 +105,8 @@ def test_known_cross_entropies_with_non_uniform_logits(cycle_target, cyc_frames)
     out = loss(td)
     assert out["loss_ref"].item() == pytest.approx((ce_of(2, vocab) + ce_of(4, vocab)) / 2, rel=1e-5)
     assert out["loss_zero"].item() == pytest.approx(2.0 * ce_of(1, vocab), rel=1e-5)
-    # "start": only Z_t (the paper's d(S~_t, S_t)); "all": Z_{t+1} then Z_t
-    expected_cyc = sum(ce_of(z, vocab) for z in ([1] if cycle_target == "start" else [2, 1])) / len(cyc_frames)
+    # "start": only Z_t = 1 (the paper's d(S~_t, S_t)); "all": Z_{t+1} = 2 then Z_t = 1
+    expected_cyc = sum(ce_of(z, vocab) for z in cyc_frames) / len(cyc_frames)
     assert out["loss_cyc"].item() == pytest.approx(0.5 * expected_cyc, rel=1e-5)
     assert out["cycle_valid_fraction"].item() == 1.0
 
