@@ -6,7 +6,8 @@ tables (see ``docs/metrics.md``). Frames are float in [0, 1] (uint8 input is div
 255), flattened over channels and pixels.
 
 * :func:`arc_branch`: ground truth exists for every action (Mini-SSMB). A prediction made
-  under action ``a`` is correct when its nearest true branch (MAE) is ``a``'s.
+  under action ``a`` is correct when its nearest true branch (MAE) is ``a``'s; a tie among
+  ``n`` nearest branches counts ``1/n``.
 * :func:`arc_delta`: only the factual future is known (BAIR, RoboNet, MetaWorld): cosine
   between predicted and true frame changes.
 * :func:`drift_energy`: energy of the change predicted under the zero action relative to
@@ -45,6 +46,7 @@ __all__ = [
     "drift_energy_from_sums",
     "add_sums",
     "evaluate_controllability",
+    "PRIVILEGED_KEYS",
 ]
 
 _EPS_CHANGE = 1e-8  # ||Δgt||² below this: no true change, sample excluded
@@ -82,8 +84,9 @@ def _l1_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def arc_branch_sums(
     predictions: torch.Tensor, branches: torch.Tensor, inverse: Sequence[int] | torch.Tensor
 ) -> dict[str, torch.Tensor]:
-    """Per-action counts behind :func:`arc_branch`: ``correct [B]``, ``valid [B]``
-    (non-ambiguous states) and ``excluded [B]``."""
+    """Per-action sums behind :func:`arc_branch`: ``correct [B]`` (float64: a tie among
+    ``n`` nearest branches counts ``1/n``), ``valid [B]`` (non-ambiguous states) and
+    ``excluded [B]``, all on the device of ``predictions``."""
     predictions = _frames(predictions, "predictions", 5)
     branches = _frames(branches, "branches", 5)
     if predictions.shape != branches.shape:
@@ -91,18 +94,23 @@ def arc_branch_sums(
             f"predictions {tuple(predictions.shape)} and branches {tuple(branches.shape)} must both be [N, B, C, H, W]"
         )
     n, b = predictions.shape[:2]
-    inverse = torch.as_tensor(inverse, dtype=torch.long)
+    device = predictions.device
+    inverse = torch.as_tensor(inverse, dtype=torch.long, device=device)
     if inverse.shape != (b,) or ((inverse < -1) | (inverse >= b)).any():
         raise ValueError(f"inverse must hold {b} entries in [-1, {b}), got {inverse.tolist()}")
     p = predictions.reshape(n, b, -1)
     s = branches.reshape(n, b, -1)
     dist = _l1_distances(p, s)  # (N, B, B): prediction under a vs true branch b
-    correct = dist.argmin(-1) == torch.arange(b)
+    nearest = dist == dist.amin(-1, keepdim=True)  # (N, B, B): every branch tied for nearest
+    # a tie among n nearest branches earns 1/n: breaking it by index would credit an
+    # undecided prediction (e.g. the copy predictor) with the lowest-index action
+    correct = nearest.diagonal(dim1=-2, dim2=-1).to(torch.float64) / nearest.sum(-1)
+    eye = torch.eye(b, dtype=torch.bool, device=device)
     same = _l1_distances(s, s) == 0  # (N, B, B): identical true branches
-    ambiguous = (same & ~torch.eye(b, dtype=torch.bool)).any(-1)
+    ambiguous = (same & ~eye).any(-1)
     valid = ~ambiguous
     return {
-        "correct": (correct & valid).sum(0),
+        "correct": (correct * valid).sum(0),
         "valid": valid.sum(0),
         "excluded": ambiguous.sum(0),
         "inverse": inverse,
@@ -143,7 +151,8 @@ def arc_branch(
         names: optional action names for the per-action figures.
 
     Returns:
-        ``arc_ref`` (mean correctness over states and actions), ``arc_inv`` (correctness of
+        ``arc_ref`` (mean correctness over states and actions; a prediction tied between
+        ``n`` nearest branches, one of them right, counts ``1/n``), ``arc_inv`` (correctness of
         the prediction under ``I(a)`` against branch ``I(a)``, over actions with an inverse),
         ``arc_per_action``, and the counts ``n_ref``, ``n_inv``, ``n_excluded_ref``,
         ``n_excluded_inv`` (state-action pairs left out because two true branches coincide).
@@ -159,7 +168,9 @@ def _deltas(current, frames, name):
     return (_to_float(frames) - _to_float(current)[:, None]).flatten(2)  # (N, K, D)
 
 
-def arc_delta_sums(current, target, pred_ref, pred_inv) -> dict[str, torch.Tensor]:
+def arc_delta_sums(current, target, pred_ref, pred_inv, inv_valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Sums behind :func:`arc_delta`; ``inv_valid [N, K]`` (default: all True) marks the
+    ``(sample, k)`` pairs whose inverse rollout is defined."""
     current = _frames(current, "current", 4)
     d_gt = _deltas(current, target, "target")
     d_ref = _deltas(current, pred_ref, "pred_ref")
@@ -168,44 +179,66 @@ def arc_delta_sums(current, target, pred_ref, pred_inv) -> dict[str, torch.Tenso
         raise ValueError(f"target, pred_ref, pred_inv must share [N, K, ...]: {d_gt.shape}, {d_ref.shape}, {d_inv.shape}")
     energy = d_gt.pow(2).sum(-1)  # (N, K)
     valid = energy >= _EPS_CHANGE
+    if inv_valid is None:
+        inv_valid = torch.ones_like(valid)
+    elif tuple(inv_valid.shape) != tuple(valid.shape) or inv_valid.dtype != torch.bool:
+        raise ValueError(f"inv_valid must be bool {tuple(valid.shape)} ([N, K]), got {inv_valid.dtype} {tuple(inv_valid.shape)}")
+    inv_valid = inv_valid.to(valid.device)
     gt_norm = energy.sqrt()
 
     def cos(x):
         # a predicted change of zero has no direction: cosine 0
         return (x * d_gt).sum(-1) / (x.norm(dim=-1) * gt_norm).clamp_min(1e-12)
 
+    inv_used = valid & inv_valid
     return {
         "cos_ref": cos(d_ref)[valid].sum(),
-        "cos_inv": cos(-d_inv)[valid].sum(),
+        "cos_inv": cos(-d_inv)[inv_used].sum(),
         "n": valid.sum(),
+        "n_inv": inv_used.sum(),
         "excluded": (~valid).sum(),
+        "inv_undefined": (~inv_valid).sum(),
     }
 
 
-def arc_delta(current, target, pred_ref, pred_inv) -> dict:
+def arc_delta(current, target, pred_ref, pred_inv, inv_valid: torch.Tensor | None = None) -> dict:
     """Delta-form ARC.
 
     Args:
         current: ``[N, C, H, W]`` the last context frame ``s_t``.
         target: ``[N, K, C, H, W]`` true future frames ``s_{t+1..t+K}``.
         pred_ref: ``[N, K, C, H, W]`` predictions under the reference actions.
-        pred_inv: ``[N, K, C, H, W]`` predictions under the inverse actions.
+        pred_inv: ``[N, K, C, H, W]`` predictions under the per-step inverse actions
+            ``I(a_t), .., I(a_{t+k-1})``.
+        inv_valid: optional bool ``[N, K]``; False where some ``I(a_{t+j})``, ``j < k``, is
+            undefined, so ``pred_inv[:, k]`` is no inverse rollout and is left out of ``arc_inv``.
 
     Returns:
         ``arc_ref = mean cos(Δref, Δgt)``, ``arc_inv = mean cos(-Δinv, Δgt)`` over
-        (sample, k) with a true change, ``n`` used and ``n_excluded`` (``‖Δgt‖² < 1e-8``).
+        (sample, k) with a true change (and, for ``arc_inv``, a defined inverse), ``n`` and
+        ``n_inv`` used, ``n_excluded`` (``‖Δgt‖² < 1e-8``) and ``n_inv_undefined``.
+
+    Examples:
+        >>> import torch
+        >>> s = torch.zeros(1, 1, 1, 2)
+        >>> gt = torch.tensor([[1.0, 0.0]]).view(1, 1, 1, 1, 2)
+        >>> out = arc_delta(s, gt, pred_ref=torch.tensor([[1.0, 1.0]]).view(1, 1, 1, 1, 2), pred_inv=-gt)
+        >>> round(out["arc_ref"], 4), out["arc_inv"]  # cos 45 deg; the inverse undoes the change
+        (0.7071, 1.0)
     """
-    return arc_delta_from_sums(arc_delta_sums(current, target, pred_ref, pred_inv))
+    return arc_delta_from_sums(arc_delta_sums(current, target, pred_ref, pred_inv, inv_valid))
 
 
 def arc_delta_from_sums(s: Mapping[str, torch.Tensor]) -> dict:
     """:func:`arc_delta` from (accumulated) :func:`arc_delta_sums`."""
-    n = int(s["n"])
+    n, n_inv = int(s["n"]), int(s["n_inv"])
     return {
         "arc_ref": float(s["cos_ref"] / n) if n else float("nan"),
-        "arc_inv": float(s["cos_inv"] / n) if n else float("nan"),
+        "arc_inv": float(s["cos_inv"] / n_inv) if n_inv else float("nan"),
         "n": n,
+        "n_inv": n_inv,
         "n_excluded": int(s["excluded"]),
+        "n_inv_undefined": int(s["inv_undefined"]),
     }
 
 
@@ -232,10 +265,10 @@ def drift_energy_sums(current, pred_zero, target) -> dict[str, torch.Tensor]:
     pixels = current[0].numel() if current.shape[0] else 1
     return {
         "energy_zero": e_zero,
-        "n_zero": torch.tensor(n_zero),
+        "n_zero": torch.tensor(n_zero, device=current.device),
         "mse_zero": e_zero / pixels,  # sum over samples of the per-pixel mean
         "energy_true": e_true,
-        "n_true": torch.tensor(n_true),
+        "n_true": torch.tensor(n_true, device=current.device),
     }
 
 
@@ -278,6 +311,10 @@ def add_sums(acc: dict, new: dict) -> dict:
 
 Predictor = Callable[[TensorDictBase, torch.Tensor], torch.Tensor]
 
+PRIVILEGED_KEYS = ("next", "state", "blocked")
+"""Batch entries that hold the factual outcome or the simulator's state: only a predictor
+marked ``privileged = True`` (the references in :mod:`coco_rl.metrics.reference`) sees them."""
+
 
 def evaluate_controllability(
     predict: Predictor,
@@ -294,8 +331,10 @@ def evaluate_controllability(
     Args:
         predict: ``predict(context, actions) -> frames``. ``context`` is the batch of test
             states (a TensorDict ``[n]`` with ``pixels``, ``("context", "pixels")``
-            ``[n, context_frames, 3, H, W]``, the factual ``action`` and ``next`` entries,
-            and the simulator ``state``; never the branch frames). ``actions`` is one-hot
+            ``[n, context_frames, 3, H, W]`` and the factual ``action``; never the branch
+            frames). Only a predictor with the attribute ``privileged = True`` (the
+            reference predictors) also gets :data:`PRIVILEGED_KEYS`: the factual ``next``
+            entries, the simulator ``state`` and ``blocked``. ``actions`` is one-hot
             ``[n, 1, n_actions]``. Returns ``[n, 1, 3, H, W]`` or ``[n, 3, H, W]`` frames,
             uint8 or float in [0, 1].
         dataset: a :class:`~coco_rl.data.MiniSSMB` split (its ``algebra`` gives the
@@ -326,9 +365,11 @@ def evaluate_controllability(
         chunks = indices.split(batch_size)
         batches = (dataset.branch_batch(chunk, context_frames) for chunk in chunks)
         total = len(chunks)
+    # a model must not see the outcome it is scored on: the factual next frame is one of the branches
+    hidden = ("branches",) if getattr(predict, "privileged", False) else ("branches", *PRIVILEGED_KEYS)
     for batch in tqdm(batches, total=total, desc="controllability", disable=not progress):
         n = batch.batch_size[0]
-        context = batch.exclude("branches")
+        context = batch.exclude(*hidden)
         preds = {}
         for a in [*evaluated, algebra.zero]:
             onehot = torch.zeros(n, 1, algebra.n, dtype=torch.long)

@@ -9,7 +9,9 @@ baselines in reports.
   the extreme of "predict from the data, ignore the action" (ARC_ref 1/3 on Mini-SSMB).
 
 All follow the ``predict(context, actions) -> [n, K, 3, H, W]`` protocol of
-:func:`~coco_rl.metrics.evaluate_controllability` (here ``K = 1``).
+:func:`~coco_rl.metrics.evaluate_controllability` (here ``K = 1``) and are marked
+``privileged = True``: they may read the factual ``next`` entries and the simulator
+``state``, which the evaluation hides from every other predictor.
 
 Examples:
     >>> import tempfile
@@ -41,6 +43,8 @@ def _check_single_step(actions: torch.Tensor) -> None:
 class SimulatorPredictor:
     """The ground-truth simulator: rebuilds each stored state in MiniGrid and steps it."""
 
+    privileged = True
+
     def __init__(self, size: int = 8):
         self.env = CoCoMiniGridEnv(size=size)
         self.env.reset(seed=0)
@@ -69,3 +73,7 @@ def action_blind_predictor(context: TensorDictBase, actions: torch.Tensor) -> to
     """Predict the logged factual future, whatever action is asked for."""
     _check_single_step(actions)
     return context["next", "pixels"][:, None]
+
+
+copy_predictor.privileged = True
+action_blind_predictor.privileged = True
