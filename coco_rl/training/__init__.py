@@ -1,7 +1,7 @@
-"""Training and evaluation of world models (the machinery behind ``recipes/``)."""
+"""Training of world models (the machinery behind ``recipes/``); the evaluations are in
+:mod:`coco_rl.evaluation`."""
 
 from .config import TrainConfig, parse_overrides
-from .evaluation import WorldModelPredictor, evaluate_world_model
 from .trainer import run
 
-__all__ = ["TrainConfig", "parse_overrides", "run", "WorldModelPredictor", "evaluate_world_model"]
+__all__ = ["TrainConfig", "parse_overrides", "run"]

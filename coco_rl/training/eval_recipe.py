@@ -31,8 +31,7 @@ from ..data import MiniSSMB, open_dataset
 from ..data.storage import DatasetError
 from ..models import load_checkpoint
 from .config import apply_overrides, split_pairs
-from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_prediction_grid, spread_indices
-from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
+from ..evaluation import branch, delta, spread_indices
 
 __all__ = ["EvalConfig", "parse_eval_args", "evaluate_checkpoint"]
 
@@ -142,6 +141,13 @@ def _fvd(cfg: EvalConfig, notes: list, frames: int):
     return lambda real, fake: fvd(real, fake, model=model)
 
 
+def _actions(model) -> str:
+    alg = model.algebra
+    if alg.kind == "discrete":
+        return f"{alg.n} discrete {model.config.algebra!r} actions {alg.names}"
+    return f"{alg.n}-D continuous {model.config.algebra!r} actions"
+
+
 def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     """Run the evaluation; writes ``<out>/metrics.json`` and ``<out>/rollouts.png``."""
     start = time.perf_counter()
@@ -151,25 +157,27 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     dataset, branches = _open(cfg, out)
     notes: list[str] = []
     if branches:
-        if model.config.algebra != "minigrid":
-            raise ValueError(f"{cfg.checkpoint} has {model.config.algebra!r} actions; Mini-SSMB needs a minigrid model")
+        if model.algebra.kind != "discrete" or model.algebra.n != dataset.algebra.n:
+            raise ValueError(f"checkpoint={cfg.checkpoint} takes {_actions(model)}; the Mini-SSMB dataset {dataset.root} "
+                             f"has {dataset.algebra.n} discrete actions {dataset.algebra.names}: evaluate a minigrid model on it")
         idx = spread_indices(len(dataset), cfg.max_clips)
-        table = evaluate_world_model(model, dataset, idx, progress=cfg.progress)
-        columns = TABLE_COLUMNS
-        grid = save_prediction_grid(model, dataset, idx[spread_indices(len(idx), cfg.grid_clips)].tolist(), out / "rollouts.png")
+        table = branch.evaluate(model, dataset, idx, progress=cfg.progress)
+        columns = branch.COLUMNS
+        grid = branch.save_grid(model, dataset, idx[spread_indices(len(idx), cfg.grid_clips)].tolist(), out / "rollouts.png")
         table["form"] = "branch"
     else:
-        if getattr(model.algebra, "dim", None) != dataset.action_dim:
-            raise ValueError(f"{cfg.checkpoint} takes {model.algebra.dim}-D actions, {dataset.root} has {dataset.action_dim}-D")
+        if model.algebra.kind != "continuous" or model.algebra.n != dataset.action_dim:
+            raise ValueError(f"checkpoint={cfg.checkpoint} takes {_actions(model)}; the trajectory dataset {dataset.root} "
+                             f"has {dataset.action_dim}-D continuous actions: evaluate a model trained on such actions")
         c = model.config.context_frames
         clips = dataset.clips(c - 1 + cfg.horizon)
-        table = evaluate_trajectories(
+        table = delta.evaluate(
             model, dataset, horizon=cfg.horizon, clips=clips, max_clips=cfg.max_clips or None, samples=cfg.samples,
             aggregate=cfg.aggregate, temperature=cfg.temperature, lpips=_lpips(cfg, notes),
             fvd=_fvd(cfg, notes, c + cfg.horizon), progress=cfg.progress,
         )
-        columns = TRAJECTORY_COLUMNS + tuple(k for k in ("LPIPS", "FVD") if k in table)
-        grid = save_rollout_grid(model, dataset, clips[spread_indices(len(clips), cfg.grid_clips)], out / "rollouts.png")
+        columns = delta.COLUMNS + tuple(k for k in ("LPIPS", "FVD") if k in table)
+        grid = delta.save_grid(model, dataset, clips[spread_indices(len(clips), cfg.grid_clips)], out / "rollouts.png")
         table["form"] = "delta"
     result = {"metrics": table, "columns": list(columns), "notes": notes, "config": asdict(cfg),
               "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,

@@ -41,8 +41,7 @@ from ..data.storage import atomic_directory, slice_replay_buffer
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
-from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_curves, save_prediction_grid, spread_indices
-from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
+from ..evaluation import branch, delta, save_curves, spread_indices
 
 __all__ = ["run", "Distributed"]
 
@@ -119,26 +118,26 @@ class _Data:
         self.horizon = cfg.eval_horizon or cfg.horizon  # rollout steps of the delta-form evaluation
         if self.branches:
             self.algebra = "minigrid"
-            self.columns = TABLE_COLUMNS
+            self.columns = branch.COLUMNS
             self.name = "Mini-SSMB test split"
         else:
             source = self.train.source
             self.algebra = cfg.algebra if cfg.algebra != "auto" else SOURCE_ALGEBRA.get(source)
             if self.algebra is None:
                 raise ValueError(f"data={cfg.data}: no action algebra known for source {source!r}; pass algebra=NAME")
-            self.columns = TRAJECTORY_COLUMNS
+            self.columns = delta.COLUMNS
             self.name = f"{source} {self.test.split} split, delta form, K={self.horizon}"
 
     def evaluate(self, model, n: int, progress: bool) -> dict:
         if self.branches:
-            return evaluate_world_model(model, self.test, spread_indices(len(self.test), n), progress=progress)
-        return evaluate_trajectories(model, self.test, horizon=self.horizon, max_clips=n or None, progress=progress)
+            return branch.evaluate(model, self.test, spread_indices(len(self.test), n), progress=progress)
+        return delta.evaluate(model, self.test, horizon=self.horizon, max_clips=n or None, progress=progress)
 
     def save_grid(self, model, rows: int, path: Path) -> Path:
         if self.branches:
-            return save_prediction_grid(model, self.test, spread_indices(len(self.test), rows).tolist(), path)
+            return branch.save_grid(model, self.test, spread_indices(len(self.test), rows).tolist(), path)
         clips = self.test.clips(model.config.context_frames - 1 + self.horizon)
-        return save_rollout_grid(model, self.test, clips[spread_indices(len(clips), rows)], path)
+        return delta.save_grid(model, self.test, clips[spread_indices(len(clips), rows)], path)
 
 
 # ------------------------------------------------------------------ tokenizer
@@ -345,7 +344,7 @@ def _loss_kwargs(cfg: TrainConfig) -> dict:
     return kw
 
 
-def format_table(final: dict, columns=TABLE_COLUMNS) -> str:
+def format_table(final: dict, columns=branch.COLUMNS) -> str:
     head = "".join(f"{c:>13}" for c in columns)
     row = "".join(f"{final[c]:>13.4f}" for c in columns)
     return f"{head}\n{row}"

@@ -1,16 +1,17 @@
-"""Evaluating a world model on Mini-SSMB: the controllability table, frame quality of the
-factual prediction, the training curves and the branch frame grid.
+"""Branch evaluation on Mini-SSMB: the true next frame of every action is known, so
+controllability is measured in branch form (``docs/metrics.md``), and frame quality on the
+prediction under the factual action.
 
 Examples:
     >>> import tempfile
     >>> from coco_rl.data import MiniSSMB, make_mini_ssmb
+    >>> from coco_rl.evaluation import branch
     >>> from coco_rl.models import CoCoWorldModel, WorldModelConfig
-    >>> from coco_rl.training.evaluation import evaluate_world_model
     >>> root = make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=20, n_test=16, progress=False)
     >>> model = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2))
-    >>> table = evaluate_world_model(model, MiniSSMB(root, "test"), progress=False)
-    >>> [k in table for k in ("ARC_ref", "ARC_inv", "DE", "PSNR", "SSIM", "PSNR_tokenizer")]
-    [True, True, True, True, True, True]
+    >>> table = branch.evaluate(model, MiniSSMB(root, "test"), progress=False)
+    >>> [k in table for k in (*branch.COLUMNS, "PSNR_tokenizer")]
+    [True, True, True, True, True, True, True, True, True]
 """
 
 from __future__ import annotations
@@ -25,26 +26,11 @@ from tensordict import TensorDictBase
 from ..metrics.controllability import evaluate_controllability
 from ..metrics.video import psnr, ssim
 from ..models.world_model import CoCoWorldModel
-from ..viz import _pyplot, save_figure, save_frame_grid
+from ..viz import save_frame_grid
 
-__all__ = [
-    "WorldModelPredictor",
-    "evaluate_world_model",
-    "prediction_quality",
-    "save_prediction_grid",
-    "save_curves",
-    "spread_indices",
-    "TABLE_COLUMNS",
-]
+__all__ = ["COLUMNS", "WorldModelPredictor", "evaluate", "prediction_quality", "save_grid"]
 
-TABLE_COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse", "PSNR", "SSIM")
-
-
-def spread_indices(n: int, k: int) -> torch.Tensor:
-    """``k`` indices spread evenly over ``range(n)`` (all of them when ``k <= 0`` or ``k >= n``):
-    the states, clips or grid rows an evaluation looks at."""
-    k = n if k <= 0 else min(k, n)
-    return torch.linspace(0, n - 1, k).round().long().unique()
+COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse", "PSNR", "SSIM")
 
 
 class WorldModelPredictor:
@@ -77,7 +63,7 @@ def prediction_quality(model: CoCoWorldModel, dataset, indices: torch.Tensor, ba
     return {k: float(torch.cat(v).mean()) for k, v in scores.items()}
 
 
-def evaluate_world_model(
+def evaluate(
     model: CoCoWorldModel, dataset, indices: Sequence[int] | torch.Tensor | None = None, *,
     batch_size: int = 256, progress: bool = True,
 ) -> dict:
@@ -96,8 +82,9 @@ def evaluate_world_model(
 
 
 @torch.no_grad()
-def save_prediction_grid(model: CoCoWorldModel, dataset, indices: Sequence[int], path: str | os.PathLike) -> Path:
+def save_grid(model: CoCoWorldModel, dataset, indices: Sequence[int], path: str | os.PathLike) -> Path:
     """Rows: test states. Columns: ``s_t``, then true and predicted next frame for every action."""
+    was_training = model.training
     model.eval()
     alg = dataset.algebra
     batch = dataset.branch_batch(torch.as_tensor(indices), model.config.context_frames)
@@ -110,22 +97,5 @@ def save_prediction_grid(model: CoCoWorldModel, dataset, indices: Sequence[int],
         pred = model.imagine(ctx, onehot.to(model.device))["pixels"][:, 0].cpu()
         columns += [batch["branches", "pixels"][:, a], pred]
         labels += [f"true {name}", f"pred {name}"]
+    model.train(was_training)
     return save_frame_grid(torch.stack(columns, 1), path, col_labels=labels, title="next frame under each action: truth vs model")
-
-
-def save_curves(history: list[dict], path: str | os.PathLike, title: str = "") -> Path:
-    """ARC_ref / ARC_inv / DE over training steps (the paper's Fig. 3) as a PNG."""
-    plt = _pyplot()
-    steps = [h["step"] for h in history]
-    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
-    for ax, key, chance in zip(axes, ("ARC_ref", "ARC_inv", "DE"), (1 / 3, 1 / 3, None)):
-        ax.plot(steps, [h[key] for h in history], marker="o")
-        if chance is not None:
-            ax.axhline(chance, color="grey", linestyle="--", linewidth=0.8, label="chance")
-            ax.legend(fontsize=7)
-        ax.set_title(key)
-        ax.set_xlabel("step")
-        ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    return save_figure(fig, path)

@@ -1,0 +1,20 @@
+"""Evaluations of a world model, shared by the trainer, the eval recipe and the benchmarks.
+
+* :mod:`~coco_rl.evaluation.branch`: Mini-SSMB, where the true next frame of every action
+  is known (branch-form ARC, DE; PSNR / SSIM of the factual prediction).
+* :mod:`~coco_rl.evaluation.delta`: trajectory datasets, where only the factual future is
+  known (delta-form ARC, DE; PSNR / SSIM / LPIPS / FVD of open-loop rollouts).
+
+Each module owns its ``COLUMNS`` (the table's headline metrics), its ``evaluate`` and its
+``save_grid`` (a PNG of true vs predicted frames).
+
+Examples:
+    >>> from coco_rl.evaluation import branch, delta
+    >>> branch.COLUMNS[:2], delta.COLUMNS[:2]
+    (('ARC_ref', 'ARC_inv'), ('ARC_ref', 'ARC_inv'))
+"""
+
+from . import branch, delta
+from .common import save_curves, spread_indices
+
+__all__ = ["branch", "delta", "save_curves", "spread_indices"]
