@@ -47,9 +47,8 @@ from ..io import atomic_directory
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
-from .evaluation import TABLE_COLUMNS, evaluate_world_model, save_curves, save_prediction_grid, spread_indices
+from ..evaluation import branch, delta, save_curves, spread_indices
 from .optim import decay_param_groups
-from .rollout_eval import TRAJECTORY_COLUMNS, evaluate_trajectories, save_rollout_grid
 
 __all__ = ["run", "Distributed", "fit_tokenizer", "tokenize_stream", "fit_world_model", "finalise", "step_seed"]
 
@@ -126,22 +125,22 @@ class _Data:
         if self.branches and cfg.algebra not in ("auto", self.algebra):
             raise ValueError(f"algebra={cfg.algebra!r}: {root} is a Mini-SSMB, its actions are {self.algebra!r}")
         if self.branches:
-            self.columns = TABLE_COLUMNS
+            self.columns = branch.COLUMNS
             self.name = "Mini-SSMB test split"
         else:
-            self.columns = TRAJECTORY_COLUMNS
+            self.columns = delta.COLUMNS
             self.name = f"{self.train.source} {self.test.split} split, delta form, K={self.horizon}"
 
     def evaluate(self, model, n: int, progress: bool) -> dict:
         if self.branches:
-            return evaluate_world_model(model, self.test, spread_indices(len(self.test), n), progress=progress)
-        return evaluate_trajectories(model, self.test, horizon=self.horizon, max_clips=n or None, progress=progress)
+            return branch.evaluate(model, self.test, spread_indices(len(self.test), n), progress=progress)
+        return delta.evaluate(model, self.test, horizon=self.horizon, max_clips=n or None, progress=progress)
 
     def save_grid(self, model, rows: int, path: Path) -> Path:
         if self.branches:
-            return save_prediction_grid(model, self.test, spread_indices(len(self.test), rows).tolist(), path)
+            return branch.save_grid(model, self.test, spread_indices(len(self.test), rows).tolist(), path)
         clips = self.test.clips(model.config.context_frames - 1 + self.horizon)
-        return save_rollout_grid(model, self.test, clips[spread_indices(len(clips), rows)], path)
+        return delta.save_grid(model, self.test, clips[spread_indices(len(clips), rows)], path)
 
 
 def step_seed(seed: int, rank: int, step: int) -> int:
@@ -400,7 +399,7 @@ def _loss_kwargs(cfg: TrainConfig) -> dict:
     return kw
 
 
-def format_table(final: dict, columns=TABLE_COLUMNS) -> str:
+def format_table(final: dict, columns=branch.COLUMNS) -> str:
     head = "".join(f"{c:>13}" for c in columns)
     row = "".join(f"{final[c]:>13.4f}" for c in columns)
     return f"{head}\n{row}"
