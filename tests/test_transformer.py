@@ -88,7 +88,9 @@ def test_errors():
     net = make()
     ctx = torch.randint(0, 40, (1, 2, 9))
     with pytest.raises(ValueError, match="exceed max_frames"):
-        net.generate(ctx, actions(1, 5))
+        net(ctx, actions(1, 5), torch.randint(0, 40, (1, 5, 9)))
+    with pytest.raises(ValueError, match=r"6 context frames leave no room to imagine \(max_frames=6\)"):
+        net.generate(torch.randint(0, 40, (1, 6, 9)), actions(1, 1))
     with pytest.raises(ValueError, match=r"int64 \[B, C, 9\]"):
         net.generate(ctx[..., :8], actions(1, 1))
     with pytest.raises(ValueError, match="last dim 4"):
@@ -104,3 +106,28 @@ def test_presets_sizes():
     big = TransformerConfig.ivideogpt()
     assert (big.n_layer, big.n_embd, big.n_head) == (12, 768, 12)
     assert 0.5e6 < tiny.num_params() < 5e6
+
+
+@pytest.mark.parametrize("cache", ["full", "frame", "none"])
+def test_rows_of_different_lengths_imagine_as_alone(cache):
+    from coco_rl.models.window import FrameWindow, WindowImaginer
+
+    net = make()
+    g = torch.Generator().manual_seed(5)
+    long_ctx = torch.randint(0, 40, (1, 3, 9), generator=g)
+    short_ctx = torch.randint(0, 40, (1, 1, 9), generator=g)
+    act = actions(2, 4)
+    # row 0 holds one context frame, row 1 three: row 0 is left-padded by two frames
+    a = FrameWindow.start(short_ctx, 6, 4, act.dtype)
+    b = FrameWindow.start(long_ctx, 6, 4, act.dtype)
+    win = FrameWindow(*(torch.cat([x, y]) for x, y in zip(
+        (a.tokens, a.actions, a.frames, a.context), (b.tokens, b.actions, b.frames, b.context))))
+    imaginer = WindowImaginer(net)
+    new = []
+    for k in range(4):  # row 1 slides from the fourth frame on, row 0 does not
+        tok, _, _, win = imaginer.step(win, act[:, k], cache=cache)
+        new.append(tok)
+    new = torch.stack(new, 1)
+    assert win.frames.tolist() == [5, 6] and win.context.tolist() == [1, 2]
+    assert torch.equal(new[0], net.generate(short_ctx, act[:1], cache="none")["tokens"][0])
+    assert torch.equal(new[1], net.generate(long_ctx, act[1:], cache="none")["tokens"][0])

@@ -131,3 +131,51 @@ def test_checkpoint_errors(tmp_path, model):
     config.unlink()
     with pytest.raises(CheckpointError, match="config missing"):
         load_checkpoint(path)
+
+
+def slid_window(ctx, imagined, actions, max_frames):
+    """The frames the next one is conditioned on, written out from the sliding rule: at most
+    ``max_frames - 1`` frames, oldest dropped first (context frames before imagined ones)."""
+    frames = torch.cat([ctx, *[x[:, None] for x in imagined]], 1)
+    drop = max(0, frames.shape[1] - (max_frames - 1))
+    c = max(0, ctx.shape[1] - drop)
+    first_action = drop - ctx.shape[1] + c  # index of the action that led to the first imagined frame kept
+    window = frames[:, drop:]
+    return window[:, :c], actions[:, first_action : first_action + window.shape[1] - c], window[:, c:]
+
+
+@pytest.mark.parametrize(
+    "context_frames, horizon, cache",  # max_frames = context_frames + 3
+    [(1, 2, "full"), (2, 2, "full"), (1, 9, "full"), (2, 9, "full"), (2, 2, "none"), (1, 6, "none")],
+)
+def test_imagine_any_horizon_slides_like_the_env(context_frames, horizon, cache):
+    from coco_rl.envs import CoCoWorldModelEnv
+
+    torch.manual_seed(0)
+    m = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=3, context_frames=context_frames)).double().eval()
+    w = m.config.transformer.max_frames
+    g = torch.Generator().manual_seed(1)
+    px = torch.randint(0, 256, (2, context_frames, 3, 64, 64), dtype=torch.uint8, generator=g)
+    actions = F.one_hot(torch.randint(0, 4, (2, horizon), generator=g), 4)
+    out = m.imagine(px, actions, cache=cache, decode=False)
+    assert out["tokens"].shape == (2, horizon, 64)
+    # independent check of every step: teacher forcing on the window the sliding rule gives
+    ctx = m.encode(px)
+    imagined = list(out["tokens"].unbind(1))
+    for t in range(horizon):
+        c, fut_actions, fut = slid_window(ctx, imagined[:t], actions, w)
+        pred = m.predict(c, torch.cat([fut_actions, actions[:, t : t + 1]], 1), torch.cat([fut, imagined[t][:, None]], 1))
+        assert torch.equal(pred["logits"][:, -1].argmax(-1), imagined[t]), t
+        assert torch.allclose(pred["reward"][:, -1], out["reward"][:, t])
+
+    class Scripted:
+        t = 0
+
+        def __call__(self, td):
+            td["action"] = actions[:, self.t]
+            self.t += 1
+            return td
+
+    env = CoCoWorldModelEnv(m, use_cache=cache == "full", terminate=False)
+    rollout = env.rollout(horizon, Scripted(), tensordict=env.context(px), auto_reset=False)
+    assert torch.equal(rollout["next", "tokens"][:, :, -1], out["tokens"])

@@ -163,3 +163,146 @@ def test_bad_step_inputs():
     td["action"] = torch.tensor([1, 1, 0, 0])
     with pytest.raises(ValueError, match="not one-hot"):
         env.step(td)
+
+
+class Scripted:
+    """Plays ``actions [*batch, T, A]`` one step per call (TorchRL calls the policy once a step)."""
+
+    def __init__(self, actions):
+        self.actions, self.t = actions, 0
+
+    def __call__(self, td):
+        td["action"] = self.actions[..., self.t, :]
+        self.t += 1
+        return td
+
+
+def one_hot_actions(b, t, seed):
+    return torch.nn.functional.one_hot(torch.randint(0, 4, (b, t), generator=torch.Generator().manual_seed(seed)), 4)
+
+
+def rig_termination(m, ctx, acts, row, step):
+    """Set the termination head by hand so that, rolled out from ``ctx`` under ``acts``, only
+    ``row`` terminates, at ``step``: a direction separating that step's hidden state from all others."""
+    head = m.transformer.termination_head
+    seen = []
+    hook = head.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].clone()))
+    probe = CoCoWorldModelEnv(m, use_cache=False, terminate=False)
+    probe.rollout(acts.shape[1], Scripted(acts), tensordict=probe.context(ctx), auto_reset=False)
+    hook.remove()
+    h = torch.stack(seen, 1)  # (B, T, D)
+    target = h[row, step]
+    rest = torch.cat([h[:row].flatten(0, 1), h[row + 1 :].flatten(0, 1), h[row, :step]])
+    w = target - rest.mean(0)
+    hi, lo = float(w @ target), float((rest @ w).max())
+    assert hi > lo, "no separating direction: choose other seeds"
+    with torch.no_grad():
+        head.weight.copy_(w[None])
+        head.bias.fill_(-(hi + lo) / 2)
+
+
+def test_rows_ending_at_different_times_match_rows_alone():
+    m = model(horizon=3, double=True)  # max_frames 4: rows also slide past it at different times
+    steps = 7
+    ctx, acts = frames(3, 1, seed=1), one_hot_actions(3, steps, seed=2)
+    rig_termination(m, ctx, acts, row=0, step=1)
+    drawn = []
+
+    def source(batch):
+        out = frames(*batch, 1, seed=100 + len(drawn))
+        drawn.append(out)
+        return out
+
+    runs = {}
+    for use_cache in (True, False):
+        drawn.clear()
+        env = CoCoWorldModelEnv(m, use_cache=use_cache, context_source=source)
+        runs[use_cache] = env.rollout(
+            steps, Scripted(acts), tensordict=env.context(ctx), auto_reset=False, break_when_any_done=False
+        )
+    a, b = runs[True], runs[False]
+    for key in (("next", "tokens"), ("next", "pixels"), ("next", "done"), "pixels", "frames"):
+        assert torch.equal(a[key], b[key]), key
+    done = a["next", "done"][..., 0]
+    assert done[0, 1] and not done[1:].any()
+    assert drawn[0].shape == (1, 1, 3, 64, 64)  # the partial reset drew context for row 0 only
+    assert torch.equal(a["pixels"][0, 2], drawn[0][0, 0]) and a["frames"][:, 2, 0].tolist() == [1, 3, 3]
+
+    def alone(start, actions):
+        env = CoCoWorldModelEnv(m, use_cache=False, terminate=False)
+        return env.rollout(actions.shape[1], Scripted(actions), tensordict=env.context(start), auto_reset=False)
+
+    for r in (1, 2):
+        ref = alone(ctx[r : r + 1], acts[r : r + 1])
+        assert torch.equal(a["next", "tokens"][r, :, -1], ref["next", "tokens"][0, :, -1])
+        assert torch.equal(a["next", "pixels"][r], ref["next", "pixels"][0])
+        assert torch.allclose(a["next", "reward"][r], ref["next", "reward"][0])
+    ref = alone(ctx[:1], acts[:1, :2])  # row 0 up to its termination
+    assert torch.equal(a["next", "tokens"][0, :2, -1], ref["next", "tokens"][0, :, -1])
+    later = done[0, 2:].nonzero()  # row 0 after its reset, up to its next termination if any
+    upto = steps if not len(later) else 2 + int(later[0]) + 1
+    ref = alone(drawn[0], acts[:1, 2:upto])
+    assert torch.equal(a["next", "tokens"][0, 2:upto, -1], ref["next", "tokens"][0, :, -1])
+
+
+def test_partial_reset_refills_only_the_rows_being_reset():
+    m = model()
+    calls = []
+
+    def source(batch):
+        calls.append(batch)
+        return frames(*batch, 1, seed=9)
+
+    env = CoCoWorldModelEnv(m, context_source=source, terminate=False)
+    run = env.rollout(2, Scripted(one_hot_actions(3, 2, seed=4)), tensordict=env.context(frames(3, 1)), auto_reset=False)
+    state = step_mdp(run[:, -1])
+    state["_reset"] = torch.tensor([[False], [True], [False]])
+    out = env.reset(state.clone())
+    assert calls == [torch.Size([1])]
+    assert out["frames"][:, 0].tolist() == [3, 1, 3] and out["context"][:, 0].tolist() == [1, 1, 1]
+    assert torch.equal(out["pixels"][1], frames(1, 1, seed=9)[0, 0])
+    for k in ("tokens", "window_action", "pixels"):
+        assert torch.equal(out[k][[0, 2]], state[k][[0, 2]]), k
+    # without a context_source the rows being reset take the start state the TensorDict gives them
+    bare = CoCoWorldModelEnv(m)
+    with pytest.raises(ValueError, match=r"rows \[1\] are being reset .* carry imagined frames"):
+        bare.reset(state.clone())
+    given = state.clone()
+    start = bare.context(frames(1, seed=5))
+    for k in ("pixels", "tokens", "window_action", "frames", "context"):
+        given[k][1] = start[k]
+    out = bare.reset(given.clone())
+    assert torch.equal(out["tokens"], given["tokens"]) and out["frames"][:, 0].tolist() == [3, 1, 3]
+
+
+def test_cache_is_not_reused_after_a_weight_update():
+    m = model(double=True)
+    acts = one_hot_actions(2, 4, seed=3)
+    env = CoCoWorldModelEnv(m, terminate=False)
+    first = env.rollout(2, Scripted(acts[:, :2]), tensordict=env.context(frames(2, 1)), auto_reset=False)
+    prefix = step_mdp(first[:, -1])  # the window the held cache was built for
+    with torch.no_grad():  # a training step between the two rollouts
+        qkv = m.transformer.blocks[0].attn.qkv.weight
+        qkv.add_(0.5 * torch.randn(qkv.shape, generator=torch.Generator().manual_seed(0), dtype=qkv.dtype))
+    again = env.rollout(2, Scripted(acts[:, 2:]), tensordict=prefix.clone(), auto_reset=False)
+    fresh = CoCoWorldModelEnv(m, use_cache=False, terminate=False)
+    ref = fresh.rollout(2, Scripted(acts[:, 2:]), tensordict=prefix.clone(), auto_reset=False)
+    assert torch.equal(again["next", "tokens"], ref["next", "tokens"])
+
+
+def test_cache_key_is_not_an_alias_of_the_input():
+    m = model(double=True)
+    env = CoCoWorldModelEnv(m, terminate=False)
+    td = env.context(frames(1, 1))
+    td["action"] = torch.tensor([[0, 1, 0, 0]])
+    nxt = step_mdp(env.step(td))  # the cache now holds td's context frame and the imagined frame
+    other = env.context(frames(1, 1, seed=7))
+    td["tokens"].copy_(other["tokens"])  # the caller reuses its input buffer
+    # a window of `other`'s context and the frame imagined from the first context: no cache holds it
+    edited = nxt.clone()
+    w = env.max_frames
+    edited["tokens"][:, w - 2] = other["tokens"][:, w - 1]
+    edited["action"] = torch.tensor([[0, 0, 1, 0]])
+    got = env.step(edited.clone())["next", "tokens"]
+    ref = CoCoWorldModelEnv(m, use_cache=False, terminate=False).step(edited.clone())["next", "tokens"]
+    assert torch.equal(got, ref)

@@ -54,7 +54,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from ..models.checkpoint import load_checkpoint
 from ..models.tokenizer import VideoTokenizer
-from ..models.transformer import KVCache
+from ..models.window import FrameWindow, WindowImaginer
 from ..models.world_model import CoCoWorldModel
 
 __all__ = ["CoCoWorldModelEnv"]
@@ -100,9 +100,7 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
         self.terminate = terminate
         self.context_source = context_source
         self._generator = torch.Generator(device=device)
-        self._kv: tuple[KVCache, dict[str, torch.Tensor]] | None = None
-        self.cache_hits = 0
-        self.cache_misses = 0
+        self._imaginer = WindowImaginer(self.model.transformer)
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -150,100 +148,82 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
         if frames.dtype != torch.uint8 or frames.ndim < 4 or tuple(frames.shape[-3:]) != (3, s, s):
             raise ValueError(f"context frames must be uint8 [..., C, 3, {s}, {s}], got {frames.dtype} {tuple(frames.shape)}")
         *batch, c = frames.shape[:-3]
-        if c >= self.max_frames:
-            raise ValueError(f"{c} context frames leave no room to imagine (max_frames={self.max_frames})")
+        if c < 1:
+            raise ValueError(f"context frames {tuple(frames.shape)} hold no frame (C = 0)")
         frames = frames.to(self.device)
-        w, n = self.max_frames, self.model.tokens_per_frame
-        tokens = torch.zeros(*batch, w, n, dtype=torch.long, device=self.device)
-        tokens[..., w - c :, :] = self.model.encode(frames)
-        window_action = torch.zeros(*batch, w, self.model.algebra.n, dtype=self.action_spec.dtype, device=self.device)
-        count = torch.full((*batch, 1), c, dtype=torch.long, device=self.device)
+        tokens = self.model.encode(frames).reshape(-1, c, self.model.tokens_per_frame)
+        window = FrameWindow.start(tokens, self.max_frames, self.model.algebra.n, self.action_spec.dtype)
         false = torch.zeros((*batch, 1), dtype=torch.bool, device=self.device)
         # done flags included: the result is a valid first step for rollout(auto_reset=False)
         return TensorDict(
-            pixels=frames[..., -1, :, :, :], tokens=tokens, window_action=window_action, frames=count,
-            context=count.clone(), done=false, terminated=false.clone(), truncated=false.clone(),
-            batch_size=batch, device=self.device,
+            pixels=frames[..., -1, :, :, :], done=false, terminated=false.clone(), truncated=false.clone(),
+            **self._window_entries(window, batch), batch_size=batch, device=self.device,
         )
 
+    def _window_entries(self, window: FrameWindow, batch) -> dict[str, torch.Tensor]:
+        w = self.max_frames
+        return dict(
+            tokens=window.tokens.reshape(*batch, w, -1), window_action=window.actions.reshape(*batch, w, -1),
+            frames=window.frames.reshape(*batch, 1), context=window.context.reshape(*batch, 1),
+        )
+
+    def _fresh(self, batch: torch.Size) -> TensorDict:
+        if self.context_source is None:
+            raise ValueError(
+                "CoCoWorldModelEnv.reset needs real context frames: pass env.context(frames) with frames "
+                "uint8 [..., C, 3, H, W], or build the env with context_source="
+            )
+        return self.context(self.context_source(batch)).select(*_STATE_KEYS)
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        if tensordict is None or tensordict.get("tokens", None) is None:
-            if self.context_source is None:
+        batch = tensordict.batch_size if tensordict is not None else torch.Size([])
+        given = tensordict is not None and tensordict.get("tokens", None) is not None
+        if given:
+            missing = [k for k in _STATE_KEYS if tensordict.get(k, None) is None]
+            if missing:
+                raise KeyError(f"reset TensorDict lacks {missing}; build it with env.context(frames)")
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        rows = None if mask is None else mask.to(self.device).reshape(batch)
+        if rows is None or bool(rows.all()) or not bool(rows.any()):
+            out = tensordict.select(*_STATE_KEYS).to(self.device).clone() if given else self._fresh(batch)
+        elif self.context_source is not None:
+            # partial reset: only the rows being reset draw new context; the others keep their
+            # state (a copy of a fresh row stands in where TorchRL hid it: EnvBase.reset restores it)
+            fresh = self._fresh(torch.Size([int(rows.sum())]))
+            out = tensordict.select(*_STATE_KEYS).to(self.device).clone() if given else fresh[0].expand(batch).clone()
+            out[rows] = fresh
+        elif given:
+            out = tensordict.select(*_STATE_KEYS).to(self.device).clone()
+            imagined = rows & (out["frames"] != out["context"]).reshape(batch)
+            if bool(imagined.any()):
                 raise ValueError(
-                    "CoCoWorldModelEnv.reset needs real context frames: pass env.context(frames) with frames "
-                    "uint8 [..., C, 3, H, W], or build the env with context_source="
+                    f"rows {imagined.nonzero().flatten().tolist()} are being reset ('_reset') but carry imagined "
+                    "frames and the env has no context_source: write env.context(frames) into them, or build the "
+                    "env with context_source="
                 )
-            batch = tensordict.batch_size if tensordict is not None else torch.Size([])
-            tensordict = self.context(self.context_source(batch))
-        missing = [k for k in _STATE_KEYS if tensordict.get(k, None) is None]
-        if missing:
-            raise KeyError(f"reset TensorDict lacks {missing}; build it with env.context(frames)")
-        out = tensordict.select(*_STATE_KEYS).clone()
+        else:
+            out = self._fresh(batch)  # raises: nowhere to take context frames from
         false = torch.zeros((*out.batch_size, 1), dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
 
     # ------------------------------------------------------------------- step
-    def _prefix(self, tokens, window_action, frames, context):
-        """The window's valid frames as (context tokens, future tokens, their actions)."""
-        w = tokens.shape[1]
-        f, c = int(frames[0]), int(context[0])
-        if f >= w:  # full: drop the oldest frame to make room for the new one
-            f, c = w - 1, max(c - 1, 0)
-        valid_tokens = tokens[:, w - f :]
-        valid_actions = window_action[:, w - f :]
-        return valid_tokens[:, :c], valid_tokens[:, c:], valid_actions[:, c:], f, c
-
-    def _cache_for(self, ctx, fut, fut_actions) -> KVCache:
-        """A cache holding exactly (ctx, fut): reuse the env's if it matches, else recompute."""
-        tf = self.model.transformer
-        if self.use_cache and self._kv is not None:
-            cache, held = self._kv
-            same = (
-                held["ctx"].shape == ctx.shape and held["fut"].shape == fut.shape
-                and torch.equal(held["ctx"], ctx) and torch.equal(held["fut"], fut)
-                and torch.equal(held["act"], fut_actions)
-            )
-            if same:
-                self.cache_hits += 1
-                return cache
-        self.cache_misses += 1
-        cache = tf.new_cache(ctx.shape[0])
-        tf.prefill(ctx, cache, fut_actions, fut)
-        return cache
-
     @torch.no_grad()
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        flat = tensordict.reshape(-1) if len(batch) else tensordict.unsqueeze(0)
+        flat = (tensordict.reshape(-1) if len(batch) else tensordict.unsqueeze(0)).to(self.device)
         action = flat["action"]
         self.model.check_actions(action)
-        frames, context = flat["frames"], flat["context"]
-        if not ((frames == frames[0]).all() and (context == context[0]).all()):
-            raise ValueError("all rows of a step must hold the same number of window frames (reset them together)")
-        tokens, window_action = flat["tokens"], flat["window_action"]
-        ctx, fut, fut_actions, f, c = self._prefix(tokens, window_action, frames, context)
-        if ctx.shape[1] + fut.shape[1] == 0:
-            raise ValueError("the window holds no frame to condition on")
-        cache = self._cache_for(ctx, fut, fut_actions)
-        new, reward, term_logit = self.model.transformer.extend_frame(
-            cache, action, f, temperature=self.sample_temperature, top_k=self.sample_top_k, generator=self._generator
+        window = FrameWindow(flat["tokens"], flat["window_action"], flat["frames"][:, 0], flat["context"][:, 0])
+        new, reward, term_logit, window = self._imaginer.step(
+            window, action, cache="full" if self.use_cache else "frame",
+            temperature=self.sample_temperature, top_k=self.sample_top_k, generator=self._generator,
         )
-        act = action.to(window_action.dtype)
-        if self.use_cache:
-            self._kv = (cache, {
-                "ctx": ctx, "fut": torch.cat([fut, new[:, None]], 1), "act": torch.cat([fut_actions, act[:, None]], 1)
-            })
         pixels = VideoTokenizer.to_uint8(self.model.decode(new))
-        new_frames = torch.clamp(frames + 1, max=self.max_frames)
-        new_context = context if int(frames[0]) < self.max_frames else (context - 1).clamp_min(0)
         terminated = (term_logit > 0) if self.terminate else torch.zeros_like(term_logit, dtype=torch.bool)
         out = TensorDict(
             pixels=pixels,
-            tokens=torch.cat([tokens[:, 1:], new[:, None]], 1),
-            window_action=torch.cat([window_action[:, 1:], act[:, None]], 1),
-            frames=new_frames,
-            context=new_context,
+            **self._window_entries(window, flat.batch_size),
             reward=reward.to(torch.float32),
             terminated=terminated,
             truncated=torch.zeros_like(terminated),
@@ -259,4 +239,22 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
 
     def empty_model_cache(self) -> None:
         """Drop the KV cache (the next step recomputes from its window)."""
-        self._kv = None
+        self._imaginer.clear()
+
+    @property
+    def cache_hits(self) -> int:
+        """Steps that extended the held KV cache."""
+        return self._imaginer.hits
+
+    @cache_hits.setter
+    def cache_hits(self, value: int) -> None:
+        self._imaginer.hits = value
+
+    @property
+    def cache_misses(self) -> int:
+        """Steps that recomputed from the window."""
+        return self._imaginer.misses
+
+    @cache_misses.setter
+    def cache_misses(self, value: int) -> None:
+        self._imaginer.misses = value

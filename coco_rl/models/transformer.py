@@ -101,8 +101,10 @@ class TransformerConfig:
 class KVCache:
     """Preallocated keys/values of every layer for a batch of sequences.
 
-    ``length`` positions are filled. The cache lives in the model's caller (the env, a
-    generation loop), never in a TensorDict.
+    ``length`` positions are filled. ``valid`` is ``None`` while every position of every row
+    is a real one; left-padded windows (rows of different lengths) set it to a
+    ``[B, capacity]`` mask of the positions attention may read. The cache lives in the
+    model's caller (the env, a generation loop), never in a TensorDict.
     """
 
     def __init__(self, config: TransformerConfig, batch: int, device, dtype, capacity: int | None = None):
@@ -114,11 +116,14 @@ class KVCache:
         self.length = 0
         self.capacity = capacity
         self.batch = batch
+        self.valid: torch.Tensor | None = None
 
     def reorder(self, index: torch.Tensor) -> None:
         """Keep the rows ``index`` (e.g. after expanding one prefix to many candidates)."""
         self.k = [k[index] for k in self.k]
         self.v = [v[index] for v in self.v]
+        if self.valid is not None:
+            self.valid = self.valid[index]
         self.batch = len(index)
 
 
@@ -130,13 +135,16 @@ class _Attention(nn.Module):
         self.proj = nn.Linear(cfg.n_embd, cfg.n_embd, bias=cfg.bias)
         self.dropout = cfg.dropout
 
-    def forward(self, x: torch.Tensor, cache: KVCache | None, layer: int) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cache: KVCache | None, layer: int, mask: torch.Tensor | None = None) -> torch.Tensor:
         b, t, c = x.shape
         q, k, v = self.qkv(x).split(c, dim=2)
         q, k, v = (z.view(b, t, self.n_head, c // self.n_head).transpose(1, 2) for z in (q, k, v))
         drop = self.dropout if self.training else 0.0
         if cache is None:
-            y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop, is_causal=True)
+            if mask is None:
+                y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop, is_causal=True)
+            else:
+                y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=drop)
         else:
             start = cache.length
             end = start + t
@@ -145,7 +153,9 @@ class _Attention(nn.Module):
             cache.k[layer][:, :, start:end] = k
             cache.v[layer][:, :, start:end] = v
             keys, values = cache.k[layer][:, :, :end], cache.v[layer][:, :, :end]
-            if t == 1:
+            if mask is not None:
+                y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask, dropout_p=drop)
+            elif t == 1:
                 y = F.scaled_dot_product_attention(q, keys, values, dropout_p=drop)
             else:
                 # new queries see the whole cached prefix and, causally, each other
@@ -167,8 +177,8 @@ class _Block(nn.Module):
             nn.Dropout(cfg.dropout),
         )
 
-    def forward(self, x, cache, layer):
-        x = x + self.attn(self.ln1(x), cache, layer)
+    def forward(self, x, cache, layer, mask=None):
+        x = x + self.attn(self.ln1(x), cache, layer, mask)
         return x + self.mlp(self.ln2(x))
 
 
@@ -225,8 +235,9 @@ class WorldTransformer(nn.Module):
             return self.action_emb(a.argmax(-1))
         return self.action_emb(actions.to(self.tok_emb.weight.dtype))
 
-    def _sof(self, frame_index: int, action_emb: torch.Tensor | None, batch: int) -> torch.Tensor:
-        """Start-of-frame embedding ``[B, 1, D]`` (with its position)."""
+    def _sof(self, frame_index: int | torch.Tensor, action_emb: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """Start-of-frame embedding ``[B, 1, D]`` (with its position; ``frame_index`` an int
+        or one index per row ``[B]``)."""
         pos = self.frame_emb.weight[frame_index] + self.slot_emb.weight[0]
         if action_emb is None:
             base = (self.sof_context + pos).expand(batch, -1)
@@ -234,7 +245,7 @@ class WorldTransformer(nn.Module):
             base = self.sof_future + pos + action_emb
         return base.unsqueeze(1)
 
-    def _token(self, tokens: torch.Tensor, frame_index: int, j: int) -> torch.Tensor:
+    def _token(self, tokens: torch.Tensor, frame_index: int | torch.Tensor, j: int) -> torch.Tensor:
         """Token ``j`` ``[B]`` of frame ``frame_index`` -> ``[B, 1, D]`` (slot ``j + 1``)."""
         pos = self.frame_emb.weight[frame_index] + self.slot_emb.weight[j + 1]
         return (self.tok_emb(tokens) + pos).unsqueeze(1)
@@ -254,11 +265,65 @@ class WorldTransformer(nn.Module):
             sof[:, c:] = self.sof_future + self.frame_emb.weight[c:f] + self.slot_emb.weight[0] + self.embed_actions(actions)
         return torch.cat([sof.unsqueeze(2), tok], 2).flatten(1, 2)
 
+    def embed_window(
+        self, tokens: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor, context: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """A left-padded window (:class:`~coco_rl.models.window.FrameWindow` prefix):
+        ``tokens [B, F, N]``, ``actions [B, F, A]``, row ``b`` valid in its last
+        ``frames[b]`` frames, the first ``context[b]`` of them context.
+
+        Returns the sequence ``[B, F * (N + 1), D]`` and its key mask ``[B, F * (N + 1)]``
+        (``None`` when no row is padded). Each row's frames get the positions they would
+        have alone.
+        """
+        b, f, n = tokens.shape
+        c0 = int(context[0])
+        if bool((frames == f).all()) and bool((context == c0).all()):
+            return self.embed_sequence(tokens[:, :c0], actions[:, c0:], tokens[:, c0:]), None
+        index = torch.arange(f, device=tokens.device)[None, :] - (f - frames)[:, None]  # (B, F) frame positions
+        real = index >= 0
+        index = index.clamp_min(0)
+        is_context = (index < context[:, None])[..., None]
+        pos = self.frame_emb(index)  # (B, F, D)
+        # same order of additions as embed_sequence: a row alone gets bit-identical embeddings
+        tok = self.tok_emb(tokens) + (pos[:, :, None] + self.slot_emb.weight[None, None, 1:])
+        sof = torch.where(
+            is_context,
+            self.sof_context + pos + self.slot_emb.weight[0],
+            self.sof_future + pos + self.slot_emb.weight[0] + self.embed_actions(actions),
+        )
+        x = torch.cat([sof.unsqueeze(2), tok], 2).flatten(1, 2)
+        if bool(real.all()):
+            return x, None
+        return x, real[:, :, None].expand(b, f, n + 1).flatten(1)
+
     # ------------------------------------------------------------------ core
-    def _run(self, x: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
+    def _attention_mask(self, t: int, cache: KVCache | None, key_valid: torch.Tensor | None) -> torch.Tensor | None:
+        """``[B, 1, t, keys]`` for padded rows, ``None`` when no row is padded (plain causal)."""
+        if cache is None:
+            if key_valid is None:
+                return None
+            start, valid = 0, key_valid
+        else:
+            if key_valid is None and cache.valid is None:
+                return None
+            start = cache.length
+            if cache.valid is None:
+                cache.valid = torch.ones(cache.batch, cache.capacity, dtype=torch.bool, device=self.tok_emb.weight.device)
+            cache.valid[:, start : start + t] = True if key_valid is None else key_valid
+            valid = cache.valid[:, : start + t]
+        end = start + t
+        keys = torch.arange(end, device=valid.device)
+        queries = torch.arange(start, end, device=valid.device)[:, None]
+        # a padding query sees itself, so that no softmax row is empty (NaN); real queries never see padding
+        allowed = (keys <= queries) & (valid[:, None, :] | (keys == queries))
+        return allowed[:, None]
+
+    def _run(self, x: torch.Tensor, cache: KVCache | None = None, key_valid: torch.Tensor | None = None) -> torch.Tensor:
+        mask = self._attention_mask(x.shape[1], cache, key_valid)
         x = self.drop(x)
         for i, block in enumerate(self.blocks):
-            x = block(x, cache, i)
+            x = block(x, cache, i, mask)
         if cache is not None:
             cache.length += x.shape[1]
         return self.ln_f(x)
@@ -325,23 +390,33 @@ class WorldTransformer(nn.Module):
             future = actions = None
         self._run(self.embed_sequence(context, actions, future), cache)
 
+    def prefill_window(
+        self, tokens: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor, context: torch.Tensor, cache: KVCache
+    ) -> None:
+        """Run a left-padded window (see :meth:`embed_window`) into an empty cache."""
+        if cache.length:
+            raise RuntimeError("prefill expects an empty cache")
+        x, key_valid = self.embed_window(tokens, actions, frames, context)
+        self._run(x, cache, key_valid)
+
     def extend_frame(
         self,
         cache: KVCache,
         action: torch.Tensor,
-        frame_index: int,
+        frame_index: int | torch.Tensor,
         *,
         temperature: float = 0.0,
         top_k: int | None = None,
         generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Generate frame ``frame_index`` under ``action`` ``[B, A]`` on top of the cache.
+        """Generate frame ``frame_index`` (an int, or one position per row ``[B]``) under
+        ``action`` ``[B, A]`` on top of the cache.
 
         Returns ``(tokens [B, N], reward [B, 1], termination_logit [B, 1])``; the cache then
         holds the new frame too.
         """
         b, n = cache.batch, self.config.tokens_per_frame
-        if frame_index >= self.config.max_frames:
+        if int(torch.as_tensor(frame_index).max()) >= self.config.max_frames:
             raise ValueError(f"frame {frame_index} beyond max_frames={self.config.max_frames}")
         x = self._sof(frame_index, self.embed_actions(action[:, None])[:, 0], b)
         out = []
@@ -352,6 +427,34 @@ class WorldTransformer(nn.Module):
             x = self._token(tok, frame_index, j)
         h = self._run(x, cache)[:, -1]  # the last token: reward and termination read it
         return torch.stack(out, 1), self.reward_head(h), self.termination_head(h)
+
+    def frame_uncached(
+        self,
+        tokens: torch.Tensor,
+        actions: torch.Tensor,
+        frames: torch.Tensor,
+        context: torch.Tensor,
+        action: torch.Tensor,
+        *,
+        temperature: float = 0.0,
+        top_k: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The next frame after a left-padded window, recomputing the whole sequence for every
+        token (the reference for the KV cache). Same returns as :meth:`extend_frame`."""
+        b, f, n = tokens.shape
+        seq_actions = torch.cat([actions, action[:, None]], 1)
+        partial = torch.zeros(b, n, dtype=torch.long, device=tokens.device)
+        for j in range(n):
+            x, key_valid = self.embed_window(torch.cat([tokens, partial[:, None]], 1), seq_actions, frames + 1, context)
+            # keep only the positions up to the slot that predicts token j
+            length = f * (n + 1) + 1 + j
+            h = self._run(x[:, :length], key_valid=None if key_valid is None else key_valid[:, :length])[:, -1]
+            partial = partial.clone()
+            partial[:, j] = self._pick(self.lm_head(h), temperature, top_k, generator)
+        x, key_valid = self.embed_window(torch.cat([tokens, partial[:, None]], 1), seq_actions, frames + 1, context)
+        h = self._run(x, key_valid=key_valid)[:, -1]
+        return partial, self.reward_head(h), self.termination_head(h)
 
     @torch.no_grad()
     def generate(
@@ -364,34 +467,29 @@ class WorldTransformer(nn.Module):
         generator: torch.Generator | None = None,
         cache: Literal["full", "frame", "none"] = "full",
     ) -> TensorDict:
-        """Open-loop generation of ``K = actions.shape[1]`` frames.
+        """Open-loop generation of ``K = actions.shape[1]`` frames, any ``K``: past
+        ``max_frames`` the window drops its oldest frame before each new one, exactly as
+        :class:`~coco_rl.envs.CoCoWorldModelEnv` does (one implementation:
+        :class:`~coco_rl.models.window.WindowImaginer`).
 
         ``cache``: ``"full"`` keeps one KV cache across frames; ``"frame"`` re-encodes the
         whole prefix before each frame and caches only within it (what iVideoGPT does);
         ``"none"`` recomputes the full sequence for every token (the reference).
         Greedy by default; ``temperature > 0`` samples, optionally from the ``top_k``.
         """
+        from .window import FrameWindow, WindowImaginer
+
         self._check(context, actions, None)
-        b, c, n = context.shape
-        k = actions.shape[1]
-        if c + k > self.config.max_frames:
-            raise ValueError(f"{c} context + {k} future frames exceed max_frames={self.config.max_frames}")
+        if cache not in ("full", "frame", "none"):
+            raise ValueError(f"cache must be 'full', 'frame' or 'none', got {cache!r}")
+        b, k = context.shape[0], actions.shape[1]
+        window = FrameWindow.start(context, self.config.max_frames, actions.shape[-1], actions.dtype)
+        imaginer = WindowImaginer(self)
         frames, rewards, terms = [], [], []
-        kv = None
         for f in range(k):
-            if cache == "full":
-                if kv is None:
-                    kv = self.new_cache(b)
-                    self.prefill(context, kv)
-                tok, r, term = self.extend_frame(kv, actions[:, f], c + f, temperature=temperature, top_k=top_k, generator=generator)
-            elif cache == "frame":
-                kv = self.new_cache(b)
-                self.prefill(context, kv, actions[:, :f], torch.stack(frames, 1) if frames else None)
-                tok, r, term = self.extend_frame(kv, actions[:, f], c + f, temperature=temperature, top_k=top_k, generator=generator)
-            elif cache == "none":
-                tok, r, term = self._generate_uncached(context, actions[:, : f + 1], frames, temperature, top_k, generator)
-            else:
-                raise ValueError(f"cache must be 'full', 'frame' or 'none', got {cache!r}")
+            tok, r, term, window = imaginer.step(
+                window, actions[:, f], cache=cache, temperature=temperature, top_k=top_k, generator=generator
+            )
             frames.append(tok)
             rewards.append(r)
             terms.append(term)
@@ -401,20 +499,3 @@ class WorldTransformer(nn.Module):
             termination_logit=torch.stack(terms, 1),
             batch_size=[b, k],
         )
-
-    def _generate_uncached(self, context, actions, frames, temperature, top_k, generator):
-        """One frame, recomputing the whole sequence for every token."""
-        b, c, n = context.shape
-        done = list(frames)
-        partial = torch.zeros(b, n, dtype=torch.long, device=context.device)
-        for j in range(n):
-            future = torch.stack([*done, partial], 1)
-            x = self.embed_sequence(context, actions, future)
-            # keep only the positions up to the slot that predicts token j
-            length = (c + len(done)) * (n + 1) + 1 + j
-            h = self._run(x[:, :length])[:, -1]
-            partial = partial.clone()
-            partial[:, j] = self._pick(self.lm_head(h), temperature, top_k, generator)
-        x = self.embed_sequence(context, actions, torch.stack([*done, partial], 1))
-        h = self._run(x)[:, -1]
-        return partial, self.reward_head(h), self.termination_head(h)
