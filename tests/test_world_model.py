@@ -146,7 +146,7 @@ def slid_window(ctx, imagined, actions, max_frames):
 
 @pytest.mark.parametrize(
     "context_frames, horizon, cache",  # max_frames = context_frames + 3
-    [(1, 2, "full"), (2, 2, "full"), (1, 9, "full"), (2, 9, "full"), (2, 2, "none"), (1, 6, "none")],
+    [(1, 2, "full"), (2, 2, "full"), (1, 9, "full"), (2, 9, "full"), (2, 2, "frame"), (1, 6, "frame")],
 )
 def test_imagine_any_horizon_slides_like_the_env(context_frames, horizon, cache):
     from coco_rl.envs import CoCoWorldModelEnv

@@ -17,9 +17,20 @@ key                shape               meaning
 ``context``        ``[1]`` int64        how many of them are real context frames
 =================  ==================  =====================================================
 
-A key/value cache over the window is kept inside the env. A step whose window matches
-the cached prefix extends the cache; any other step (a new rollout, a planner's fresh
-candidates, a window that slid past ``max_frames``) recomputes from the window the
+The window logic is :mod:`coco_rl.models.window`, the same that ``CoCoWorldModel.imagine``
+runs, so ``env.rollout`` for ``H`` steps and ``imagine`` for ``H`` frames give the same
+tokens for every ``H``. Every row has its own window length: rows reset at different
+times (``rollout(..., break_when_any_done=False)``, collectors) are left-padded and
+masked, each row imagining exactly what it would alone. A partial reset (TorchRL's
+``"_reset"`` entry) refills only the rows being reset: from ``context_source`` when the
+env has one, else from the start state (``env.context(frames)``) the TensorDict carries
+in those rows; the other rows keep their state.
+
+A key/value cache over the window is kept inside the env. A step whose window is the
+cached one extended by the frame it imagined, under unchanged weights (every parameter's
+storage and ``_version``, which optimiser steps and ``load_state_dict`` bump), extends
+the cache; any other step (a new rollout, a planner's fresh candidates, a reset row, a
+window that slid past ``max_frames``, a weight update) recomputes from the window the
 TensorDict carries, so rollouts are identical with and without the cache. Past
 ``max_frames`` frames the window slides and every step recomputes (plan within
 ``max_frames - context`` steps to keep the cache's speed).
@@ -73,7 +84,19 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
         use_cache: keep the cross-frame KV cache (``False`` recomputes every step).
         terminate: end episodes where the termination head says so (``sigmoid > 0.5``).
         context_source: optional callable ``batch_size -> frames [*batch, C, 3, H, W]``
-            of real frames used when ``reset`` is called without context (collectors).
+            of real frames used when ``reset`` is called without context (collectors),
+            and for the rows a partial reset (``"_reset"``) refills, called with
+            ``torch.Size([n])`` for ``n`` such rows.
+
+    Examples:
+        >>> import torch
+        >>> from coco_rl.models import CoCoWorldModel, WorldModelConfig
+        >>> source = lambda batch: torch.randint(0, 256, (*batch, 1, 3, 64, 64), dtype=torch.uint8)
+        >>> env = CoCoWorldModelEnv(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=4)), context_source=source)
+        >>> state = env.rollout(2, tensordict=env.context(source(torch.Size([3]))), auto_reset=False)[:, -1]["next"]
+        >>> state["_reset"] = torch.tensor([[False], [True], [False]])
+        >>> env.reset(state)["frames"].flatten().tolist()   # row 1 restarts from one real frame
+        [3, 1, 3]
     """
 
     def __init__(

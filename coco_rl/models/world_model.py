@@ -3,7 +3,7 @@ TensorDict module.
 
 Verbs follow the paper: ``encode`` frames to tokens ``Z = E(S)``, ``predict`` future tokens
 with teacher forcing ``p(Z_{t+1:t+K} | Z_<=t, A)``, ``imagine`` an open-loop rollout of
-``H`` frames, ``decode`` tokens back to frames ``S = D(Z)``.
+``H`` frames (any ``H``: the window slides as the env's does), ``decode`` tokens back to frames ``S = D(Z)``.
 
 As a module, ``model(td)`` runs teacher-forced prediction on a ``[B, T]`` clip of the data
 contract (``pixels``, ``action``, ``("next", "pixels")``, or precomputed ``tokens`` /
@@ -170,8 +170,23 @@ class CoCoWorldModel(TensorDictModuleBase):
         """Open-loop imagination of ``H = actions.shape[1]`` frames for a batch of action
         sequences. ``context`` is tokens ``[B, C, N]`` or frames ``[B, C, 3, H, W]``.
 
+        Any ``H``: the window holds up to ``max_frames`` frames (context, then imagined) and,
+        when full, drops its oldest frame before each new one, exactly as
+        :class:`~coco_rl.envs.CoCoWorldModelEnv` does (both run
+        :mod:`coco_rl.models.window`). ``cache`` as in
+        :meth:`~coco_rl.models.WorldTransformer.generate`.
+
         Returns a TensorDict ``[B, H]``: ``tokens``, ``reward``, ``termination_logit`` and,
         with ``decode``, ``pixels`` (uint8).
+
+        Examples:
+            >>> import torch
+            >>> from coco_rl.models import CoCoWorldModel, WorldModelConfig
+            >>> model = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2)).eval()   # max_frames 3
+            >>> ctx = torch.randint(0, 1000, (2, 1, 64))
+            >>> actions = torch.nn.functional.one_hot(torch.randint(0, 4, (2, 5)), 4)
+            >>> model.imagine(ctx, actions, decode=False)["tokens"].shape                    # past max_frames
+            torch.Size([2, 5, 64])
         """
         if context.dtype == torch.uint8 or context.is_floating_point():
             context = self.encode(context)
