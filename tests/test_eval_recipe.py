@@ -90,8 +90,6 @@ def test_eval_recipe_on_trajectories_writes_table_json_and_grid(squares, tmp_pat
     assert (tmp_path / "rollouts.png").read_bytes()[:4] == b"\x89PNG"
 
 
-@pytest.mark.xfail(raises=ValueError, strict=False,
-                   reason="CoCoWorldModel.imagine slides its window past max_frames in another branch, not merged yet")
 def test_rollout_beyond_max_frames_slides_the_window(squares):
     # horizon 6 > the model's 3 future frames: imagine slides the context window as the env does
     _, root, ckpt = squares

@@ -205,9 +205,6 @@ def _square_trajectories(n_episodes, steps, seed):
     return out
 
 
-@pytest.mark.xfail(raises=ValueError, strict=False,
-                   reason="eval_horizon=3 > max_frames - 1: the delta evaluation relies on CoCoWorldModel.imagine "
-                          "sliding its window, which another branch adds (remove this mark once it is merged)")
 def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
     from coco_rl.data.trajectories import write_trajectories
 
