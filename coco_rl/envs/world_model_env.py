@@ -64,7 +64,7 @@ from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from ..models.checkpoint import load_checkpoint
-from ..models.tokenizer import VideoTokenizer
+from ..frames import to_uint8
 from ..models.window import FrameWindow, WindowImaginer
 from ..models.world_model import CoCoWorldModel
 
@@ -242,7 +242,7 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
             window, action, cache="full" if self.use_cache else "frame",
             temperature=self.sample_temperature, top_k=self.sample_top_k, generator=self._generator,
         )
-        pixels = VideoTokenizer.to_uint8(self.model.decode(new))
+        pixels = to_uint8(self.model.decode(new))
         terminated = (term_logit > 0) if self.terminate else torch.zeros_like(term_logit, dtype=torch.bool)
         out = TensorDict(
             pixels=pixels,

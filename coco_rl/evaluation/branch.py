@@ -23,6 +23,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDictBase
 
+from ..frames import to_uint8
 from ..metrics.controllability import evaluate_controllability
 from ..metrics.video import psnr, ssim
 from ..models.world_model import CoCoWorldModel
@@ -56,7 +57,7 @@ def prediction_quality(model: CoCoWorldModel, dataset, indices: torch.Tensor, ba
         batch = dataset.branch_batch(chunk, c)
         pred = model.imagine(model.encode(batch["context", "pixels"]), batch["action"][:, None].to(model.device))["pixels"][:, 0].cpu()
         truth = batch["next", "pixels"]
-        recon = (model.decode(model.encode(truth)) * 255).round().to(torch.uint8).cpu()
+        recon = to_uint8(model.decode(model.encode(truth))).cpu()
         scores["PSNR"].append(psnr(pred, truth))
         scores["SSIM"].append(ssim(pred, truth))
         scores["PSNR_tokenizer"].append(psnr(recon, truth))

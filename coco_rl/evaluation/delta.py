@@ -55,7 +55,7 @@ from ..metrics.controllability import (
     drift_energy_sums,
 )
 from ..metrics.video import aggregate_samples, psnr, ssim
-from ..models.tokenizer import VideoTokenizer
+from ..frames import to_uint8
 from ..models.world_model import CoCoWorldModel
 from ..viz import save_frame_grid
 from .common import spread_indices
@@ -84,7 +84,7 @@ class WorldModelRollout:
         # the one imagination path: past max_frames the model slides its window as the env does
         tokens = self.model.imagine(context, actions.to(self.model.device), temperature=temperature,
                                     generator=generator, decode=False)["tokens"]
-        return VideoTokenizer.to_uint8(self.model.decode(tokens)).cpu()
+        return to_uint8(self.model.decode(tokens)).cpu()
 
 
 def _resolve(predictor, algebra, context_frames) -> tuple[Predictor, ActionAlgebra, int, CoCoWorldModel | None]:
@@ -105,7 +105,7 @@ def _rollout(predict: Predictor, context, actions: torch.Tensor, expected: tuple
         shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise ValueError(f"predictor returned {shape}, expected frames {expected} ([n, K, 3, H, W])")
     out = out.cpu()
-    return out if out.dtype == torch.uint8 else VideoTokenizer.to_uint8(out)
+    return out if out.dtype == torch.uint8 else to_uint8(out)
 
 
 def clip_batch(dataset, clips: torch.Tensor, context_frames: int) -> dict[str, torch.Tensor]:
@@ -228,7 +228,7 @@ def evaluate(
         per = [_video_scores(p, b["future"], lpips) for p in sampled]
         if model is not None:
             # the tokenizer's own reconstruction of the true future: the ceiling of every score
-            recon = VideoTokenizer.to_uint8(model.decode(model.encode(b["future"]))).cpu()
+            recon = to_uint8(model.decode(model.encode(b["future"]))).cpu()
             scores.setdefault("PSNR_tokenizer", []).append(psnr(recon.flatten(0, 1), b["future"].flatten(0, 1)).view(len(chunk), -1).mean(1))
         for name in per[0]:
             stack = torch.stack([s[name] for s in per])  # (N, n)

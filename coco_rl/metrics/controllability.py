@@ -35,6 +35,8 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
+from ..frames import to_float
+
 __all__ = [
     "arc_branch",
     "arc_branch_sums",
@@ -66,7 +68,7 @@ def _frames(x: torch.Tensor, name: str, ndim: int) -> torch.Tensor:
 
 def _to_float(x: torch.Tensor) -> torch.Tensor:
     # float64: sums over ~10^4 pixels keep ties exact enough to be order-independent
-    return x.to(torch.float64) / 255.0 if x.dtype == torch.uint8 else x.to(torch.float64)
+    return to_float(x, torch.float64)
 
 
 def _l1_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

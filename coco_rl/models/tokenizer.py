@@ -41,12 +41,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from einops import rearrange
 
-from ..frames import to_float, to_uint8
+from ..frames import to_float
 
-# the objectives import the conversion from here; the one definition is coco_rl.frames
-frames_to_float = to_float
-
-__all__ = ["TokenizerConfig", "FSQ", "VideoTokenizer", "frames_to_float"]
+__all__ = ["TokenizerConfig", "FSQ", "VideoTokenizer"]
 
 
 @dataclass
@@ -223,7 +220,6 @@ class VideoTokenizer(nn.Module):
         out = self._decode_codes(q).clamp(0, 1)
         return out.reshape(*lead, *out.shape[-3:])
 
-    to_uint8 = staticmethod(to_uint8)  # kept for callers of VideoTokenizer.to_uint8: coco_rl.frames.to_uint8
 
     def codebook_usage(self, tokens: torch.Tensor) -> dict:
         """Share of the codebook used and the code perplexity over a batch of tokens."""

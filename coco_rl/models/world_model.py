@@ -43,6 +43,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from ..actions import ActionAlgebra, get_algebra
+from ..frames import to_uint8
 from .tokenizer import TokenizerConfig, VideoTokenizer
 from .transformer import TransformerConfig, WorldTransformer
 
@@ -196,7 +197,7 @@ class CoCoWorldModel(TensorDictModuleBase):
             generator=generator, cache=cache,
         )
         if decode:
-            out["pixels"] = VideoTokenizer.to_uint8(self.decode(out["tokens"]))
+            out["pixels"] = to_uint8(self.decode(out["tokens"]))
         return out
 
     # ------------------------------------------------------- TensorDict API

@@ -61,7 +61,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from ..actions import inverse_sequence
-from ..models.tokenizer import VideoTokenizer
+from ..frames import to_uint8
 from ..models.world_model import CoCoWorldModel
 from ..transforms import flip_width
 
@@ -280,7 +280,7 @@ class CoCoLoss(LossModule):
         else:
             ref = model.transformer.generate(ctx[idx], act[idx])["tokens"]  # greedy, KV cache, no grad
             # the endpoint is decoded and tokenized again, as a real frame would be
-            end = model.encode(VideoTokenizer.to_uint8(model.decode(ref[:, -1])))
+            end = model.encode(to_uint8(model.decode(ref[:, -1])))
             after = torch.cat([ref[:, :-1], end[:, None]], 1)  # Z^_{t+1..t+K}
         inv_ctx = after[:, K - n_ctx :]
         target = frames[idx, c - 1 : c - 1 + K].flip(1)  # Z_{t+K-1}, ..., Z_t

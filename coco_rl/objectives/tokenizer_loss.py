@@ -32,7 +32,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from ..models.tokenizer import VideoTokenizer, frames_to_float
+from ..frames import to_float
+from ..models.tokenizer import VideoTokenizer
 
 __all__ = ["TokenizerLoss"]
 
@@ -71,7 +72,7 @@ class TokenizerLoss(LossModule):
         pixels = tensordict.get(self.tensor_keys.pixels, None)
         if pixels is None:
             raise KeyError(f"TokenizerLoss: no {self.tensor_keys.pixels!r} in the batch")
-        x = frames_to_float(pixels.reshape(-1, *pixels.shape[-3:])).to(self.tokenizer._dtype)
+        x = to_float(pixels.reshape(-1, *pixels.shape[-3:])).to(self.tokenizer._dtype)
         rec, _ = self.tokenizer(x)
         mse = F.mse_loss(rec, x)
         p = self.tokenizer.patch

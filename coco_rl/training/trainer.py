@@ -26,7 +26,6 @@ averaged with ``torch.distributed.all_reduce`` (gloo on CPU, nccl on GPU); rank 
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import time
@@ -43,7 +42,7 @@ from tqdm.auto import tqdm
 from ..data import MiniSSMB, make_mini_ssmb, open_dataset
 from ..data.mini_ssmb import MiniSSMBConfig
 from ..data.storage import slice_replay_buffer
-from ..io import atomic_directory
+from ..io import atomic_directory, read_json, write_json
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
@@ -257,14 +256,14 @@ def _save_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer, s
             for name, value in state.items():
                 tensors[f"opt.{idx}.{name}"] = value.detach().contiguous().cpu() if torch.is_tensor(value) else torch.tensor(value)
         save_file(tensors, str(tmp / "optimizer.safetensors"))
-        (tmp / "state.json").write_text(json.dumps({
+        write_json(tmp / "state.json", {
             "step": step, "history": history, "param_groups": sd["param_groups"], "meta": meta,
             "model_config": model.config.to_dict(),
-        }, indent=2))
+        })
 
 
 def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -> tuple[int, list, dict]:
-    state = json.loads((path / "state.json").read_text())
+    state = read_json(path / "state.json", what="train state")
     model.load_state_dict(load_file(str(path / "model.safetensors")))
     tensors = load_file(str(path / "optimizer.safetensors"))
     per_param: dict[int, dict] = {}
@@ -352,9 +351,7 @@ def finalise(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, history: list
     data.save_grid(model, cfg.grid_states, out / "predictions.png")
     result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt),
               "columns": list(data.columns), "evaluated_on": data.name}
-    tmp = out / ".metrics.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2, default=float))
-    os.replace(tmp, out / "metrics.json")
+    write_json(out / "metrics.json", result, default=float)
     return result
 
 
