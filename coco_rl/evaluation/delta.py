@@ -88,15 +88,16 @@ class WorldModelRollout:
 
 
 def _resolve(predictor, algebra, context_frames) -> tuple[Predictor, ActionAlgebra, int, CoCoWorldModel | None]:
-    if isinstance(predictor, CoCoWorldModel):
-        algebra = predictor.algebra if algebra is None else algebra
-        c = predictor.config.context_frames if context_frames is None else context_frames
-        return WorldModelRollout(predictor), get_algebra(algebra) if isinstance(algebra, str) else algebra, c, predictor
-    if not callable(predictor):
+    model = predictor if isinstance(predictor, CoCoWorldModel) else None
+    if model is not None:
+        algebra = model.algebra if algebra is None else algebra
+        context_frames = model.config.context_frames if context_frames is None else context_frames
+        predictor = WorldModelRollout(model)
+    elif not callable(predictor):
         raise TypeError(f"predictor must be a CoCoWorldModel or a callable, got {type(predictor).__name__}")
-    if algebra is None or context_frames is None:
+    elif algebra is None or context_frames is None:
         raise ValueError("a predictor callable needs algebra= (the action algebra) and context_frames=")
-    return predictor, get_algebra(algebra) if isinstance(algebra, str) else algebra, int(context_frames), None
+    return predictor, get_algebra(algebra) if isinstance(algebra, str) else algebra, int(context_frames), model
 
 
 def _rollout(predict: Predictor, context, actions: torch.Tensor, expected: tuple, **sampling) -> torch.Tensor:
@@ -104,8 +105,7 @@ def _rollout(predict: Predictor, context, actions: torch.Tensor, expected: tuple
     if not isinstance(out, torch.Tensor) or tuple(out.shape) != expected:
         shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
         raise ValueError(f"predictor returned {shape}, expected frames {expected} ([n, K, 3, H, W])")
-    out = out.cpu()
-    return out if out.dtype == torch.uint8 else to_uint8(out)
+    return to_uint8(out.cpu())  # uint8 passes through
 
 
 def clip_batch(dataset, clips: torch.Tensor, context_frames: int) -> dict[str, torch.Tensor]:

@@ -76,15 +76,21 @@ class FrameWindow:
     def max_frames(self) -> int:
         return self.tokens.shape[1]
 
+    def _slid(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``frames [B]``, ``context [B]`` once full rows dropped their oldest frame (and,
+        while it lasts, one context frame): the one sliding rule of :meth:`prefix` and :meth:`push`."""
+        full = self.frames >= self.max_frames
+        frames = torch.where(full, self.max_frames - 1, self.frames)
+        context = torch.where(full, (self.context - 1).clamp_min(0), self.context).minimum(frames)
+        return frames, context
+
     def prefix(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """What the next frame is conditioned on, after full rows dropped their oldest frame:
         ``tokens [B, F, N]``, ``actions [B, F, A]``, ``frames [B]``, ``context [B]`` with
         ``F = max(frames)``. Fresh tensors (the KV cache keys on them) with padding zeroed,
         so the same frames always give the same prefix."""
         w = self.max_frames
-        full = self.frames >= w
-        frames = torch.where(full, w - 1, self.frames)
-        context = torch.where(full, (self.context - 1).clamp_min(0), self.context).minimum(frames)
+        frames, context = self._slid()
         f = int(frames.max())
         if f < 1 or int(frames.min()) < 1:
             raise ValueError(f"the window holds no frame to condition on (frames per row: {self.frames.tolist()})")
@@ -96,13 +102,12 @@ class FrameWindow:
 
     def push(self, new: torch.Tensor, action: torch.Tensor) -> "FrameWindow":
         """The window after frame ``new [B, N]`` was imagined under ``action [B, A]``."""
-        w = self.max_frames
-        full = self.frames >= w
+        frames, context = self._slid()
         return FrameWindow(
             torch.cat([self.tokens[:, 1:], new[:, None]], 1),
             torch.cat([self.actions[:, 1:], action.to(self.actions.dtype)[:, None]], 1),
-            (self.frames + 1).clamp(max=w),
-            torch.where(full, (self.context - 1).clamp_min(0), self.context),
+            frames + 1,
+            context,
         )
 
 
