@@ -5,6 +5,9 @@ import torch.nn.functional as F
 from coco_rl.models import TransformerConfig, WorldTransformer
 
 
+DECODINGS = ["frame", "token"]
+
+
 def make(discrete=True, **kw):
     torch.manual_seed(0)
     cfg = TransformerConfig.tiny(vocab_size=40, tokens_per_frame=9, action_dim=4, discrete=discrete, max_frames=6, **kw)
@@ -18,8 +21,9 @@ def actions(b, k, discrete=True):
 
 
 @pytest.mark.parametrize("discrete", [True, False])
-def test_cache_modes_generate_identical_tokens(discrete):
-    net = make(discrete)
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_cache_modes_generate_identical_tokens(discrete, decoding):
+    net = make(discrete, decoding=decoding)
     if not discrete:  # give the zero-initialised action pathway some effect
         torch.nn.init.normal_(net.action_emb.weight, std=0.5)
     ctx = torch.randint(0, 40, (3, 2, 9))
@@ -37,8 +41,9 @@ def test_cache_modes_generate_identical_tokens(discrete):
     assert not torch.equal(s1["tokens"], full["tokens"])
 
 
-def test_teacher_forcing_matches_greedy_generation():
-    net = make()
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_teacher_forcing_matches_greedy_generation(decoding):
+    net = make(decoding=decoding)
     ctx = torch.randint(0, 40, (2, 1, 9))
     act = actions(2, 3)
     gen = net.generate(ctx, act)
@@ -50,15 +55,16 @@ def test_teacher_forcing_matches_greedy_generation():
     assert out["hidden"].reshape(2, 3, 3, 3, 128).shape[2:4] == (3, 3)
 
 
-def test_top_k_one_is_greedy():
-    net = make()
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_top_k_one_is_greedy(decoding):
+    net = make(decoding=decoding)
     ctx = torch.randint(0, 40, (2, 1, 9))
     act = actions(2, 2)
     assert torch.equal(net.generate(ctx, act, temperature=1.0, top_k=1)["tokens"], net.generate(ctx, act)["tokens"])
 
 
 def test_causality_future_does_not_leak():
-    net = make()
+    net = make(decoding="token")
     ctx = torch.randint(0, 40, (1, 1, 9))
     act = actions(1, 2)
     fut = torch.randint(0, 40, (1, 2, 9))
@@ -71,21 +77,42 @@ def test_causality_future_does_not_leak():
     assert not torch.equal(a[0, 1, 6:], b[0, 1, 6:])
 
 
-def test_actions_condition_discrete_and_continuous_starts_neutral():
-    net = make(discrete=True)
+def test_frame_decoding_is_block_causal():
+    """Frame decoding: every logit of future frame f sees frames < f whole, nothing of f or later."""
+    net = make(decoding="frame")
+    ctx = torch.randint(0, 40, (1, 1, 9))
+    act = actions(1, 3)
+    fut = torch.randint(0, 40, (1, 3, 9))
+    a = net(ctx, act, fut)["logits"]
+    late = fut.clone()
+    late[0, 1, 5] = (late[0, 1, 5] + 1) % 40  # one token of future frame 1
+    b = net(ctx, act, late)["logits"]
+    assert torch.equal(a[0, :2], b[0, :2])  # frames 0 and 1 are predicted without it
+    assert (a[0, 2] - b[0, 2]).abs().amax(-1).gt(0).all()  # every slot of frame 2 sees all of frame 1
+    last = fut.clone()
+    last[0, 2] = (last[0, 2] + 1) % 40  # the last frame is only a target
+    assert torch.equal(a, net(ctx, act, last)["logits"])
+    # one block of N positions per frame that has a successor: C + K - 1 blocks
+    assert net.config.frame_len == 9
+
+
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_actions_condition_discrete_and_continuous_starts_neutral(decoding):
+    net = make(discrete=True, decoding=decoding)
     ctx = torch.randint(0, 40, (1, 1, 9))
     fut = torch.randint(0, 40, (1, 1, 9))
     l0 = net(ctx, F.one_hot(torch.tensor([[0]]), 4), fut)["logits"]
     l1 = net(ctx, F.one_hot(torch.tensor([[1]]), 4), fut)["logits"]
     assert not torch.allclose(l0, l1)
-    cont = make(discrete=False)
+    cont = make(discrete=False, decoding=decoding)
     c0 = cont(ctx, torch.zeros(1, 1, 4, dtype=torch.float64), fut)["logits"]
     c1 = cont(ctx, torch.ones(1, 1, 4, dtype=torch.float64), fut)["logits"]
     assert torch.equal(c0, c1)  # zero-initialised linear action map
 
 
-def test_errors():
-    net = make()
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_errors(decoding):
+    net = make(decoding=decoding)
     ctx = torch.randint(0, 40, (1, 2, 9))
     with pytest.raises(ValueError, match="exceed max_frames"):
         net(ctx, actions(1, 5), torch.randint(0, 40, (1, 5, 9)))
@@ -99,6 +126,8 @@ def test_errors():
         net(ctx, actions(1, 2), ctx[:, :1])
     with pytest.raises(ValueError, match="divisible"):
         TransformerConfig(n_embd=100, n_head=3)
+    with pytest.raises(ValueError, match="decoding must be 'frame' or 'token', got 'mask'"):
+        TransformerConfig(decoding="mask")
 
 
 def test_presets_sizes():
@@ -109,10 +138,11 @@ def test_presets_sizes():
 
 
 @pytest.mark.parametrize("cache", ["full", "frame", "none"])
-def test_rows_of_different_lengths_imagine_as_alone(cache):
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_rows_of_different_lengths_imagine_as_alone(cache, decoding):
     from coco_rl.models.window import FrameWindow, WindowImaginer
 
-    net = make()
+    net = make(decoding=decoding)
     g = torch.Generator().manual_seed(5)
     long_ctx = torch.randint(0, 40, (1, 3, 9), generator=g)
     short_ctx = torch.randint(0, 40, (1, 1, 9), generator=g)

@@ -164,6 +164,10 @@ def test_imagine_any_horizon_slides_like_the_env(context_frames, horizon, cache)
     imagined = list(out["tokens"].unbind(1))
     for t in range(horizon):
         c, fut_actions, fut = slid_window(ctx, imagined[:t], actions, w)
+        if c.shape[1] == 0 and m.config.transformer.decoding == "frame":
+            # a frame block carries the action that leaves it, so an imagined first frame
+            # conditions exactly as a context frame would: the same window, written with C = 1
+            c, fut_actions, fut = fut[:, :1], fut_actions[:, 1:], fut[:, 1:]
         pred = m.predict(c, torch.cat([fut_actions, actions[:, t : t + 1]], 1), torch.cat([fut, imagined[t][:, None]], 1))
         assert torch.equal(pred["logits"][:, -1].argmax(-1), imagined[t]), t
         assert torch.allclose(pred["reward"][:, -1], out["reward"][:, t])

@@ -1,19 +1,31 @@
 """Action-conditioned causal transformer over frame tokens, with a cross-frame KV cache.
 
-Sequence layout, ``N`` tokens per frame, one slot per frame for its start-of-frame::
+Two sequence layouts (``TransformerConfig.decoding``), ``N`` tokens per frame:
+
+``"frame"`` (the default): one block of ``N`` slots per frame, every slot of frame ``f``
+carrying the condition of the transition that leaves it (the embedding of ``a_f``, or a
+learned "no action" vector for a context frame followed by another context frame)::
+
+    [z_0,0 .. z_0,N-1 | c_0] ... [z_f,0 .. z_f,N-1 | sof + emb(a_f)]  ->  z_f+1,0 .. z_f+1,N-1
+
+Attention is block-causal (a slot sees its own frame and every earlier one) and the output
+at ``z_f,j`` predicts ``z_f+1,j``: a whole future frame comes out of **one** forward pass
+of ``N`` positions instead of ``N`` sequential ones (parallel decoding; on Mini-SSMB a frame
+differs from the one before in at most two tiles). The ``N`` hidden states that predict a
+frame are aligned with its token grid (ASC2 flips them along the width); the reward and
+termination heads read their mean (the transition ``s_f, a_f -> s_f+1``).
+
+``"token"`` (the original layout, one token per pass as iVideoGPT generates)::
 
     [SOF_0][z_0,0 .. z_0,N-1] [SOF_1][z_1,0 ..] ... [SOF_f = sof + emb(a_{f-1})][z_f,0 ..] ...
-     \______ context ______/                         \________ future frame f ________/
 
-Context frames carry a learned "no action" start-of-frame; a future frame ``f`` carries
-the embedding of the action that leads to it (discrete: ``nn.Embedding``; continuous: a
-zero-initialised linear map, so an untrained action pathway starts neutral). The output
-at ``SOF_f`` predicts ``z_f,0`` and the output at ``z_f,j`` predicts ``z_f,j+1``: the
-``N`` hidden states ``h_f = out[SOF_f .. z_f,N-2]`` are aligned with frame ``f``'s token
-grid (ASC2 flips them along the width). The reward and termination heads read the output
-at ``z_f,N-1``, which has seen the whole predicted frame.
+The output at ``SOF_f`` predicts ``z_f,0`` and the output at ``z_f,j`` predicts
+``z_f,j+1``; the heads read the output at ``z_f,N-1``. Checkpoints written before
+``decoding`` existed are token-decoded and load as such.
 
-Positions are factorised: a frame-index embedding plus an in-frame slot embedding.
+Continuous actions go through a zero-initialised linear map (an untrained action pathway
+starts neutral), discrete ones through ``nn.Embedding``. Positions are factorised: a
+frame-index embedding plus an in-frame slot embedding.
 
 Examples:
     >>> import torch
@@ -26,7 +38,7 @@ Examples:
     >>> out = net(ctx, act, fut)
     >>> out["logits"].shape, out["hidden"].shape, out["reward"].shape
     (torch.Size([2, 3, 16, 1000]), torch.Size([2, 3, 16, 128]), torch.Size([2, 3, 1]))
-    >>> gen = net.generate(ctx, act)                  # greedy, cross-frame KV cache
+    >>> gen = net.generate(ctx, act)                  # greedy, one pass per frame, KV cache
     >>> gen["tokens"].shape
     torch.Size([2, 3, 16])
 """
@@ -65,6 +77,8 @@ class TransformerConfig:
     dropout: float = 0.0
     bias: bool = False
     """Biases in linear layers and layer norms."""
+    decoding: str = "frame"
+    """``"frame"``: a whole future frame per forward pass (block-causal); ``"token"``: one token per pass."""
 
     @classmethod
     def tiny(cls, **kw) -> "TransformerConfig":
@@ -88,10 +102,13 @@ class TransformerConfig:
     def __post_init__(self):
         if self.n_embd % self.n_head:
             raise ValueError(f"n_embd {self.n_embd} must be divisible by n_head {self.n_head}")
+        if self.decoding not in ("frame", "token"):
+            raise ValueError(f"decoding must be 'frame' or 'token', got {self.decoding!r}")
 
     @property
     def frame_len(self) -> int:
-        return self.tokens_per_frame + 1
+        """Sequence positions per frame: ``N`` (frame decoding) or ``N + 1`` (a start-of-frame slot)."""
+        return self.tokens_per_frame + (self.decoding == "token")
 
     @property
     def block_size(self) -> int:
@@ -103,8 +120,10 @@ class KVCache:
 
     ``length`` positions are filled. ``valid`` is ``None`` while every position of every row
     is a real one; left-padded windows (rows of different lengths) set it to a
-    ``[B, capacity]`` mask of the positions attention may read. The cache lives in the
-    model's caller (the env, a generation loop), never in a TensorDict.
+    ``[B, capacity]`` mask of the positions attention may read. Under frame decoding the
+    newest frame is not in the cache yet (its block needs the next action): ``pending``
+    holds its tokens ``[B, N]`` and ``pending_index`` its frame position ``[B]``. The cache
+    lives in the model's caller (the env, a generation loop), never in a TensorDict.
     """
 
     def __init__(self, config: TransformerConfig, batch: int, device, dtype, capacity: int | None = None):
@@ -117,6 +136,8 @@ class KVCache:
         self.capacity = capacity
         self.batch = batch
         self.valid: torch.Tensor | None = None
+        self.pending: torch.Tensor | None = None
+        self.pending_index: torch.Tensor | None = None
 
     def reorder(self, index: torch.Tensor) -> None:
         """Keep the rows ``index`` (e.g. after expanding one prefix to many candidates)."""
@@ -124,6 +145,8 @@ class KVCache:
         self.v = [v[index] for v in self.v]
         if self.valid is not None:
             self.valid = self.valid[index]
+        if self.pending is not None:
+            self.pending, self.pending_index = self.pending[index], self.pending_index[index]
         self.batch = len(index)
 
 
@@ -135,32 +158,25 @@ class _Attention(nn.Module):
         self.proj = nn.Linear(cfg.n_embd, cfg.n_embd, bias=cfg.bias)
         self.dropout = cfg.dropout
 
-    def forward(self, x: torch.Tensor, cache: KVCache | None, layer: int, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cache: KVCache | None, layer: int, mask: torch.Tensor | str | None = None) -> torch.Tensor:
+        """``mask``: ``"causal"`` (no cache), a boolean ``[(B, 1,) t, keys]`` mask, or ``None``
+        (every query sees every key: a new block on top of a cache)."""
         b, t, c = x.shape
         q, k, v = self.qkv(x).split(c, dim=2)
         q, k, v = (z.view(b, t, self.n_head, c // self.n_head).transpose(1, 2) for z in (q, k, v))
         drop = self.dropout if self.training else 0.0
-        if cache is None:
-            if mask is None:
-                y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop, is_causal=True)
-            else:
-                y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=drop)
-        else:
+        if cache is not None:
             start = cache.length
             end = start + t
             if end > cache.capacity:
                 raise RuntimeError(f"KV cache full: {end} positions > capacity {cache.capacity}")
             cache.k[layer][:, :, start:end] = k
             cache.v[layer][:, :, start:end] = v
-            keys, values = cache.k[layer][:, :, :end], cache.v[layer][:, :, :end]
-            if mask is not None:
-                y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask, dropout_p=drop)
-            elif t == 1:
-                y = F.scaled_dot_product_attention(q, keys, values, dropout_p=drop)
-            else:
-                # new queries see the whole cached prefix and, causally, each other
-                mask = torch.ones(t, end, dtype=torch.bool, device=x.device).tril(diagonal=start)
-                y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask, dropout_p=drop)
+            k, v = cache.k[layer][:, :, :end], cache.v[layer][:, :, :end]
+        if isinstance(mask, str):
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop, is_causal=True)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=drop)
         return self.proj(y.transpose(1, 2).contiguous().view(b, t, c))
 
 
@@ -251,7 +267,7 @@ class WorldTransformer(nn.Module):
         return (self.tok_emb(tokens) + pos).unsqueeze(1)
 
     def embed_sequence(self, context: torch.Tensor, actions: torch.Tensor | None, future: torch.Tensor | None) -> torch.Tensor:
-        """Whole teacher-forced sequence ``[B, F * (N + 1), D]`` (``F = C + K``)."""
+        """Token decoding: the whole teacher-forced sequence ``[B, F * (N + 1), D]`` (``F = C + K``)."""
         b, c, n = context.shape
         k = 0 if future is None else future.shape[1]
         if c + k > self.config.max_frames:
@@ -297,27 +313,63 @@ class WorldTransformer(nn.Module):
             return x, None
         return x, real[:, :, None].expand(b, f, n + 1).flatten(1)
 
+    def _blocks(self, tokens: torch.Tensor, index: torch.Tensor, leave: torch.Tensor, has_action: torch.Tensor) -> torch.Tensor:
+        """Frame-decoding blocks ``[B, F * N, D]``: tokens ``[B, F, N]`` at frame positions
+        ``index [B, F]``, each frame carrying ``leave [B, F, D]`` (the embedding of the action
+        that leaves it) where ``has_action [B, F]``, the no-action vector elsewhere. One
+        function for teacher forcing, windows and cached steps, so a frame always gets
+        bit-identical embeddings."""
+        n = tokens.shape[-1]
+        cond = torch.where(has_action[..., None], self.sof_future + leave, self.sof_context)  # (B, F, D)
+        x = self.tok_emb(tokens) + (self.frame_emb(index)[:, :, None] + self.slot_emb.weight[None, None, :n])
+        return (x + cond[:, :, None]).flatten(1, 2)
+
+    def _window_blocks(
+        self, tokens: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor, context: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Blocks of a left-padded window (see :meth:`embed_window`) whose last frame leaves
+        under ``action [B, A]``, and the key mask ``[B, F * N]`` (``None``: no row padded)."""
+        b, f, n = tokens.shape
+        index = torch.arange(f, device=tokens.device)[None, :] - (f - frames)[:, None]  # (B, F)
+        real = index >= 0
+        index = index.clamp_min(0)
+        leave = torch.cat([actions[:, 1:], action.to(actions.dtype)[:, None]], 1)  # the action leaving each frame
+        # a frame followed by a context frame has no action; the last frame leaves under `action`
+        has_action = torch.cat([index[:, 1:] >= context[:, None], real.new_ones(b, 1)], 1)
+        x = self._blocks(tokens, index, self.embed_actions(leave), has_action)
+        if bool(real.all()):
+            return x, None
+        return x, real[:, :, None].expand(b, f, n).flatten(1)
+
     # ------------------------------------------------------------------ core
-    def _attention_mask(self, t: int, cache: KVCache | None, key_valid: torch.Tensor | None) -> torch.Tensor | None:
-        """``[B, 1, t, keys]`` for padded rows, ``None`` when no row is padded (plain causal)."""
-        if cache is None:
-            if key_valid is None:
-                return None
-            start, valid = 0, key_valid
-        else:
-            if key_valid is None and cache.valid is None:
-                return None
-            start = cache.length
+    def _attention_mask(self, t: int, cache: KVCache | None, key_valid: torch.Tensor | None) -> torch.Tensor | str | None:
+        """The mask of ``t`` new positions (see :meth:`_Attention.forward`): ``"causal"`` or
+        ``None`` while no row is padded and the layout allows it, else a boolean mask,
+        ``[B, 1, t, keys]`` for padded rows. A position sees every earlier causal group
+        (a token under token decoding, a frame block under frame decoding) and its own."""
+        start = 0 if cache is None else cache.length
+        end = start + t
+        g = self.config.tokens_per_frame if self.config.decoding == "frame" else 1
+        valid = key_valid
+        if cache is not None and (key_valid is not None or cache.valid is not None):
             if cache.valid is None:
                 cache.valid = torch.ones(cache.batch, cache.capacity, dtype=torch.bool, device=self.tok_emb.weight.device)
-            cache.valid[:, start : start + t] = True if key_valid is None else key_valid
-            valid = cache.valid[:, : start + t]
-        end = start + t
-        keys = torch.arange(end, device=valid.device)
-        queries = torch.arange(start, end, device=valid.device)[:, None]
+            cache.valid[:, start:end] = True if key_valid is None else key_valid
+            valid = cache.valid[:, :end]
+        spans_groups = (end - 1) // g > start // g  # some new query must not see a later new key
+        if valid is None:
+            if not spans_groups:
+                return None
+            if cache is None and g == 1:
+                return "causal"
+        device = self.tok_emb.weight.device
+        keys = torch.arange(end, device=device)
+        queries = torch.arange(start, end, device=device)[:, None]
+        allowed = keys // g <= queries // g  # (t, keys)
+        if valid is None:
+            return allowed
         # a padding query sees itself, so that no softmax row is empty (NaN); real queries never see padding
-        allowed = (keys <= queries) & (valid[:, None, :] | (keys == queries))
-        return allowed[:, None]
+        return (allowed & (valid[:, None, :] | (keys == queries)))[:, None]
 
     def _run(self, x: torch.Tensor, cache: KVCache | None = None, key_valid: torch.Tensor | None = None) -> torch.Tensor:
         mask = self._attention_mask(x.shape[1], cache, key_valid)
@@ -351,10 +403,24 @@ class WorldTransformer(nn.Module):
         self._check(context, actions, future)
         b, c, n = context.shape
         k = future.shape[1]
-        h = self._run(self.embed_sequence(context, actions, future))
-        h = h.view(b, c + k, n + 1, -1)[:, c:]  # (B, K, N+1, D) future frames
-        hidden = h[:, :, :n]  # slot j predicts token j
-        last = h[:, :, n]  # saw the whole frame
+        if self.config.decoding == "frame":
+            if c < 1:
+                raise ValueError("frame decoding needs at least one context frame: its block predicts the first future frame")
+            if c + k > self.config.max_frames:  # the same contract as token decoding
+                raise ValueError(f"{c} context + {k} future frames exceed max_frames={self.config.max_frames}")
+            frames = torch.cat([context, future[:, :-1]], 1)  # (B, F, N): the last frame is only a target
+            f = c + k - 1
+            index = torch.arange(f, device=context.device).expand(b, f)
+            d = self.config.n_embd
+            leave = torch.cat([self.tok_emb.weight.new_zeros(b, c - 1, d), self.embed_actions(actions)], 1)  # (B, F, D)
+            has_action = (index >= c - 1)
+            h = self._run(self._blocks(frames, index, leave, has_action)).view(b, f, n, -1)[:, c - 1 :]
+            hidden, last = h, h.mean(2)  # (B, K, N, D): block f predicts frame f + 1 slot by slot
+        else:
+            h = self._run(self.embed_sequence(context, actions, future))
+            h = h.view(b, c + k, n + 1, -1)[:, c:]  # (B, K, N+1, D) future frames
+            hidden = h[:, :, :n]  # slot j predicts token j
+            last = h[:, :, n]  # saw the whole frame
         return TensorDict(
             logits=self.lm_head(hidden),
             hidden=hidden,
@@ -373,31 +439,29 @@ class WorldTransformer(nn.Module):
             kth = torch.topk(logits, min(top_k, logits.shape[-1]), dim=-1).values[..., -1:]
             logits = logits.masked_fill(logits < kth, float("-inf"))
         probs = logits.softmax(-1)
-        return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+        return torch.multinomial(probs.flatten(0, -2), 1, generator=generator).view(probs.shape[:-1])
 
     def new_cache(self, batch: int, device=None, dtype=None) -> KVCache:
         w = self.tok_emb.weight
         return KVCache(self.config, batch, device or w.device, dtype or w.dtype)
 
-    def prefill(
-        self, context: torch.Tensor, cache: KVCache, actions: torch.Tensor | None = None, future: torch.Tensor | None = None
-    ) -> None:
-        """Run a prefix into an empty cache: context frames ``[B, C, N]`` and, optionally,
-        frames already imagined after them (``future [B, F, N]`` under ``actions [B, F, A]``)."""
-        if cache.length:
-            raise RuntimeError("prefill expects an empty cache")
-        if future is not None and future.shape[1] == 0:
-            future = actions = None
-        self._run(self.embed_sequence(context, actions, future), cache)
-
     def prefill_window(
         self, tokens: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor, context: torch.Tensor, cache: KVCache
     ) -> None:
-        """Run a left-padded window (see :meth:`embed_window`) into an empty cache."""
-        if cache.length:
+        """Run a left-padded window (see :meth:`embed_window`) into an empty cache. Under
+        frame decoding the last frame waits in ``cache.pending`` for the action that leaves it."""
+        if cache.length or cache.pending is not None:
             raise RuntimeError("prefill expects an empty cache")
-        x, key_valid = self.embed_window(tokens, actions, frames, context)
-        self._run(x, cache, key_valid)
+        if self.config.decoding == "token":
+            x, key_valid = self.embed_window(tokens, actions, frames, context)
+            self._run(x, cache, key_valid)
+            return
+        b, f, n = tokens.shape
+        if f > 1:  # the last frame's block is cut, so the placeholder action never counts
+            x, key_valid = self._window_blocks(tokens, actions, frames, context, actions[:, -1])
+            cut = (f - 1) * n
+            self._run(x[:, :cut], cache, None if key_valid is None else key_valid[:, :cut])
+        cache.pending, cache.pending_index = tokens[:, -1].clone(), frames - 1
 
     def extend_frame(
         self,
@@ -418,6 +482,17 @@ class WorldTransformer(nn.Module):
         b, n = cache.batch, self.config.tokens_per_frame
         if int(torch.as_tensor(frame_index).max()) >= self.config.max_frames:
             raise ValueError(f"frame {frame_index} beyond max_frames={self.config.max_frames}")
+        if self.config.decoding == "frame":
+            if cache.pending is None:
+                raise RuntimeError("frame decoding extends a cache filled by prefill_window (no pending frame)")
+            index = cache.pending_index
+            x = self._blocks(cache.pending[:, None], index[:, None], self.embed_actions(action[:, None]),
+                             index.new_ones(b, 1, dtype=torch.bool))
+            h = self._run(x, cache)  # (B, N, D): the whole next frame in one pass
+            tokens = self._pick(self.lm_head(h), temperature, top_k, generator)
+            cache.pending, cache.pending_index = tokens, index + 1
+            pooled = h.mean(1)
+            return tokens, self.reward_head(pooled), self.termination_head(pooled)
         x = self._sof(frame_index, self.embed_actions(action[:, None])[:, 0], b)
         out = []
         for j in range(n):
@@ -440,9 +515,14 @@ class WorldTransformer(nn.Module):
         top_k: int | None = None,
         generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The next frame after a left-padded window, recomputing the whole sequence for every
-        token (the reference for the KV cache). Same returns as :meth:`extend_frame`."""
+        """The next frame after a left-padded window, recomputing the whole sequence (for every
+        token under token decoding): the reference for the KV cache. Same returns as :meth:`extend_frame`."""
         b, f, n = tokens.shape
+        if self.config.decoding == "frame":
+            x, key_valid = self._window_blocks(tokens, actions, frames, context, action)
+            h = self._run(x, key_valid=key_valid)[:, -n:]
+            pooled = h.mean(1)
+            return self._pick(self.lm_head(h), temperature, top_k, generator), self.reward_head(pooled), self.termination_head(pooled)
         seq_actions = torch.cat([actions, action[:, None]], 1)
         partial = torch.zeros(b, n, dtype=torch.long, device=tokens.device)
         for j in range(n):
@@ -474,7 +554,8 @@ class WorldTransformer(nn.Module):
 
         ``cache``: ``"full"`` keeps one KV cache across frames; ``"frame"`` re-encodes the
         whole prefix before each frame and caches only within it (what iVideoGPT does);
-        ``"none"`` recomputes the full sequence for every token (the reference).
+        ``"none"`` recomputes the full sequence for every frame, and under token decoding
+        for every token (the reference).
         Greedy by default; ``temperature > 0`` samples, optionally from the ``top_k``.
         """
         from .window import FrameWindow, WindowImaginer

@@ -104,10 +104,13 @@ class WorldModelConfig:
         tok = dict(data.get("tokenizer", {}))
         if "levels" in tok:
             tok["levels"] = tuple(tok["levels"])
+        tf = dict(data.get("transformer", {}))
+        # configs written before frame decoding existed describe token-decoded models
+        tf.setdefault("decoding", "token")
         try:
             return cls(
                 tokenizer=TokenizerConfig(**tok),
-                transformer=TransformerConfig(**data.get("transformer", {})),
+                transformer=TransformerConfig(**tf),
                 **{k: v for k, v in data.items() if k not in ("tokenizer", "transformer")},
             )
         except TypeError as err:
