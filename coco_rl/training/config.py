@@ -32,6 +32,8 @@ class TrainConfig:
     """``baseline`` | ``msc2`` | ``asc2`` | ``coco``."""
     size: str = "tiny"
     """World-model size preset: ``tiny`` | ``small`` | ``medium`` | ``ivideogpt``."""
+    decoding: str = "frame"
+    """``frame``: a whole future frame per transformer pass (the default); ``token``: one token per pass (iVideoGPT's layout)."""
     data: str = "small"
     """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of a dataset (Mini-SSMB or trajectories)."""
     data_dir: str = "data"
