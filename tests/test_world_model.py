@@ -93,6 +93,25 @@ def test_checkpoint_roundtrip(tmp_path, model):
     assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors"]
 
 
+def test_checkpoint_without_decoding_loads_token_decoded(tmp_path):
+    """A config.json written before the decoding field existed describes the token layout
+    (the only one then): it loads as such and predicts what the saved model predicted."""
+    torch.manual_seed(0)
+    old = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2, decoding="token")).eval()
+    path = save_checkpoint(old, tmp_path / "old")
+    cfg = json.loads((path / "config.json").read_text())
+    del cfg["model"]["transformer"]["decoding"]
+    (path / "config.json").write_text(json.dumps(cfg))
+    loaded = load_checkpoint(path)
+    assert loaded.config.transformer.decoding == "token"
+    td = clip(t=2, seed=2)
+    assert torch.equal(old(td.clone())["wm", "logits"], loaded(td.clone())["wm", "logits"])
+    # and the new default layout cannot silently take its weights: the slot table differs
+    assert WorldModelConfig.preset("tiny", horizon=2).transformer.decoding == "frame"
+    with pytest.raises(RuntimeError, match="slot_emb"):
+        CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2)).load_state_dict(loaded.state_dict())
+
+
 def test_checkpoint_errors(tmp_path, model):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing")
