@@ -14,6 +14,8 @@ For batch 1, 64 and 256 and horizon 10 it measures frames/s of
   with ``generate(inputs_embeds=prefix)`` (iVideoGPT's scheme). ``ours/peer`` is the ratio
   of the first to the last. Needs ``transformers`` (``pip install -e ".[bench]"``);
   ``--no-peer`` skips it;
+* the same token imagination with ``--decoding token`` (today's token-by-token model, same
+  sizes and tokens per frame): ``ours/token`` is the gain of frame decoding alone;
 * ``CoCoWorldModel.imagine`` on pixels (encode, imagine with ``cache="full"``, decode), same
   sampling: an extra column;
 * ``CoCoWorldModelEnv`` rollouts with ``use_cache=True`` against ``use_cache=False``
@@ -21,12 +23,15 @@ For batch 1, 64 and 256 and horizon 10 it measures frames/s of
 
 Each configuration runs in a fresh subprocess (so that its peak memory, max RSS on CPU or
 ``max_memory_allocated`` on CUDA, is its own) with the same ``--threads``; best of
-``--repeats`` after one warm-up. ``--json PATH`` writes every row.
+``--repeats`` after one warm-up. ``--json PATH`` writes every row. ``--autocast bf16`` runs
+every child under bf16 autocast (a GPU); ``benchmarks/gpu_imagination.sh`` is the prepared
+GPU run.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib.util
 import json
@@ -48,7 +53,7 @@ def build(args):
     from coco_rl.models.transformer import WorldTransformer
 
     device = torch.device(args.device)
-    config = WorldModelConfig.preset(args.size, horizon=args.horizon)
+    config = WorldModelConfig.preset(args.size, horizon=args.horizon, decoding=args.decoding)
     tf = config.transformer
     if args.tokens_per_frame:  # smoke tests only: token rows at a smaller frame
         if args.what not in ("tokens", "peer"):
@@ -60,8 +65,7 @@ def build(args):
     actions = torch.nn.functional.one_hot(torch.randint(0, tf.action_dim, (b, h), device=device), tf.action_dim)
 
     if args.what == "peer":
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from peer_ivideogpt import IVideoGPTPeer
+        from peer_ivideogpt import IVideoGPTPeer  # a sibling script: sys.path[0] is this folder
 
         net = IVideoGPTPeer(tf, tf.action_dim).to(device).eval()
         return net, lambda: net.imagine(ctx, actions, **sample)
@@ -101,7 +105,8 @@ def run_one(args) -> dict:
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    with torch.no_grad():
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if args.autocast == "bf16" else contextlib.nullcontext()
+    with torch.no_grad(), autocast:
         once()  # warm-up
         sync()
         if device.type == "cuda":
@@ -121,10 +126,11 @@ def run_one(args) -> dict:
             "params_m": sum(p.numel() for p in net.parameters()) / 1e6, "threads": torch.get_num_threads()}
 
 
-def child(args, what: str, mode: str | None, batch: int) -> dict:
+def child(args, what: str, mode: str | None, batch: int, decoding: str | None = None) -> dict:
     cmd = [sys.executable, __file__, "--size", args.size, "--device", args.device, "--horizon", str(args.horizon),
            "--repeats", str(args.repeats), "--threads", str(args.threads), "--top-k", str(args.top_k),
-           "--temperature", str(args.temperature), "--what", what, "--batch", str(batch)]
+           "--temperature", str(args.temperature), "--what", what, "--batch", str(batch),
+           "--decoding", decoding or args.decoding, "--autocast", args.autocast]
     if mode:
         cmd += ["--mode", mode]
     out = subprocess.run(cmd, capture_output=True, text=True)
@@ -143,6 +149,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads in every child (0: torch's default)")
     parser.add_argument("--top-k", type=int, default=100)
     parser.add_argument("--temperature", type=float, default=1.0)
+    parser.add_argument("--decoding", default="frame", choices=["frame", "token"],
+                        help="our layout (the token-decoded model is timed beside it as 'token dec.')")
+    parser.add_argument("--autocast", default="none", choices=["none", "bf16"], help="bf16 autocast (GPU)")
     parser.add_argument("--peer", action=argparse.BooleanOptionalAction, default=None,
                         help="time the iVideoGPT peer (default: on when transformers imports)")
     parser.add_argument("--env", action=argparse.BooleanOptionalAction, default=True, help="the env rollout rows")
@@ -158,7 +167,6 @@ def main() -> None:
     if args.peer is None:
         args.peer = importlib.util.find_spec("transformers") is not None
     elif args.peer:
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
         from peer_ivideogpt import import_transformers
 
         import_transformers()  # the error names the bench extra
@@ -166,20 +174,26 @@ def main() -> None:
     print(f"preset {args.size}, device {args.device}, horizon {args.horizon}, top-k {args.top_k}, "
           f"temperature {args.temperature}, threads {args.threads or 'default'}, best of {args.repeats}")
     rows = []
+    token_column = args.decoding == "frame"
     print(f"{'imagine':<8}{'batch':>6}{'ours f/s':>11}{'re-enc f/s':>12}{'full/frame':>12}{'peer f/s':>10}"
-          f"{'ours/peer':>11}{'pixels f/s':>12}{'peak MB ours/peer':>19}")
+          f"{'ours/peer':>11}" + (f"{'token dec. f/s':>16}{'ours/token':>12}" if token_column else "")
+          + f"{'pixels f/s':>12}{'peak MB ours/peer':>19}")
     for batch in args.batches:
         full, frame = (child(args, "tokens", m, batch) for m in TOKEN_MODES)
+        # today's token-by-token model, same sizes and tokens per frame: the gain of frame decoding alone
+        token = child(args, "tokens", "full", batch, decoding="token") if token_column else None
         peer = child(args, "peer", None, batch) if args.peer else None
         pixels = child(args, "imagine", "full", batch)
-        row = {"what": "imagine", "batch": batch, "ours": full, "reencode": frame, "peer": peer, "pixels": pixels,
-               "ours_over_reencode": full["frames_per_s"] / frame["frames_per_s"],
-               "ours_over_peer": full["frames_per_s"] / peer["frames_per_s"] if peer else None}
+        row = {"what": "imagine", "batch": batch, "ours": full, "reencode": frame, "token_decoding": token, "peer": peer,
+               "pixels": pixels, "ours_over_reencode": full["frames_per_s"] / frame["frames_per_s"],
+               "ours_over_peer": full["frames_per_s"] / peer["frames_per_s"] if peer else None,
+               "ours_over_token": full["frames_per_s"] / token["frames_per_s"] if token else None}
         rows.append(row)
         p = f"{peer['frames_per_s']:>10.1f}{row['ours_over_peer']:>10.2f}x" if peer else f"{'-':>10}{'-':>11}"
+        t = f"{token['frames_per_s']:>16.1f}{row['ours_over_token']:>11.2f}x" if token else ""
         pm = f"{full['peak_mb']:.0f} / {peer['peak_mb']:.0f}" if peer else f"{full['peak_mb']:.0f} / -"
         print(f"{'':<8}{batch:>6}{full['frames_per_s']:>11.1f}{frame['frames_per_s']:>12.1f}"
-              f"{row['ours_over_reencode']:>11.2f}x{p}{pixels['frames_per_s']:>12.1f}{pm:>19}", flush=True)
+              f"{row['ours_over_reencode']:>11.2f}x{p}{t}{pixels['frames_per_s']:>12.1f}{pm:>19}", flush=True)
     print(f"transformer parameters: ours {full['params_m']:.2f} M"
           + (f", peer {peer['params_m']:.2f} M (Llama's gated MLP: three matrices)" if peer else ""))
     if args.env:

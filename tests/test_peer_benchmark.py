@@ -121,19 +121,24 @@ def test_benchmark_table_and_json(tmp_path, monkeypatch, capsys):
     bench = _load("imagination_throughput")
     calls = []
 
-    def fake_child(args, what, mode, batch):
-        calls.append((what, mode, batch))
+    def fake_child(args, what, mode, batch, decoding=None):
+        calls.append((what, mode, batch, decoding))
+        if decoding == "token":
+            return {"frames_per_s": 5.0, "seconds": 1.0, "peak_mb": 100.0, "params_m": 1.0, "threads": 1}
         fps = {"peer": 10.0, "frame": 20.0}.get(what, {"frame": 20.0}.get(mode, 40.0))
         return {"frames_per_s": fps, "seconds": 1.0, "peak_mb": 100.0, "params_m": 1.0, "threads": 1}
 
     monkeypatch.setattr(bench, "child", fake_child)
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # as when the script runs from its folder
     out = tmp_path / "rows.json"
     monkeypatch.setattr(sys, "argv", ["x", "--batches", "1", "2", "--peer", "--json", str(out)])
     bench.main()
-    assert ("peer", None, 2) in calls and ("tokens", "full", 1) in calls and ("env", "nocache", 2) in calls
+    assert ("peer", None, 2, None) in calls and ("tokens", "full", 1, None) in calls and ("env", "nocache", 2, None) in calls
+    assert ("tokens", "full", 1, "token") in calls  # the token-decoded model beside ours
     rows = json.loads(out.read_text())["rows"]
     imagine = [r for r in rows if r["what"] == "imagine"]
     assert [r["batch"] for r in imagine] == [1, 2]
     assert imagine[0]["ours_over_peer"] == 4.0 and imagine[0]["ours_over_reencode"] == 2.0
+    assert imagine[0]["ours_over_token"] == 8.0
     assert len([r for r in rows if r["what"] == "env"]) == 2
     assert "4.00x" in capsys.readouterr().out

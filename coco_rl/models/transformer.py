@@ -79,6 +79,8 @@ class TransformerConfig:
     """Biases in linear layers and layer norms."""
     decoding: str = "frame"
     """``"frame"``: a whole future frame per forward pass (block-causal); ``"token"``: one token per pass."""
+    grid_conv: bool = True
+    """Frame decoding: a depthwise 3x3 convolution over each frame's token grid inside every MLP."""
 
     @classmethod
     def tiny(cls, **kw) -> "TransformerConfig":
@@ -104,6 +106,13 @@ class TransformerConfig:
             raise ValueError(f"n_embd {self.n_embd} must be divisible by n_head {self.n_head}")
         if self.decoding not in ("frame", "token"):
             raise ValueError(f"decoding must be 'frame' or 'token', got {self.decoding!r}")
+        if self.uses_grid_conv and math.isqrt(self.tokens_per_frame) ** 2 != self.tokens_per_frame:
+            raise ValueError(f"grid_conv needs a square token grid, got tokens_per_frame={self.tokens_per_frame}")
+
+    @property
+    def uses_grid_conv(self) -> bool:
+        """The grid convolution exists only under frame decoding (a token's own frame is its past there)."""
+        return self.grid_conv and self.decoding == "frame"
 
     @property
     def frame_len(self) -> int:
@@ -192,10 +201,21 @@ class _Block(nn.Module):
             nn.Linear(4 * cfg.n_embd, cfg.n_embd, bias=cfg.bias),
             nn.Dropout(cfg.dropout),
         )
+        # neighbouring cells of a frame see each other directly (a move shifts the agent one
+        # cell): attention would first have to learn 2-D offsets from absolute positions
+        self.grid = math.isqrt(cfg.tokens_per_frame)
+        self.grid_conv = nn.Conv2d(4 * cfg.n_embd, 4 * cfg.n_embd, 3, padding=1, groups=4 * cfg.n_embd) if cfg.uses_grid_conv else None
 
     def forward(self, x, cache, layer, mask=None):
         x = x + self.attn(self.ln1(x), cache, layer, mask)
-        return x + self.mlp(self.ln2(x))
+        if self.grid_conv is None:
+            return x + self.mlp(self.ln2(x))
+        h = self.mlp[0](self.ln2(x))  # (B, F * N, 4D): whole frame blocks
+        b, length, c = h.shape
+        g = self.grid
+        grid = h.view(b * length // (g * g), g, g, c).permute(0, 3, 1, 2)  # (B * F, 4D, g, g)
+        h = h + self.grid_conv(grid).permute(0, 2, 3, 1).reshape(b, length, c)
+        return x + self.mlp[3](self.mlp[2](self.mlp[1](h)))
 
 
 class WorldTransformer(nn.Module):

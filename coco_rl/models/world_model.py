@@ -81,17 +81,18 @@ class WorldModelConfig:
 
     @classmethod
     def preset(cls, size: str = "tiny", *, algebra: str = "minigrid", context_frames: int = 1, horizon: int = 10,
-               decoding: str = "frame") -> "WorldModelConfig":
+               decoding: str = "frame", grid_conv: bool = True) -> "WorldModelConfig":
         """``tiny`` (CPU, tests), ``small``, ``medium``, ``ivideogpt`` (12 layers, 768 wide, 12 heads).
 
         ``horizon`` future frames fit after the context: ``max_frames = context + horizon``.
-        ``decoding``: ``"frame"`` (a frame per pass) or ``"token"`` (a token per pass).
+        ``decoding``: ``"frame"`` (a frame per pass) or ``"token"`` (a token per pass);
+        ``grid_conv``: the frame-decoding MLPs' 3x3 convolution over each frame's token grid.
         """
         if size not in PRESETS:
             raise ValueError(f"unknown size {size!r}; presets are {PRESETS}")
         max_frames = context_frames + horizon
         tok = TokenizerConfig.tiny() if size in ("tiny", "small") else TokenizerConfig()
-        tf = getattr(TransformerConfig, size)(max_frames=max_frames, decoding=decoding)
+        tf = getattr(TransformerConfig, size)(max_frames=max_frames, decoding=decoding, grid_conv=grid_conv)
         return cls(tokenizer=tok, transformer=tf, algebra=algebra, context_frames=context_frames)
 
     def to_dict(self) -> dict[str, Any]:

@@ -34,6 +34,8 @@ class TrainConfig:
     """World-model size preset: ``tiny`` | ``small`` | ``medium`` | ``ivideogpt``."""
     decoding: str = "frame"
     """``frame``: a whole future frame per transformer pass (the default); ``token``: one token per pass (iVideoGPT's layout)."""
+    grid_conv: bool = True
+    """Frame decoding: a 3x3 depthwise convolution over each frame's token grid in every MLP."""
     data: str = "small"
     """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of a dataset (Mini-SSMB or trajectories)."""
     data_dir: str = "data"
