@@ -94,6 +94,8 @@ def test_frame_decoding_is_block_causal():
     assert torch.equal(a, net(ctx, act, last)["logits"])
     # one block of N positions per frame that has a successor: C + K - 1 blocks
     assert net.config.frame_len == 9
+    # the grid convolution mixes the cells of one frame only (it is on by default)
+    assert net.blocks[0].grid_conv is not None and net.blocks[0].grid == 3
 
 
 @pytest.mark.parametrize("decoding", DECODINGS)
@@ -128,6 +130,10 @@ def test_errors(decoding):
         TransformerConfig(n_embd=100, n_head=3)
     with pytest.raises(ValueError, match="decoding must be 'frame' or 'token', got 'mask'"):
         TransformerConfig(decoding="mask")
+    with pytest.raises(ValueError, match="grid_conv needs a square token grid, got tokens_per_frame=10"):
+        TransformerConfig(tokens_per_frame=10, decoding="frame")
+    TransformerConfig(tokens_per_frame=10, decoding="frame", grid_conv=False)  # no grid, no convolution
+    TransformerConfig(tokens_per_frame=10, decoding="token")  # token decoding never convolves
 
 
 def test_presets_sizes():
