@@ -414,3 +414,34 @@ def test_inverse_context_never_holds_a_cycle_target(monkeypatch, c, k, cycle_tar
         width = min(c, k) if cycle_target == "start" else 1
         assert times == list(range(t + k - width + 1, t + k + 1))
         assert fut == list(range(t + k - 1, t - 1, -1))  # teacher-forced Z_{t+K-1}, ..., Z_t (true frames)
+
+
+def test_cycle_gate_keeps_only_sequences_whose_rollout_is_right(monkeypatch):
+    """``cycle_gate=1``: the cycle term of a clip counts only where the greedy reference
+    rollout equals the true next frame; the kept clips' term is the cross-entropy of the
+    inverse step from the (re-tokenized) rollout endpoint back to Z_t, by hand."""
+    from coco_rl.frames import to_uint8
+
+    m = model()
+    m.eval()
+    td = clip([[L], [R], [L], [R]], seed=7)
+    frames = m.encode(torch.cat([td["pixels"], td["next", "pixels"][:, -1:]], 1))  # (4, 2, N)
+    vocab = m.config.tokenizer.vocab_size
+    rollout = frames[:, 1:2].clone()
+    rollout[2:, :, :5] = (rollout[2:, :, :5] + 1) % vocab  # clips 2 and 3 roll out wrongly
+    monkeypatch.setattr(m.transformer, "generate", lambda ctx, act: {"tokens": rollout[: len(ctx)]})
+    out = MSC2Loss(m, horizon=1, lambda_zero=0.0, cycle_gate=1.0)(td.clone())
+    assert out["cycle_gate_fraction"].item() == pytest.approx(0.5)
+    end = m.encode(to_uint8(m.decode(rollout[:2, 0])))[:, None]  # the endpoint as a real frame would be
+    inv = F.one_hot(torch.tensor([[R], [L]]), 4)
+    pred = m.predict(end, inv, frames[:2, 0:1])
+    manual = F.cross_entropy(pred["logits"].flatten(0, 2), frames[:2, 0:1].flatten())
+    assert out["loss_cyc"].item() == pytest.approx(manual.item(), rel=1e-5)
+    # no rollout right: no cycle term at all (and the graph stays connected)
+    monkeypatch.setattr(m.transformer, "generate", lambda ctx, act: {"tokens": (frames[: len(ctx), 1:2] + 1) % vocab})
+    none = MSC2Loss(m, horizon=1, lambda_zero=0.0, cycle_gate=1.0)(td.clone())
+    assert none["loss_cyc"].item() == 0.0 and none["cycle_gate_fraction"].item() == 0.0
+    with pytest.raises(ValueError, match="cycle_gate must be in"):
+        CoCoLoss(m, cycle_gate=1.5)
+    with pytest.raises(ValueError, match="needs cycle_context='rollout'"):
+        CoCoLoss(m, cycle_gate=0.5, cycle_context="true")

@@ -90,6 +90,12 @@ class CoCoLoss(LossModule):
             model's own greedy reference rollout, its endpoint re-tokenized. ``"true"``: the
             true frames, so the cycle term supervises the inverse actions with real
             transitions even while the model's own rollout is wrong.
+        cycle_gate: ``g > 0`` keeps a sequence's cycle term only where the greedy reference
+            rollout it starts from already predicts the true future with token accuracy
+            ``>= g`` (``"rollout"`` context only): the inverse of a *correct* predicted move
+            is trained to return to the start, while a wrong rollout (e.g. a copy of
+            ``s_t`` under a turn) cannot teach the inverse to copy. 0 (the paper): every
+            invertible sequence counts.
         cf_fraction: share of the batch that also gets the counterfactual branches (zero,
             inverse, mirror); the reference loss always uses the whole batch. Replay batches
             are random, so the first ``ceil(cf_fraction * B)`` clips are a random subset. Less
@@ -157,8 +163,13 @@ class CoCoLoss(LossModule):
         cf_fraction: float = 1.0,
         cycle_context: str = "rollout",
         cf_warmup: int = 0,
+        cycle_gate: float = 0.0,
     ):
         super().__init__()
+        if not 0.0 <= cycle_gate <= 1.0:
+            raise ValueError(f"cycle_gate must be in [0, 1], got {cycle_gate}")
+        if cycle_gate > 0 and cycle_context != "rollout":
+            raise ValueError(f"cycle_gate gates the model's own rollout; it needs cycle_context='rollout', got {cycle_context!r}")
         if cycle_context not in ("rollout", "true"):
             raise ValueError(f"cycle_context must be 'rollout' or 'true', got {cycle_context!r}")
         if not 0.0 < cf_fraction <= 1.0:
@@ -181,6 +192,7 @@ class CoCoLoss(LossModule):
         self.cf_fraction = cf_fraction
         self.cycle_context = cycle_context
         self.cf_warmup = cf_warmup
+        self.cycle_gate = cycle_gate
         self.cf_weight = self.set_step(0)
 
     def set_step(self, step: int) -> float:
@@ -245,12 +257,14 @@ class CoCoLoss(LossModule):
         branches = {"ref": (ctx, act, fut)}
         if self.lambda_zero > 0:
             branches["zero"] = (ctx[:m], alg.zero_action(act[:m]), current[:m].expand(-1, K, -1))
-        valid = None
+        valid = gated = None
         if self.lambda_cyc > 0:
             inv_act, step_valid = inverse_sequence(act[:m], alg)  # reversed per-step inverses
             valid = step_valid.all(-1)  # (m,)
             if valid.any():
-                branches["inv"] = self._inverse_branch(ctx[:m], act[:m], frames[:m], inv_act, valid, c, K)
+                inv, gated = self._inverse_branch(ctx[:m], act[:m], frames[:m], inv_act, valid, c, K)
+                if inv is not None:
+                    branches["inv"] = inv
         if self.uses_mirror:
             sub = tensordict[:m] if m < b else tensordict
             mframes = self._frames(sub, k.mirror_tokens, k.next_mirror_tokens, k.pixels, k.next_pixels, mirrored=True)
@@ -266,27 +280,36 @@ class CoCoLoss(LossModule):
                 torch.cat([branches[n][2] for n in group]),
             )
             parts.update(zip(group, out.split([branches[n][0].shape[0] for n in group])))
-        return self._losses(tensordict, parts, branches, fut, current, valid, b, K)
+        return self._losses(tensordict, parts, branches, fut, current, valid, gated, b, K)
 
     @torch.no_grad()
     def _inverse_branch(self, ctx, act, frames, inv_act, valid, c, K):
         """Context, actions and teacher-forced frames of the inverse rollout for the
-        invertible sequences (the context rule is in the class docstring)."""
+        invertible sequences (the context rule is in the class docstring), or ``None`` when
+        the gate keeps none; and the share of them the gate kept (``None`` without a gate)."""
         model = self.world_model
         idx = valid.nonzero().squeeze(-1)
         n_ctx = min(c, K) if self.cycle_target == "start" else 1
+        gated = None
         if self.cycle_context == "true":
             after = frames[idx, c : c + K]  # Z_{t+1..t+K}
         else:
             ref = model.transformer.generate(ctx[idx], act[idx])["tokens"]  # greedy, KV cache, no grad
+            if self.cycle_gate > 0:
+                accuracy = (ref == frames[idx, c : c + K]).float().mean((1, 2))  # (n,)
+                keep = accuracy >= self.cycle_gate
+                gated = keep.float().mean()
+                idx, ref = idx[keep], ref[keep]
+                if len(idx) == 0:
+                    return None, gated
             # the endpoint is decoded and tokenized again, as a real frame would be
             end = model.encode(to_uint8(model.decode(ref[:, -1])))
             after = torch.cat([ref[:, :-1], end[:, None]], 1)  # Z^_{t+1..t+K}
         inv_ctx = after[:, K - n_ctx :]
         target = frames[idx, c - 1 : c - 1 + K].flip(1)  # Z_{t+K-1}, ..., Z_t
-        return inv_ctx, inv_act[idx], target
+        return (inv_ctx, inv_act[idx], target), gated
 
-    def _losses(self, td, parts, branches, fut, current, valid, b, K) -> TensorDict:
+    def _losses(self, td, parts, branches, fut, current, valid, gated, b, K) -> TensorDict:
         k = self.tensor_keys
         ref = parts["ref"]
         ce_ref = _ce(ref["logits"], fut)
@@ -307,6 +330,8 @@ class CoCoLoss(LossModule):
             out["ce_zero"] = ce_zero.detach()
         if self.lambda_cyc > 0:
             out["cycle_valid_fraction"] = valid.float().mean()
+            if gated is not None:
+                out["cycle_gate_fraction"] = gated
             if "inv" in parts:
                 logits, target = parts["inv"]["logits"], branches["inv"][2]
                 if self.cycle_target == "start":  # the last inverse step predicts Z_t
@@ -346,11 +371,11 @@ class MSC2Loss(CoCoLoss):
     def __init__(self, world_model, horizon: int = 1, *, lambda_ref: float = 1.0, lambda_cyc: float = 1.0,
                  lambda_zero: float = 1.0, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
                  cycle_target: str = "start", cf_fraction: float = 1.0, cycle_context: str = "rollout",
-                 cf_warmup: int = 0):
+                 cf_warmup: int = 0, cycle_gate: float = 0.0):
         super().__init__(world_model, horizon, lambda_ref=lambda_ref, lambda_cyc=lambda_cyc, lambda_zero=lambda_zero,
                          lambda_mir=0.0, lambda_reward=lambda_reward, lambda_termination=lambda_termination,
                          cycle_target=cycle_target, cf_fraction=cf_fraction, cycle_context=cycle_context,
-                         cf_warmup=cf_warmup)
+                         cf_warmup=cf_warmup, cycle_gate=cycle_gate)
 
 
 class ASC2Loss(CoCoLoss):

@@ -76,6 +76,8 @@ class TrainConfig:
     """Start of the inverse rollout: ``rollout`` (the model's own greedy endpoint, the paper) or ``true`` (the real frame)."""
     cycle_target: str = "start"
     """What the inverse rollout is trained toward: ``start`` (``Z_t`` only, the paper's ``d(S~_t, S_t)``) or ``all`` (every reversed frame)."""
+    cycle_gate: float = 0.0
+    """Keep a clip's cycle term only where the greedy reference rollout reaches this token accuracy (0: always, the paper)."""
     cf_warmup: int = 0
     """Steps over which the counterfactual weights ramp linearly from 0 to their value (0: no ramp)."""
     init: str = ""

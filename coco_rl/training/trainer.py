@@ -391,7 +391,7 @@ def _loss_kwargs(cfg: TrainConfig) -> dict:
         return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction, "cf_warmup": cfg.cf_warmup}
     kw = {"lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero,
           "cf_fraction": cfg.cf_fraction, "cycle_context": cfg.cycle_context, "cycle_target": cfg.cycle_target,
-          "cf_warmup": cfg.cf_warmup}
+          "cf_warmup": cfg.cf_warmup, "cycle_gate": cfg.cycle_gate}
     if cfg.loss == "coco":
         kw["lambda_mir"] = cfg.lambda_mir
     return kw
