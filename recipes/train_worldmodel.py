@@ -16,7 +16,7 @@ steps, tokenizer_steps, batch, lr, horizon, lambda_*, seed, device, out, resume,
 import sys
 
 from coco_rl.training import parse_overrides, run
-from coco_rl.training.trainer import format_table
+from coco_rl.training.trainer import describe_objective, format_table
 
 
 def main(argv=None) -> dict:
@@ -29,7 +29,13 @@ def main(argv=None) -> dict:
     if result:
         print(f"\n{result['evaluated_on']}, loss={cfg.loss}, {result['meta']['steps']} steps "
               f"({result['meta']['train_seconds']:.0f}s training, {result['meta']['total_seconds']:.0f}s total)")
+        print(describe_objective(cfg))
         print(format_table(result["final"], result["columns"]))
+        per = result["final"].get("ARC_per_action")
+        if per:
+            print("ARC per action: " + ", ".join(f"{name} {value:.4f}" for name, value in per.items())
+                  + (f"; tokenizer PSNR (the ceiling) {result['final']['PSNR_tokenizer']:.2f} dB"
+                     if "PSNR_tokenizer" in result["final"] else ""))
         print(f"checkpoint: {result['checkpoint']}  (CoCoWorldModelEnv loads it)")
         print(f"metrics:    {cfg.out}/metrics.json, CSV under {cfg.out}/logs/")
         print(f"plots:      {cfg.out}/curves.png, {cfg.out}/predictions.png")

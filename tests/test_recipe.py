@@ -125,11 +125,14 @@ def test_weight_decay_groups_of_the_tiny_model():
         # token (V x d), frame (max_frames x d), slot (frame_len x d), two start-of-frame vectors (d),
         # the action embedding (A x d); ln1, ln2 per block and ln_f (weights of d); the two heads' biases
         not_decayed = v * d + frames * d + slots * d + 2 * d + a * d + (2 * n_layer + 1) * d + 2
+        # frame decoding's depthwise 3x3 grid convolution per block (4d kernels of 3x3 and 4d biases)
+        assert c.uses_grid_conv
+        not_decayed += n_layer * (4 * d * 9 + 4 * d)
         groups = decay_param_groups(model.transformer, 0.01)
         got = [sum(p.numel() for p in g["params"]) for g in groups]
         assert got == [decayed, not_decayed], algebra
         assert [g["weight_decay"] for g in groups] == [0.01, 0.0]
-        assert all(p.ndim == 2 for p in groups[0]["params"])
+        assert all(p.ndim == 2 for p in groups[0]["params"])  # matrices only
         total = sum(p.numel() for p in model.transformer.parameters())
         assert sum(got) == total and len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(model.transformer.parameters()))
 

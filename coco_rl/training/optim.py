@@ -5,7 +5,9 @@ maps (attention, MLP, output heads), but not for the scale and shift of a layer 
 scale silences the layer), biases, or embeddings (token, position, start-of-frame and
 action embeddings: a decayed action embedding drifts towards an action-blind model, the
 failure this library measures). The continuous action embedding is an ``nn.Linear`` and
-is still an embedding, so it is named explicitly.
+is still an embedding, so it is named explicitly. The depthwise 3x3 kernels of frame
+decoding's grid convolution (nine weights per channel, a local filter rather than a
+linear map between features) are not decayed either.
 """
 
 from __future__ import annotations

@@ -397,6 +397,31 @@ def _loss_kwargs(cfg: TrainConfig) -> dict:
     return kw
 
 
+def describe_objective(cfg: TrainConfig) -> str:
+    """One line naming the objective, its terms and the protocol that produced a model."""
+    if cfg.loss == "baseline":
+        terms = "reference cross-entropy only"
+    else:
+        kw = _loss_kwargs(cfg)
+        terms = ["reference"]
+        if kw.get("lambda_zero", 0) > 0:
+            terms.append(f"zero x{kw['lambda_zero']:g}")
+        if kw.get("lambda_cyc", 0) > 0:
+            how = f"from the {'true frame' if kw['cycle_context'] == 'true' else 'greedy rollout'}"
+            if kw.get("cycle_gate", 0) > 0:
+                how += f", gated at token accuracy {kw['cycle_gate']:g}"
+            terms.append(f"cycle x{kw['lambda_cyc']:g} ({how}, target {kw['cycle_target']})")
+        if kw.get("lambda_mir", 0) > 0:
+            terms.append(f"mirror x{kw['lambda_mir']:g}")
+        terms = " + ".join(terms)
+        if kw.get("cf_fraction", 1.0) < 1:
+            terms += f"; counterfactual branches on {kw['cf_fraction']:g} of each batch"
+        if kw.get("cf_warmup", 0) > 0:
+            terms += f"; ramp over {kw['cf_warmup']} steps"
+    protocol = f"fine-tuned from {cfg.init}" if cfg.init else "from scratch"
+    return f"objective: {cfg.loss} ({terms}); protocol: {protocol}, {cfg.steps} steps of batch {cfg.batch}, {cfg.decoding} decoding"
+
+
 def format_table(final: dict, columns=branch.COLUMNS) -> str:
     head = "".join(f"{c:>13}" for c in columns)
     row = "".join(f"{final[c]:>13.4f}" for c in columns)

@@ -1,0 +1,213 @@
+"""Paired studies over seeds (issue 11): CoCo against the baseline at equal compute, and
+the variants of the cycle term, each reported as the mean paired difference with its 95%
+t-interval.
+
+    python benchmarks/loss_step_time.py --threads 1                    # the step-time ratio R
+    python benchmarks/paired_study.py --study equal_compute --ratio R --seeds 0 1 2 3 4
+    python benchmarks/paired_study.py --study cycle --seeds 0 1 2 3 4
+    python benchmarks/paired_study.py --study cycle --report           # the tables only
+
+Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
+preset) plus the run's options, in its own process with ``--threads`` torch threads,
+``--jobs`` at a time. All runs of a study share the data and one tokenizer (trained by the
+first run); a seed fixes the world model's initialisation and the batch order, so the
+runs of one seed differ only in their options. **Equal compute**: the control of
+``equal_compute`` (the plain loss) gets ``round(R * steps)`` steps, ``R`` being the ratio of
+CoCo's training-step time to the baseline's measured on the same machine and thread count
+(``benchmarks/loss_step_time.py``), so both get the same minutes rather than the same
+steps; the runs' measured training seconds are reported beside the table.
+
+Resumable: a run whose ``metrics.json`` exists and whose recorded options equal the ones
+asked for is reused; other options stop with an error naming them. Writes
+``<out>/<study>.json`` (rows with their full options), ``<out>/<study>.md`` and
+``<out>/<study>.png`` (the paired differences with their intervals).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from coco_rl.evaluation.stats import format_difference, paired_difference
+from coco_rl.training import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
+
+# study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
+STUDIES = {
+    "equal_compute": ("baseline", {
+        "baseline": {"loss": "baseline", "steps": "ratio"},
+        "coco": {},
+    }),
+    "cycle": ("coco, no cycle", {
+        "coco, no cycle": {"lambda_cyc": 0.0},
+        "coco, paper's cycle": {"cycle_gate": 0.0},
+        "coco, gated cycle": {"cycle_gate": 1.0},
+        "coco, cycle from the true frame": {"cycle_context": "true", "cycle_gate": 0.0},
+    }),
+}
+LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
+
+
+def _slug(label: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in label).strip("_")
+
+
+def run_options(args, options: dict) -> dict:
+    """The full ``TrainConfig`` fields of one run (``steps="ratio"`` resolved)."""
+    opts = dict(options)
+    if opts.get("steps") == "ratio":
+        if args.ratio is None:
+            raise SystemExit("the equal-compute control needs --ratio (measure it with benchmarks/loss_step_time.py)")
+        opts["steps"] = round(args.ratio * (args.steps or TrainConfig.cpu().steps))
+    elif args.steps:
+        opts.setdefault("steps", args.steps)
+    opts.update(eval_every=0, final_eval_states=args.final_eval_states, progress=False)
+    return dataclasses.asdict(dataclasses.replace(TrainConfig.cpu(), **opts))
+
+
+def differing(a: dict, b: dict) -> dict:
+    skip = set(LOCATION_KEYS)
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}
+
+
+def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) -> dict:
+    out = Path(args.out) / args.study / f"seed{seed}" / _slug(label)
+    metrics = out / "metrics.json"
+    want = {**options, "seed": seed}
+    if metrics.exists():
+        done = json.loads(metrics.read_text())
+        diff = differing(done["meta"]["config"], want)
+        if diff:
+            detail = ", ".join(f"{k}={old!r} (now {new!r})" for k, (old, new) in diff.items())
+            raise SystemExit(f"{metrics}: run {label!r} seed {seed} was trained with other options: {detail}; "
+                             "delete it or pick another --out")
+        return done
+    pairs = [f"{k}={v}" for k, v in want.items() if k not in ("out", "tokenizer", "init") and v != ""]
+    pairs += [f"out={out}", f"data_dir={args.data_dir}"]
+    if tokenizer is not None:
+        pairs.append(f"tokenizer={tokenizer}")
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
+    cmd = [sys.executable, str(ROOT / "recipes" / "train_worldmodel.py"), *pairs]
+    print(f"start {label!r} seed {seed}", flush=True)
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-3000:]}")
+    print(f"done  {label!r} seed {seed}", flush=True)
+    return json.loads(metrics.read_text())
+
+
+def row(label: str, seed: int, done: dict) -> dict:
+    final = done["final"]
+    per = final.get("ARC_per_action", {})
+    values = {"ARC_ref": final["ARC_ref"], "ARC_inv": final["ARC_inv"], "DE": final["DE"], "PSNR": final["PSNR"],
+              **{f"ARC_{a}": v for a, v in per.items()}}
+    return {"label": label, "seed": seed, **values, "steps": done["meta"]["steps"],
+            "train_seconds": done["meta"]["train_seconds"], "options": done["meta"]["config"]}
+
+
+def report(study: str, rows: list[dict]) -> str:
+    control, runs = STUDIES[study]
+    by = {label: {r["seed"]: r for r in rows if r["label"] == label} for label in runs}
+    lines = [f"### {study}", "", "| run | seeds | steps | train s | " + " | ".join(METRICS) + " |",
+             "|" + "---|" * (len(METRICS) + 4)]
+    for label, seeds in by.items():
+        if not seeds:
+            continue
+        rs = list(seeds.values())
+        mean = lambda k: sum(r.get(k, float("nan")) for r in rs) / len(rs)  # noqa: E731
+        lines.append(f"| {label} | {','.join(map(str, sorted(seeds)))} | {rs[0]['steps']} | {mean('train_seconds'):.0f} | "
+                     + " | ".join(f"{mean(k):.3f}" for k in METRICS) + " |")
+    lines += ["", f"Paired differences (run − {control!r}, same seed), mean [95% t-interval]:", "",
+              "| run | seeds | " + " | ".join(f"Δ{k}" for k in METRICS) + " |", "|" + "---|" * (len(METRICS) + 2)]
+    for label, seeds in by.items():
+        common = sorted(set(seeds) & set(by[control]))
+        if label == control or len(common) < 2:
+            continue
+        cells = [format_difference(paired_difference([seeds[s][k] for s in common], [by[control][s][k] for s in common]))
+                 for k in METRICS]
+        lines.append(f"| {label} | {','.join(map(str, common))} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(study: str, rows: list[dict], path: Path):
+    from coco_rl.viz import _pyplot, save_figure
+
+    control, runs = STUDIES[study]
+    by = {label: {r["seed"]: r for r in rows if r["label"] == label} for label in runs}
+    labels = [lb for lb in runs if lb != control and len(set(by[lb]) & set(by[control])) >= 2]
+    if not labels:
+        return None
+    keys = ("ARC_ref", "ARC_inv", "DE", "PSNR")
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 0.6 * len(labels) + 1.6), sharey=True)
+    for ax, key in zip(axes, keys):
+        for i, label in enumerate(labels):
+            common = sorted(set(by[label]) & set(by[control]))
+            r = paired_difference([by[label][s][key] for s in common], [by[control][s][key] for s in common])
+            ax.errorbar(r["mean"], i, xerr=[[r["mean"] - r["low"]], [r["high"] - r["mean"]]], fmt="o",
+                        color="#1f77b4" if r["significant"] else "grey", capsize=3)
+            ax.plot([by[label][s][key] - by[control][s][key] for s in common], [i] * len(common), "k.", markersize=3)
+        ax.axvline(0, color="grey", linewidth=0.8)
+        ax.set_title(f"Δ{key}", fontsize=9)
+    axes[0].set_yticks(range(len(labels)))
+    axes[0].set_yticklabels(labels, fontsize=8)
+    fig.suptitle(f"{study}: run minus {control!r}, same seed (95% t-interval; grey: not significant)", fontsize=9)
+    return save_figure(fig, path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--study", choices=list(STUDIES), required=True)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--steps", type=int, default=0, help="steps of every run but the equal-compute control (0: the main job's)")
+    parser.add_argument("--ratio", type=float, default=None, help="CoCo / baseline step-time ratio (equal_compute)")
+    parser.add_argument("--final-eval-states", type=int, default=0, help="test states of each run's evaluation (0: all)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", default="outputs/paired_study")
+    parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--report", action="store_true", help="tables from the finished runs only")
+    args = parser.parse_args()
+    control, runs = STUDIES[args.study]
+    out = Path(args.out)
+    tokenizer = out / "tokenizer"
+    todo = [(label, seed, run_options(args, opts)) for seed in args.seeds for label, opts in runs.items()]
+    rows = []
+    if args.report:
+        for label, seed, opts in todo:
+            metrics = out / args.study / f"seed{seed}" / _slug(label) / "metrics.json"
+            if metrics.exists():
+                rows.append(row(label, seed, json.loads(metrics.read_text())))
+    else:
+        if not (tokenizer / "config.json").exists():  # the first run trains the shared tokenizer
+            label, seed, opts = todo[0]
+            rows.append(row(label, seed, train(args, label, seed, opts, None)))
+            first = out / args.study / f"seed{seed}" / _slug(label) / "tokenizer"
+            tmp = out / ".tokenizer.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(first, tmp)
+            tmp.replace(tokenizer)
+            todo = todo[1:]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            futures = [(label, seed, pool.submit(train, args, label, seed, opts, tokenizer)) for label, seed, opts in todo]
+            rows += [row(label, seed, f.result()) for label, seed, f in futures]
+    rows.sort(key=lambda r: (r["seed"], list(runs).index(r["label"])))
+    text = report(args.study, rows)
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{args.study}.json").write_text(json.dumps({"study": args.study, "control": control, "rows": rows}, indent=2))
+    (out / f"{args.study}.md").write_text(text)
+    print(f"plot: {plot(args.study, rows, out / f'{args.study}.png')}")
+
+
+if __name__ == "__main__":
+    main()
