@@ -18,7 +18,8 @@ The target (the issue's) is full CoCo (``coco``: all terms on the whole batch) a
 1.6x the baseline. The other rows are variants and are labelled as such: ``coco@f``
 gives the counterfactual branches only the share ``f`` of each batch (``cf_fraction``),
 ``coco-nocyc`` drops the cycle term (``lambda_cyc=0``), which is then no longer the
-objective the paper specifies.
+objective the paper specifies; ``main job`` is the objective ``recipes/train_worldmodel.py``
+trains by default (``TrainConfig.cpu()``), whatever it is.
 """
 
 from __future__ import annotations
@@ -47,7 +48,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7, help="interleaved repeats; the ratios are per-repeat medians")
     parser.add_argument("--cf-fractions", type=float, nargs="*", default=[0.5, 0.25])
     parser.add_argument("--states", type=int, default=2000, help="Mini-SSMB training states the clips come from")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     root = make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=args.states, n_test=10, progress=False)
     train = MiniSSMB(root, "train")
@@ -73,6 +77,12 @@ def main() -> None:
     losses["coco-nocyc"] = make_loss("coco", model, args.horizon, lambda_cyc=0.0)
     for f in args.cf_fractions:
         losses[f"coco-nocyc@{f:g}"] = make_loss("coco", model, args.horizon, lambda_cyc=0.0, cf_fraction=f)
+    # the main job's own objective (TrainConfig.cpu(): its loss, weights, cf_fraction, cycle options)
+    from coco_rl.training import TrainConfig
+    from coco_rl.training.trainer import loss_options
+
+    main_job = TrainConfig.cpu()
+    losses["main job"] = make_loss(main_job.loss, model, args.horizon, **loss_options(main_job))
     names = list(losses)
     opt = torch.optim.AdamW(model.transformer.parameters(), lr=1e-4)
 
@@ -111,7 +121,7 @@ def main() -> None:
 def report(args, names, block, valid) -> str:
     """The table, with what each column measures."""
     lines = [
-        f"preset {args.size}, device {args.device}, batch {args.batch}, K={args.horizon}, "
+        f"preset {args.size}, device {args.device}, threads {torch.get_num_threads()}, batch {args.batch}, K={args.horizon}, "
         f"{args.repeats} interleaved repeats of {args.steps} steps per loss; "
         f"invertible share of sequences {statistics.mean(valid):.2f}",
         "step (ms): median over repeats of the block median of one training step (loss forward incl. the",

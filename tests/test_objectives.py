@@ -113,13 +113,13 @@ def test_known_cross_entropies_with_non_uniform_logits(cycle_target, cyc_frames)
 
 def test_cycle_target_default_and_config():
     from coco_rl.training.config import TrainConfig, parse_overrides
-    from coco_rl.training.trainer import _loss_kwargs
+    from coco_rl.training.trainer import loss_options
 
     m = model()
     assert CoCoLoss(m).cycle_target == "start" and MSC2Loss(m).cycle_target == "start"
     assert TrainConfig().cycle_target == "start"
     cfg = parse_overrides(["preset=debug", "loss=msc2", "cycle_target=all", "cf_warmup=5"])
-    built = make_loss(cfg.loss, m, cfg.horizon, **_loss_kwargs(cfg))
+    built = make_loss(cfg.loss, m, cfg.horizon, **loss_options(cfg))
     assert (built.cycle_target, built.cf_warmup) == ("all", 5)
     with pytest.raises(ValueError, match="cycle_target must be 'start' or 'all', got 'last'"):
         CoCoLoss(m, cycle_target="last")

@@ -46,7 +46,7 @@ class TrainConfig:
     """Behaviour policy when the dataset is generated (``state`` is the biased default)."""
     out: str = "outputs/train_worldmodel"
     """Output folder: checkpoint, metrics, plots, frame grid, resumable state."""
-    steps: int = 1200
+    steps: int = 2000
     """World-model optimisation steps."""
     tokenizer_steps: int = 800
     """Tokenizer optimisation steps (skipped when ``out`` already holds a trained tokenizer)."""
@@ -67,10 +67,11 @@ class TrainConfig:
     """K: future steps per training window (the paper trains on two-frame clips: K = 1)."""
     context_frames: int = 1
     lambda_ref: float = 1.0
-    lambda_cyc: float = 1.0
+    lambda_cyc: float = 0.0
+    """Weight of the cycle term: 0 by default (it slows the turns; docs/training.md), 1 is the paper's MSC2 / CoCo."""
     lambda_zero: float = 1.0
     lambda_mir: float = 0.1
-    cf_fraction: float = 1.0
+    cf_fraction: float = 0.25
     """Share of each batch that also gets the counterfactual branches (1: all; less is faster)."""
     cycle_context: str = "rollout"
     """Start of the inverse rollout: ``rollout`` (the model's own greedy endpoint, the paper) or ``true`` (the real frame)."""

@@ -288,7 +288,7 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
     ``cfg.resume``). Returns ``{"history", "train_seconds"}`` and ``"resumed_from"`` on a resume."""
     slice_len = cfg.context_frames - 1 + cfg.horizon
     rb = slice_replay_buffer(stream, cfg.batch, slice_len)
-    loss_fn = make_loss(cfg.loss, model, cfg.horizon, **_loss_kwargs(cfg))
+    loss_fn = make_loss(cfg.loss, model, cfg.horizon, **loss_options(cfg))
     params = [p for p in model.transformer.parameters()]
     opt = torch.optim.AdamW(decay_param_groups(model.transformer, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
     state_path = Path(cfg.out) / "train_state"
@@ -384,7 +384,8 @@ def run(cfg: TrainConfig) -> dict:
     return result
 
 
-def _loss_kwargs(cfg: TrainConfig) -> dict:
+def loss_options(cfg: TrainConfig) -> dict:
+    """The keyword arguments of ``make_loss(cfg.loss, ...)`` that ``cfg`` sets."""
     if cfg.loss == "baseline":
         return {}
     if cfg.loss == "asc2":
@@ -402,7 +403,7 @@ def describe_objective(cfg: TrainConfig) -> str:
     if cfg.loss == "baseline":
         terms = "reference cross-entropy only"
     else:
-        kw = _loss_kwargs(cfg)
+        kw = loss_options(cfg)
         terms = ["reference"]
         if kw.get("lambda_zero", 0) > 0:
             terms.append(f"zero x{kw['lambda_zero']:g}")
