@@ -6,6 +6,7 @@ t-interval.
     python benchmarks/paired_study.py --study equal_compute --ratio R --seeds 0 1 2 3 4
     python benchmarks/paired_study.py --study cycle --seeds 0 1 2 3 4
     python benchmarks/paired_study.py --study cycle --report           # the tables only
+    python benchmarks/paired_study.py --study decoding --steps 1000 --seeds 0 1 2
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -52,6 +53,12 @@ STUDIES = {
         "coco, paper's cycle": {"cycle_gate": 0.0},
         "coco, gated cycle": {"cycle_gate": 1.0},
         "coco, cycle from the true frame": {"cycle_context": "true", "cycle_gate": 0.0},
+    }),
+    # issue 10: the quality of frame decoding against token decoding at the same steps (plain loss)
+    "decoding": ("token decoding", {
+        "token decoding": {"loss": "baseline", "decoding": "token"},
+        "frame decoding": {"loss": "baseline"},
+        "frame decoding, no grid convolution": {"loss": "baseline", "grid_conv": False},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")

@@ -1,0 +1,57 @@
+"""benchmarks/paired_study.py: options, resume checks and the paired table (fake runs)."""
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("paired_study", ROOT / "benchmarks" / "paired_study.py")
+study = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(study)
+
+
+def args(**kw):
+    base = dict(study="equal_compute", steps=0, ratio=1.5, final_eval_states=0, threads=1, jobs=1,
+                out="unused", data_dir="data", report=False)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_equal_compute_control_gets_ratio_times_the_steps():
+    a = args(steps=1000, ratio=1.37)
+    assert study.run_options(a, {"loss": "baseline", "steps": "ratio"})["steps"] == 1370
+    assert study.run_options(a, {})["steps"] == 1000
+    assert study.run_options(args(), {})["loss"] == "coco"  # the main job's defaults underneath
+    with pytest.raises(SystemExit, match="--ratio"):
+        study.run_options(args(ratio=None), {"steps": "ratio"})
+
+
+def fake_row(label, seed, arc, de):
+    return {"label": label, "seed": seed, "ARC_ref": arc, "ARC_inv": arc, "ARC_left": arc, "ARC_right": arc,
+            "ARC_forward": arc, "DE": de, "PSNR": 45.0, "steps": 10, "train_seconds": 1.0, "options": {}}
+
+
+def test_report_gives_paired_intervals_by_hand():
+    rows = [fake_row("baseline", s, 0.9, 1.0) for s in range(3)]
+    # coco - baseline: ARC differences 0.02, 0.03, 0.04 (mean 0.03, sd 0.01, t_{.975,2} = 4.303)
+    rows += [fake_row("coco", s, 0.9 + 0.01 * (s + 2), 0.02) for s in range(3)]
+    text = study.report("equal_compute", rows)
+    half = 4.303 * 0.01 / 3 ** 0.5
+    cell = f"+0.030 [{0.03 - half:+.3f}, {0.03 + half:+.3f}]"
+    assert cell in text and cell + " (not significant)" not in text  # the interval excludes 0
+    rows[3]["ARC_ref"] = 0.85  # differences -0.05, 0.03, 0.04: the interval holds 0
+    assert "(not significant)" in study.report("equal_compute", rows)
+    assert "-0.980 [-0.980, -0.980]" in text  # every seed the same DE difference: a zero-width interval
+
+
+def test_a_finished_run_with_other_options_is_refused(tmp_path):
+    a = args(out=str(tmp_path))
+    opts = study.run_options(a, {})
+    done = tmp_path / "equal_compute" / "seed0" / "coco"
+    done.mkdir(parents=True)
+    (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**opts, "seed": 0}}, "final": {}}))
+    assert study.train(a, "coco", 0, opts, None)["meta"]["config"]["seed"] == 0  # equal options: reused
+    with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\)"):
+        study.train(a, "coco", 0, {**opts, "lr": 0.5}, None)
