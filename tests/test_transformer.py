@@ -167,3 +167,19 @@ def test_rows_of_different_lengths_imagine_as_alone(cache, decoding):
     assert win.frames.tolist() == [5, 6] and win.context.tolist() == [1, 2]
     assert torch.equal(new[0], net.generate(short_ctx, act[:1], cache="none")["tokens"][0])
     assert torch.equal(new[1], net.generate(long_ctx, act[1:], cache="none")["tokens"][0])
+
+
+def test_top_k_sampling_follows_the_renormalised_softmax():
+    """Frequencies of ``_pick`` against the closed form: softmax(l / T) over the top k only."""
+    logits = torch.tensor([0.0, 1.0, 2.0, 3.0, 0.5]).expand(20000, 5)
+    g = torch.Generator().manual_seed(0)
+    picks = WorldTransformer._pick(logits, 2.0, 3, g)
+    freq = torch.bincount(picks, minlength=5).double() / len(picks)
+    kept = torch.tensor([1.0, 2.0, 3.0]) / 2.0
+    expected = torch.zeros(5, dtype=torch.float64)
+    expected[[1, 2, 3]] = (kept.exp() / kept.exp().sum()).double()
+    assert freq[0] == 0 and freq[4] == 0  # outside the top 3: never drawn
+    assert torch.allclose(freq, expected, atol=0.015)
+    # without top_k: the whole softmax
+    free = torch.bincount(WorldTransformer._pick(logits, 1.0, None, g), minlength=5).double() / len(picks)
+    assert torch.allclose(free, logits[0].softmax(-1).double(), atol=0.015)

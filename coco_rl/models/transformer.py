@@ -452,13 +452,18 @@ class WorldTransformer(nn.Module):
     # ------------------------------------------------------------ generation
     @staticmethod
     def _pick(logits: torch.Tensor, temperature: float, top_k: int | None, generator) -> torch.Tensor:
+        """Greedy (``temperature <= 0``) or a sample of ``softmax(logits / temperature)``,
+        restricted to the ``top_k`` largest logits when given: ``[..., V] -> [...]``."""
         if temperature <= 0:
             return logits.argmax(-1)
-        logits = logits / temperature
-        if top_k is not None:
-            kth = torch.topk(logits, min(top_k, logits.shape[-1]), dim=-1).values[..., -1:]
-            logits = logits.masked_fill(logits < kth, float("-inf"))
-        probs = logits.softmax(-1)
+        if top_k is not None and top_k < logits.shape[-1]:
+            # sample among the k survivors only: the same distribution as masking the rest to
+            # -inf, without a softmax and a multinomial over the whole vocabulary per position
+            values, index = torch.topk(logits, top_k, dim=-1, sorted=False)  # order is irrelevant here
+            probs = (values / temperature).softmax(-1)
+            choice = torch.multinomial(probs.flatten(0, -2), 1, generator=generator).view(probs.shape[:-1] + (1,))
+            return index.gather(-1, choice).squeeze(-1)
+        probs = (logits / temperature).softmax(-1)
         return torch.multinomial(probs.flatten(0, -2), 1, generator=generator).view(probs.shape[:-1])
 
     def new_cache(self, batch: int, device=None, dtype=None) -> KVCache:
