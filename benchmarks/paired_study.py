@@ -183,8 +183,14 @@ def main() -> None:
     parser.add_argument("--out", default="outputs/paired_study")
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--report", action="store_true", help="tables from the finished runs only")
+    parser.add_argument("--runs", nargs="+", default=None, metavar="LABEL", help="only these runs of the study (the control always)")
     args = parser.parse_args()
     control, runs = STUDIES[args.study]
+    if args.runs:
+        unknown = set(args.runs) - set(runs)
+        if unknown:
+            raise SystemExit(f"unknown runs {sorted(unknown)} of study {args.study!r}; its runs are {list(runs)}")
+        runs = {label: opts for label, opts in runs.items() if label == control or label in args.runs}
     out = Path(args.out)
     tokenizer = out / "tokenizer"
     todo = [(label, seed, run_options(args, opts)) for seed in args.seeds for label, opts in runs.items()]
