@@ -35,8 +35,13 @@ _NAMES = {
     "evaluate_controllability": ".metrics",
     "make_mini_ssmb": ".data",
     "MiniSSMB": ".data",
+    "GoalImageCost": ".planning",
+    "CEMGoalPlanner": ".planning",
+    "MPPIGoalPlanner": ".planning",
+    "CategoricalCEMPlanner": ".planning",
+    "ExhaustivePlanner": ".planning",
 }
-_SUBMODULES = ("actions", "data", "envs", "metrics", "models", "objectives", "training", "transforms")
+_SUBMODULES = ("actions", "data", "envs", "metrics", "models", "objectives", "planning", "training", "transforms")
 
 __all__ = [*_NAMES, "actions", "metrics"]
 

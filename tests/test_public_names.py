@@ -58,7 +58,7 @@ def test_import_coco_rl_is_light():
 
 
 @pytest.mark.parametrize("first", ["coco_rl.models", "coco_rl.envs", "coco_rl.objectives", "coco_rl.data",
-                                   "coco_rl.training"])
+                                   "coco_rl.training", "coco_rl.planning"])
 def test_every_subpackage_imports_first(first):
     # without the eager package import, each subpackage is the first one loaded in some program
     assert _python(f"import {first}; from coco_rl import CoCoWorldModelEnv; print('ok')") == "ok"
