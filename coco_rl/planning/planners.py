@@ -294,8 +294,8 @@ class _ContinuousPlanner(_GoalPlanner):
     def _bounds(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         spec = self.action_spec
         if isinstance(spec, (OneHot, Categorical)) or not spec.dtype.is_floating_point:
-            raise TypeError(f"{type(self).__name__} plans continuous actions; the env's action spec is {type(spec).__name__} "
-                            "(use CategoricalCEMPlanner or ExhaustivePlanner)")
+            raise TypeError(f"{type(self).__name__} plans continuous actions; the env's action spec is "
+                            f"{type(spec).__name__} (use CategoricalCEMPlanner or ExhaustivePlanner)")
         if isinstance(spec, Bounded):
             return spec.space.low, spec.space.high
         return None, None
@@ -358,7 +358,8 @@ class CEMGoalPlanner(_ContinuousPlanner):
         std = self._std(cfg.init_std, mean)
         shape = (*batch, cfg.samples, cfg.horizon, *self.action_spec.shape)
         for _ in range(cfg.iterations):
-            noise = correlated_noise(shape, cfg.beta, self._time_dim(), generator=gen, device=mean.device, dtype=mean.dtype)
+            noise = correlated_noise(shape, cfg.beta, self._time_dim(), generator=gen,
+                                     device=mean.device, dtype=mean.dtype)
             actions = self._clip(mean.unsqueeze(k) + std.unsqueeze(k) * noise)
             cost = self.rollout_cost(tensordict, actions)  # [*batch, S]
             idx = cost.topk(cfg.elites, dim=nb, largest=False).indices
