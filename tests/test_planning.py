@@ -245,3 +245,15 @@ def test_cem_and_mppi_on_a_continuous_world_model_env():
         assert action.shape == (2, 4) and action.dtype == torch.float32
         assert action.min() >= -1.0 and action.max() <= 1.0
         assert planner.plan.shape == (2, 2, 4)
+
+
+def test_mppi_weights_by_hand():
+    env = PointEnv(discrete=False)
+    goal = torch.tensor(GOAL_C)
+    planner = MPPIGoalPlanner(env, goal=render(goal), horizon=1, samples=6, gamma=0.7, seed=3)
+    planner(env.start())
+    a = env.seen[0]  # the 6 candidates' single actions
+    d = STEP * a - goal  # the frame's offset from the goal
+    score = -(8 * d[:, 0] ** 2 + 4 * d[:, 1] ** 2)
+    w = torch.exp(0.7 * (score - score.max()))
+    assert torch.allclose(planner.plan[0], (w[:, None] * a).sum(0) / w.sum(), atol=1e-6)
