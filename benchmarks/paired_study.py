@@ -50,9 +50,9 @@ STUDIES = {
     }),
     "cycle": ("coco, no cycle", {
         "coco, no cycle": {"lambda_cyc": 0.0},
-        "coco, paper's cycle": {"cycle_gate": 0.0},
-        "coco, gated cycle": {"cycle_gate": 1.0},
-        "coco, cycle from the true frame": {"cycle_context": "true", "cycle_gate": 0.0},
+        "coco, paper's cycle": {"lambda_cyc": 1.0, "cycle_gate": 0.0},
+        "coco, gated cycle": {"lambda_cyc": 1.0, "cycle_gate": 1.0},
+        "coco, cycle from the true frame": {"lambda_cyc": 1.0, "cycle_context": "true", "cycle_gate": 0.0},
     }),
     # issue 10: the quality of frame decoding against token decoding at the same steps (plain loss)
     "decoding": ("token decoding", {

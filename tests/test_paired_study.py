@@ -55,3 +55,18 @@ def test_a_finished_run_with_other_options_is_refused(tmp_path):
     assert study.train(a, "coco", 0, opts, None)["meta"]["config"]["seed"] == 0  # equal options: reused
     with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\)"):
         study.train(a, "coco", 0, {**opts, "lr": 0.5}, None)
+
+
+@pytest.mark.parametrize("name", list(study.STUDIES))
+def test_every_run_differs_from_its_control_after_the_defaults(name):
+    """A run whose options only restate the main job's defaults would train the control
+    again (a cycle variant without lambda_cyc > 0 does, since the default is 0)."""
+    control, runs = study.STUDIES[name]
+    a = args(study=name)
+    base = study.run_options(a, runs[control])
+    for label, opts in runs.items():
+        if label != control:
+            assert study.differing(study.run_options(a, opts), base), label
+    if name == "cycle":
+        for label, opts in runs.items():
+            assert (study.run_options(a, opts)["lambda_cyc"] > 0) == (label != control), label
