@@ -466,6 +466,12 @@ class WorldTransformer(nn.Module):
         probs = (logits / temperature).softmax(-1)
         return torch.multinomial(probs.flatten(0, -2), 1, generator=generator).view(probs.shape[:-1])
 
+    def _next_frame(self, h: torch.Tensor, temperature: float, top_k: int | None, generator):
+        """Frame decoding: the last block's outputs ``h [B, N, D]`` -> the next frame's tokens
+        ``[B, N]`` and the heads on their mean (the cached step and its reference share it)."""
+        pooled = h.mean(1)
+        return self._pick(self.lm_head(h), temperature, top_k, generator), self.reward_head(pooled), self.termination_head(pooled)
+
     def new_cache(self, batch: int, device=None, dtype=None) -> KVCache:
         w = self.tok_emb.weight
         return KVCache(self.config, batch, device or w.device, dtype or w.dtype)
@@ -514,10 +520,9 @@ class WorldTransformer(nn.Module):
             x = self._blocks(cache.pending[:, None], index[:, None], self.embed_actions(action[:, None]),
                              index.new_ones(b, 1, dtype=torch.bool))
             h = self._run(x, cache)  # (B, N, D): the whole next frame in one pass
-            tokens = self._pick(self.lm_head(h), temperature, top_k, generator)
-            cache.pending, cache.pending_index = tokens, index + 1
-            pooled = h.mean(1)
-            return tokens, self.reward_head(pooled), self.termination_head(pooled)
+            out = self._next_frame(h, temperature, top_k, generator)
+            cache.pending, cache.pending_index = out[0], index + 1
+            return out
         x = self._sof(frame_index, self.embed_actions(action[:, None])[:, 0], b)
         out = []
         for j in range(n):
@@ -545,9 +550,7 @@ class WorldTransformer(nn.Module):
         b, f, n = tokens.shape
         if self.config.decoding == "frame":
             x, key_valid = self._window_blocks(tokens, actions, frames, context, action)
-            h = self._run(x, key_valid=key_valid)[:, -n:]
-            pooled = h.mean(1)
-            return self._pick(self.lm_head(h), temperature, top_k, generator), self.reward_head(pooled), self.termination_head(pooled)
+            return self._next_frame(self._run(x, key_valid=key_valid)[:, -n:], temperature, top_k, generator)
         seq_actions = torch.cat([actions, action[:, None]], 1)
         partial = torch.zeros(b, n, dtype=torch.long, device=tokens.device)
         for j in range(n):
