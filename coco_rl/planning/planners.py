@@ -211,15 +211,20 @@ def _options(config_cls, config, options):
 class _GoalPlanner(MPCPlannerBase):
     """Rollouts of candidate action sequences scored by the goal-image cost."""
 
+    config_class: type
+    """The planner's options dataclass (``config`` and keyword ``options`` build it)."""
+
     def __init__(
         self,
         env: EnvBase,
+        config=None,
         *,
         goal: torch.Tensor | None = None,
         cost: GoalImageCost | None = None,
         pixels_key: NestedKey = "pixels",
         goal_key: NestedKey = "goal_pixels",
         action_key: NestedKey = "action",
+        **options,
     ):
         if tuple(env.batch_size) != ():
             raise ValueError(
@@ -237,6 +242,11 @@ class _GoalPlanner(MPCPlannerBase):
         """The latest call's plan (warm start source), ``[*batch, H, *action]``."""
         self.init_plan: torch.Tensor | None = None
         """The plan the latest call started from."""
+        self.config = _options(self.config_class, config, options)
+        self._check_spec()  # fail early on an action spec the planner cannot plan
+
+    def _check_spec(self) -> None:
+        raise NotImplementedError
 
     def set_goal(self, goal: torch.Tensor) -> None:
         """The goal image ``[3, H, W]`` (or ``[*batch, 3, H, W]``), uint8 or float in [0, 1]."""
@@ -291,6 +301,9 @@ class _GoalPlanner(MPCPlannerBase):
 
 
 class _ContinuousPlanner(_GoalPlanner):
+    def _check_spec(self) -> None:
+        self._bounds()
+
     def _bounds(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         spec = self.action_spec
         if isinstance(spec, (OneHot, Categorical)) or not spec.dtype.is_floating_point:
@@ -342,16 +355,12 @@ class CEMGoalPlanner(_ContinuousPlanner):
         (64, 3, 8, 0.5, 200)
     """
 
-    def __init__(self, env: EnvBase, config: CEMConfig | None = None, *, goal=None, cost=None,
-                 pixels_key="pixels", goal_key="goal_pixels", action_key="action", **options):
-        super().__init__(env, goal=goal, cost=cost, pixels_key=pixels_key, goal_key=goal_key, action_key=action_key)
-        self.config = _options(CEMConfig, config, options)
-        self._bounds()  # fail early on discrete specs
+    config_class = CEMConfig
 
     @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         cfg, batch = self.config, tensordict.batch_size
-        nb, k = len(batch), len(batch)  # k: the candidate dim of [*batch, S, H, *action]
+        nb = len(batch)  # the candidate dim of [*batch, S, H, *action]
         gen = self._generator(cfg.seed)
         mean = self._warm(self._start_mean(batch, cfg.horizon), cfg.warm_start)
         self.init_plan = mean.clone()
@@ -360,13 +369,13 @@ class CEMGoalPlanner(_ContinuousPlanner):
         for _ in range(cfg.iterations):
             noise = correlated_noise(shape, cfg.beta, self._time_dim(), generator=gen,
                                      device=mean.device, dtype=mean.dtype)
-            actions = self._clip(mean.unsqueeze(k) + std.unsqueeze(k) * noise)
+            actions = self._clip(mean.unsqueeze(nb) + std.unsqueeze(nb) * noise)
             cost = self.rollout_cost(tensordict, actions)  # [*batch, S]
             idx = cost.topk(cfg.elites, dim=nb, largest=False).indices
             elites = _gather(actions, idx, nb)
-            mean = elites.mean(dim=k)
-            std = elites.std(dim=k, unbiased=False) if cfg.elites > 1 else torch.zeros_like(mean)
-        best = _gather(actions, cost.argmin(dim=nb, keepdim=True), nb).squeeze(k)
+            mean = elites.mean(dim=nb)
+            std = elites.std(dim=nb, unbiased=False) if cfg.elites > 1 else torch.zeros_like(mean)
+        best = _gather(actions, cost.argmin(dim=nb, keepdim=True), nb).squeeze(nb)
         self.plan = best if cfg.execute == "best" else mean
         return self.plan.select(nb, 0)
 
@@ -391,11 +400,7 @@ class MPPIGoalPlanner(_ContinuousPlanner):
         (200, 1, 0.05, True)
     """
 
-    def __init__(self, env: EnvBase, config: MPPIConfig | None = None, *, goal=None, cost=None,
-                 pixels_key="pixels", goal_key="goal_pixels", action_key="action", **options):
-        super().__init__(env, goal=goal, cost=cost, pixels_key=pixels_key, goal_key=goal_key, action_key=action_key)
-        self.config = _options(MPPIConfig, config, options)
-        self._bounds()
+    config_class = MPPIConfig
 
     @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -419,6 +424,9 @@ class MPPIGoalPlanner(_ContinuousPlanner):
 
 # ------------------------------------------------------------------ discrete planners
 class _DiscretePlanner(_GoalPlanner):
+    def _check_spec(self) -> None:
+        self._n_actions()
+
     def _n_actions(self) -> int:
         spec = self.action_spec
         if isinstance(spec, OneHot):
@@ -453,13 +461,12 @@ class CategoricalCEMPlanner(_DiscretePlanner):
         goal, cost, pixels_key, goal_key, action_key: see the module docstring.
     """
 
-    def __init__(self, env: EnvBase, config: CategoricalCEMConfig | None = None, *, goal=None, cost=None,
-                 pixels_key="pixels", goal_key="goal_pixels", action_key="action", **options):
-        super().__init__(env, goal=goal, cost=cost, pixels_key=pixels_key, goal_key=goal_key, action_key=action_key)
-        self.config = _options(CategoricalCEMConfig, config, options)
+    config_class = CategoricalCEMConfig
+
+    def _check_spec(self) -> None:
         if not 0.0 <= self.config.smoothing < 1.0:
             raise ValueError(f"smoothing must be in [0, 1), got {self.config.smoothing}")
-        self._n_actions()
+        super()._check_spec()
 
     @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -475,13 +482,12 @@ class CategoricalCEMPlanner(_DiscretePlanner):
             idx = idx.reshape(*batch, cfg.horizon, cfg.samples).movedim(-1, nb)  # [*batch, S, H]
             cost = self.rollout_cost(tensordict, self._encode(idx))
             top = cost.topk(cfg.elites, dim=nb, largest=False).indices
-            elites = idx.gather(nb, top.unsqueeze(-1).expand(*top.shape, cfg.horizon))
+            elites = _gather(idx, top, nb)  # [*batch, elites, H]
             freq = torch.nn.functional.one_hot(elites, n).to(probs.dtype).mean(dim=nb)
             probs = cfg.smoothing * probs + (1.0 - cfg.smoothing) * freq
         self.plan = probs
         if cfg.execute == "best":
-            first = idx.gather(nb, cost.argmin(dim=nb, keepdim=True).unsqueeze(-1).expand(*batch, 1, cfg.horizon))
-            first = first.squeeze(nb)[..., 0]
+            first = _gather(idx, cost.argmin(dim=nb, keepdim=True), nb).squeeze(nb)[..., 0]
         else:
             first = probs[..., 0, :].argmax(-1)
         return self._encode(first)
@@ -500,13 +506,11 @@ class ExhaustivePlanner(_DiscretePlanner):
         goal, cost, pixels_key, goal_key, action_key: see the module docstring.
     """
 
-    def __init__(self, env: EnvBase, config: ExhaustiveConfig | None = None, *, goal=None, cost=None,
-                 pixels_key="pixels", goal_key="goal_pixels", action_key="action", **options):
-        super().__init__(env, goal=goal, cost=cost, pixels_key=pixels_key, goal_key=goal_key, action_key=action_key)
-        self.config = _options(ExhaustiveConfig, config, options)
-        self._n_actions()
-        self.sequences: torch.Tensor | None = None
-        self.costs: torch.Tensor | None = None
+    config_class = ExhaustiveConfig
+    sequences: torch.Tensor | None = None
+    """The sequences scored by the latest call, ``[A**H, H]``."""
+    costs: torch.Tensor | None = None
+    """Their costs, ``[*batch, A**H]``."""
 
     @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
