@@ -32,7 +32,9 @@ V, N, A = 48, 5, 3
 
 def _peer(dtype=torch.float32):
     torch.manual_seed(0)
-    cfg = TransformerConfig.tiny(vocab_size=V, tokens_per_frame=N, action_dim=A, max_frames=4, n_layer=2, n_embd=32)
+    # grid_conv=False: the peer reads only the sizes, and N = 5 is not a square grid
+    cfg = TransformerConfig.tiny(vocab_size=V, tokens_per_frame=N, action_dim=A, max_frames=4, n_layer=2, n_embd=32,
+                                 grid_conv=False)
     return peer_module.IVideoGPTPeer(cfg, A).to(dtype).eval()
 
 
@@ -112,7 +114,7 @@ def _child(*args):
 
 @pytest.mark.parametrize("what", [("peer",), ("tokens", "--mode", "full")])
 def test_benchmark_child_prints_json(what):
-    res = _child("--what", *what, "--tokens-per-frame", "8")
+    res = _child("--what", *what, "--tokens-per-frame", "9")  # a 3x3 grid, as frame decoding needs
     assert res["frames_per_s"] > 0 and res["seconds"] > 0 and res["peak_mb"] > 0
     assert res["threads"] == 1 and res["params_m"] > 0
 
