@@ -183,3 +183,60 @@ def test_top_k_sampling_follows_the_renormalised_softmax():
     # without top_k: the whole softmax
     free = torch.bincount(WorldTransformer._pick(logits, 1.0, None, g), minlength=5).double() / len(picks)
     assert torch.allclose(free, logits[0].softmax(-1).double(), atol=0.015)
+
+
+def _rollout(net, win, acts, *, share, cache="full", **pick):
+    from coco_rl.models.window import WindowImaginer
+
+    imaginer = WindowImaginer(net, share=share)
+    out = []
+    for k in range(acts.shape[1]):
+        *step, win = imaginer.step(win, acts[:, k], cache=cache, **pick)
+        out.append(step)
+    return [torch.stack(z, 1) for z in zip(*out)], imaginer
+
+
+@pytest.mark.parametrize("cache", ["full", "frame"])
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_shared_candidates_imagine_as_alone_and_run_each_history_once(cache, decoding):
+    """Planner candidates: two contexts (one with two frames, one with one) expanded to 8
+    candidates each, with discrete actions drawn from few sequences. Sharing must give the
+    unshared tokens, rewards and terminations, and run exactly one row per distinct
+    (context, action prefix), counted here by hand with a set of tuples."""
+    from coco_rl.models.window import FrameWindow
+
+    net = make(decoding=decoding)
+    g = torch.Generator().manual_seed(1)
+    a = FrameWindow.start(torch.randint(0, 40, (1, 2, 9), generator=g), 6, 4, torch.long)
+    b = FrameWindow.start(torch.randint(0, 40, (1, 1, 9), generator=g), 6, 4, torch.long)
+    one = FrameWindow(*(torch.cat([x, y]) for x, y in zip(
+        (a.tokens, a.actions, a.frames, a.context), (b.tokens, b.actions, b.frames, b.context))))
+    s = 8
+    win = FrameWindow(*(z.repeat_interleave(s, 0) for z in (one.tokens, one.actions, one.frames, one.context)))
+    seqs = torch.randint(0, 4, (2 * s, 3), generator=g) % torch.tensor([2, 3, 4])  # prefixes repeat early
+    acts = F.one_hot(seqs, 4)
+    (tok, rew, term), shared = _rollout(net, win, acts, share=True, cache=cache)
+    (tok0, rew0, term0), alone = _rollout(net, win, acts, share=False, cache=cache)
+    assert torch.equal(tok, tok0) and torch.allclose(rew, rew0) and torch.allclose(term, term0)
+    distinct = sum(len({(r // s, *seqs[r, : k + 1].tolist()) for r in range(2 * s)}) for k in range(3))
+    assert shared.rows_computed == distinct < 3 * 2 * s
+    assert alone.rows_computed == shared.rows_requested == 3 * 2 * s
+    if cache == "full":
+        assert shared.hits == alone.hits == 2
+
+
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_shared_prefill_keeps_sampling_per_row(decoding):
+    """Sampled steps never merge rows (equal rows must draw independently): the same seeded
+    draws with and without sharing, and duplicated rows do not all draw the same frame."""
+    from coco_rl.models.window import FrameWindow
+
+    net = make(decoding=decoding)
+    win = FrameWindow.start(torch.randint(0, 40, (1, 2, 9)).expand(6, -1, -1), 6, 4, torch.long)
+    acts = F.one_hot(torch.zeros(6, 2, dtype=torch.long), 4)
+    pick = dict(temperature=2.0, top_k=20)
+    (tok, _, _), shared = _rollout(net, win, acts, share=True, generator=torch.Generator().manual_seed(4), **pick)
+    (tok0, _, _), _ = _rollout(net, win, acts, share=False, generator=torch.Generator().manual_seed(4), **pick)
+    assert torch.equal(tok, tok0)
+    assert shared.rows_computed == shared.rows_requested == 12
+    assert len({tuple(r) for r in tok[:, 0].tolist()}) > 1

@@ -306,3 +306,25 @@ def test_cache_key_is_not_an_alias_of_the_input():
     got = env.step(edited.clone())["next", "tokens"]
     ref = CoCoWorldModelEnv(m, use_cache=False, terminate=False).step(edited.clone())["next", "tokens"]
     assert torch.equal(got, ref)
+
+
+def test_planner_candidates_share_prefixes_with_the_same_results():
+    """An exhaustive planner's 4**3 candidates from one two-frame context: with shared
+    prefixes the env imagines each distinct action prefix once (4 + 16 + 64 rows, counted
+    by hand) and returns the same frames, rewards and plan as without sharing."""
+    from coco_rl.planning import ExhaustivePlanner
+
+    goal = frames(1, seed=3)[0]
+    start_frames = frames(2, seed=1)
+    results = {}
+    for share in (True, False):
+        env = CoCoWorldModelEnv(model(context_frames=2), share_prefixes=share)
+        planner = ExhaustivePlanner(env, goal=goal, horizon=3)
+        start = env.context(start_frames)
+        seqs = torch.nn.functional.one_hot(torch.cartesian_prod(*[torch.arange(4)] * 3), 4)  # (64, 3, 4)
+        cost = planner.rollout_cost(start, seqs)
+        results[share] = (cost, planner(start)["action"], env.rows_computed)
+    assert torch.equal(results[True][0], results[False][0]) and torch.equal(results[True][1], results[False][1])
+    computed, requested = results[True][2]
+    assert requested == results[False][2][0] == 2 * 3 * 64  # rollout_cost, then the planner's own
+    assert computed == 2 * (4 + 16 + 64)

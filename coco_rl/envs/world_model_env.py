@@ -65,7 +65,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from ..models.checkpoint import load_checkpoint
 from ..frames import to_uint8
-from ..models.window import FrameWindow, WindowImaginer
+from ..models.window import FrameWindow, WindowImaginer, unique_rows
 from ..models.world_model import CoCoWorldModel
 
 __all__ = ["CoCoWorldModelEnv"]
@@ -82,6 +82,11 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
         temperature: 0 for greedy decoding, > 0 to sample (seeded by ``set_seed``).
         top_k: sample from the ``top_k`` most likely tokens.
         use_cache: keep the cross-frame KV cache (``False`` recomputes every step).
+        share_prefixes: rows with the same window are prefilled once, and under greedy
+            decoding rows with the same window and action are imagined (and decoded to
+            pixels) once (:class:`~coco_rl.models.window.WindowImaginer`): a planner's
+            candidates share their context and common first actions. Results are the same
+            either way.
         terminate: end episodes where the termination head says so (``sigmoid > 0.5``).
         context_source: optional callable ``batch_size -> frames [*batch, C, 3, H, W]``
             of real frames used when ``reset`` is called without context (collectors),
@@ -107,6 +112,7 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
         temperature: float = 0.0,
         top_k: int | None = None,
         use_cache: bool = True,
+        share_prefixes: bool = True,
         terminate: bool = True,
         context_source: Callable[[torch.Size], torch.Tensor] | None = None,
     ):
@@ -123,7 +129,7 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
         self.terminate = terminate
         self.context_source = context_source
         self._generator = torch.Generator(device=device)
-        self._imaginer = WindowImaginer(self.model.transformer)
+        self._imaginer = WindowImaginer(self.model.transformer, share=share_prefixes)
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -242,7 +248,12 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
             window, action, cache="full" if self.use_cache else "frame",
             temperature=self.sample_temperature, top_k=self.sample_top_k, generator=self._generator,
         )
-        pixels = to_uint8(self.model.decode(new))
+        groups = unique_rows(new) if self._imaginer.share else None
+        if groups is None:
+            pixels = to_uint8(self.model.decode(new))
+        else:  # equal tokens decode to equal frames: decode each distinct frame once
+            first, rows = groups
+            pixels = to_uint8(self.model.decode(new[first]))[rows]
         terminated = (term_logit > 0) if self.terminate else torch.zeros_like(term_logit, dtype=torch.bool)
         out = TensorDict(
             pixels=pixels,
@@ -272,6 +283,12 @@ class CoCoWorldModelEnv(ModelBasedEnvBase):
     @cache_hits.setter
     def cache_hits(self, value: int) -> None:
         self._imaginer.hits = value
+
+    @property
+    def rows_computed(self) -> tuple[int, int]:
+        """``(rows imagined by the transformer, rows asked for)`` since the env was built:
+        the second exceeds the first by what shared prefixes saved."""
+        return self._imaginer.rows_computed, self._imaginer.rows_requested
 
     @property
     def cache_misses(self) -> int:

@@ -148,10 +148,16 @@ class KVCache:
         self.pending: torch.Tensor | None = None
         self.pending_index: torch.Tensor | None = None
 
+    def _rows(self, buf: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        # only the filled positions are copied: the capacity past `length` holds nothing yet
+        out = buf.new_empty((len(index), *buf.shape[1:]))
+        out[:, :, : self.length] = buf[index, :, : self.length]
+        return out
+
     def reorder(self, index: torch.Tensor) -> None:
         """Keep the rows ``index`` (e.g. after expanding one prefix to many candidates)."""
-        self.k = [k[index] for k in self.k]
-        self.v = [v[index] for v in self.v]
+        self.k = [self._rows(k, index) for k in self.k]
+        self.v = [self._rows(v, index) for v in self.v]
         if self.valid is not None:
             self.valid = self.valid[index]
         if self.pending is not None:

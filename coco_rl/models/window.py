@@ -42,7 +42,7 @@ import torch
 if TYPE_CHECKING:
     from .transformer import KVCache, WorldTransformer
 
-__all__ = ["FrameWindow", "WindowImaginer"]
+__all__ = ["FrameWindow", "WindowImaginer", "unique_rows"]
 
 CacheMode = Literal["full", "frame", "none"]
 
@@ -111,6 +111,30 @@ class FrameWindow:
         )
 
 
+def unique_rows(*parts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Group identical rows: ``parts`` are tensors ``[R, ...]`` read together as one row
+    each. Returns ``(first [U], inverse [R])`` (the first row of each group, and each row's
+    group, so ``rows[first][inverse]`` are ``rows``), or ``None`` when every row is distinct.
+
+    Examples:
+        >>> import torch
+        >>> first, inverse = unique_rows(torch.tensor([[1, 2], [3, 4], [1, 2]]), torch.tensor([0, 1, 0]))
+        >>> first.tolist(), inverse.tolist()
+        ([0, 1], [0, 1, 0])
+        >>> unique_rows(torch.tensor([[1], [2]])) is None
+        True
+    """
+    r = parts[0].shape[0]
+    # float64 holds every token id, action index and float32 action exactly
+    flat = torch.cat([p.reshape(r, -1).to(torch.float64) for p in parts], 1)
+    uniq, inverse = torch.unique(flat, dim=0, return_inverse=True)
+    if len(uniq) == r:
+        return None
+    rows = torch.arange(r, device=flat.device)
+    first = torch.full((len(uniq),), r, dtype=torch.long, device=flat.device).scatter_reduce_(0, inverse, rows, "amin")
+    return first, inverse
+
+
 def _weights_version(module: torch.nn.Module) -> tuple[tuple[int, int], ...]:
     # every in-place update (optimiser step, load_state_dict, p.add_) bumps _version; a moved
     # or re-created parameter has a new storage
@@ -126,30 +150,57 @@ class WindowImaginer:
     from the window, so results never depend on the cache. Windows that slide (full rows)
     shift every position and always recompute.
 
+    Shared prefixes (``share=True``). A planner's candidates start from one context, and
+    discrete candidates share their first actions: rows with the same window prefix are
+    prefilled once, and under greedy decoding (``temperature=0``, where equal inputs give
+    equal frames) rows with the same prefix *and* action are stepped once; the cache then
+    holds one row per distinct history and every row reads its own (``rows_computed`` counts
+    the rows that ran through the transformer, ``rows_requested`` those asked for). Sampled
+    steps run every row, since equal rows must draw independent frames. The results are the
+    same as with ``share=False`` (a test).
+
     Args:
         transformer: the :class:`~coco_rl.models.WorldTransformer`.
+        share: prefill identical prefixes once and step identical greedy rows once.
     """
 
-    def __init__(self, transformer: "WorldTransformer"):
+    def __init__(self, transformer: "WorldTransformer", share: bool = True):
         self.transformer = transformer
-        self._held: tuple["KVCache", tuple] | None = None
+        self.share = share
+        # (cache, key of every requested row, the cache row of each requested row or None)
+        self._held: tuple["KVCache", tuple, torch.Tensor | None] | None = None
         self.hits = 0
         self.misses = 0
+        self.rows_computed = 0
+        self.rows_requested = 0
 
     def clear(self) -> None:
         """Drop the held cache (the next step recomputes)."""
         self._held = None
 
-    def _lookup(self, key: tuple) -> "KVCache | None":
+    def _lookup(self, key: tuple) -> tuple["KVCache", torch.Tensor | None] | None:
         if self._held is None:
             return None
-        cache, held = self._held
+        cache, held, rows = self._held
         if held[4] != key[4]:
             return None
         for a, b in zip(held[:4], key[:4]):
             if a.shape != b.shape or not torch.equal(a, b):
                 return None
-        return cache
+        return cache, rows
+
+    def _prefill(self, tokens, actions, frames, context) -> tuple["KVCache", torch.Tensor | None]:
+        """A cache of the window prefix: one row per distinct prefix when sharing."""
+        tf = self.transformer
+        groups = unique_rows(tokens, actions, frames, context) if self.share else None
+        if groups is None:
+            kv = tf.new_cache(tokens.shape[0])
+            tf.prefill_window(tokens, actions, frames, context, kv)
+            return kv, None
+        first, rows = groups
+        kv = tf.new_cache(len(first))
+        tf.prefill_window(tokens[first], actions[first], frames[first], context[first], kv)
+        return kv, rows
 
     @torch.no_grad()
     def step(
@@ -166,7 +217,7 @@ class WindowImaginer:
 
         ``cache``: ``"full"`` reuses the held KV cache where it matches; ``"frame"``
         recomputes the window's prefix, then caches within the frame; ``"none"`` recomputes
-        the whole sequence for every token (the reference).
+        the whole sequence for every token (the reference, never shared).
 
         Returns ``(tokens [B, N], reward [B, 1], termination_logit [B, 1], next window)``.
         """
@@ -175,23 +226,47 @@ class WindowImaginer:
         tf = self.transformer
         tokens, actions, frames, context = window.prefix()
         action = action.to(actions.dtype)  # the frame is embedded as the window will hold it
+        b = tokens.shape[0]
         index = int(frames[0]) if bool((frames == frames[0]).all()) else frames
         pick = dict(temperature=temperature, top_k=top_k, generator=generator)
+        self.rows_requested += b
         if cache == "none":
             self._held = None
+            self.rows_computed += b
             new, reward, term = tf.frame_uncached(tokens, actions, frames, context, action, **pick)
             return new, reward, term, window.push(new, action)
         version = _weights_version(tf) if cache == "full" else None
-        kv = self._lookup((tokens, actions, frames, context, version)) if cache == "full" else None
-        if kv is None:
+        found = self._lookup((tokens, actions, frames, context, version)) if cache == "full" else None
+        if found is None:
             self.misses += 1
             self._held = None  # free it before allocating the next one
-            kv = tf.new_cache(tokens.shape[0])
-            tf.prefill_window(tokens, actions, frames, context, kv)
+            kv, rows = self._prefill(tokens, actions, frames, context)
         else:
             self.hits += 1
-        new, reward, term = tf.extend_frame(kv, action, index, **pick)
+            kv, rows = found
+        # the cache rows this step runs: one per distinct (history, action) under greedy decoding
+        groups = None
+        if self.share and temperature == 0:
+            history = rows if rows is not None else torch.arange(b, device=tokens.device)
+            groups = unique_rows(history, action)
+            if groups is None:
+                if rows is not None:
+                    kv.reorder(rows)
+            else:
+                first, out_rows = groups
+                kv.reorder(history[first])
+        elif rows is not None:
+            kv.reorder(rows)  # every row steps on its own (sampling draws per row)
+        if groups is None:
+            self.rows_computed += b
+            new, reward, term = tf.extend_frame(kv, action, index, **pick)
+            held_rows = None
+        else:
+            first, held_rows = groups
+            self.rows_computed += len(first)
+            step_index = index if isinstance(index, int) else index[first]
+            new, reward, term = (z[held_rows] for z in tf.extend_frame(kv, action[first], step_index, **pick))
         if cache == "full":
             key = (torch.cat([tokens, new[:, None]], 1), torch.cat([actions, action[:, None]], 1), frames + 1, context, version)
-            self._held = (kv, key)
+            self._held = (kv, key, held_rows)
         return new, reward, term, window.push(new, action)
