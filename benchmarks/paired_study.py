@@ -7,6 +7,7 @@ t-interval.
     python benchmarks/paired_study.py --study cycle --seeds 0 1 2 3 4
     python benchmarks/paired_study.py --study cycle --report           # the tables only
     python benchmarks/paired_study.py --study decoding --steps 1000 --seeds 0 1 2
+    python benchmarks/paired_study.py --study metaworld --steps 6000 --seeds 0 1 2 --out outputs/paired_metaworld
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -42,6 +43,8 @@ from coco_rl.training import TrainConfig
 ROOT = Path(__file__).resolve().parents[1]
 METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
 
+# the MetaWorld runs: "{data_dir}" is --data-dir; a longer tokenizer (the arm moves a few pixels a step)
+_METAWORLD = {"data": "{data_dir}/metaworld", "eval_horizon": 4, "tokenizer_steps": 2000}
 # study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
 STUDIES = {
     "equal_compute": ("baseline", {
@@ -60,6 +63,12 @@ STUDIES = {
         "frame decoding": {"loss": "baseline"},
         "frame decoding, no grid convolution": {"loss": "baseline", "grid_conv": False},
     }),
+    # issue 11, target 4: continuous control on the library's MetaWorld collection
+    # (python -m coco_rl.data.metaworld --root <data-dir>/metaworld), delta-form evaluation
+    "metaworld": ("baseline", {
+        "baseline": {"loss": "baseline", **_METAWORLD},
+        "coco": {**_METAWORLD},
+    }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
 
@@ -77,6 +86,8 @@ def run_options(args, options: dict) -> dict:
         opts["steps"] = round(args.ratio * (args.steps or TrainConfig.cpu().steps))
     elif args.steps:
         opts.setdefault("steps", args.steps)
+    if isinstance(opts.get("data"), str):
+        opts["data"] = opts["data"].format(data_dir=args.data_dir)
     opts.update(eval_every=0, final_eval_states=args.final_eval_states, progress=False)
     return dataclasses.asdict(dataclasses.replace(TrainConfig.cpu(), **opts))
 
@@ -123,24 +134,26 @@ def row(label: str, seed: int, done: dict) -> dict:
 
 def report(study: str, rows: list[dict]) -> str:
     control, runs = STUDIES[study]
+    # per-action ARC exists on Mini-SSMB only (the delta form has ARC_ref / ARC_inv)
+    metrics = [k for k in METRICS if rows and all(k in r for r in rows)]
     by = {label: {r["seed"]: r for r in rows if r["label"] == label} for label in runs}
-    lines = [f"### {study}", "", "| run | seeds | steps | train s | " + " | ".join(METRICS) + " |",
-             "|" + "---|" * (len(METRICS) + 4)]
+    lines = [f"### {study}", "", "| run | seeds | steps | train s | " + " | ".join(metrics) + " |",
+             "|" + "---|" * (len(metrics) + 4)]
     for label, seeds in by.items():
         if not seeds:
             continue
         rs = list(seeds.values())
         mean = lambda k: sum(r.get(k, float("nan")) for r in rs) / len(rs)  # noqa: E731
         lines.append(f"| {label} | {','.join(map(str, sorted(seeds)))} | {rs[0]['steps']} | {mean('train_seconds'):.0f} | "
-                     + " | ".join(f"{mean(k):.3f}" for k in METRICS) + " |")
+                     + " | ".join(f"{mean(k):.3f}" for k in metrics) + " |")
     lines += ["", f"Paired differences (run − {control!r}, same seed), mean [95% t-interval]:", "",
-              "| run | seeds | " + " | ".join(f"Δ{k}" for k in METRICS) + " |", "|" + "---|" * (len(METRICS) + 2)]
+              "| run | seeds | " + " | ".join(f"Δ{k}" for k in metrics) + " |", "|" + "---|" * (len(metrics) + 2)]
     for label, seeds in by.items():
         common = sorted(set(seeds) & set(by[control]))
         if label == control or len(common) < 2:
             continue
         cells = [format_difference(paired_difference([seeds[s][k] for s in common], [by[control][s][k] for s in common]))
-                 for k in METRICS]
+                 for k in metrics]
         lines.append(f"| {label} | {','.join(map(str, common))} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -70,3 +70,12 @@ def test_every_run_differs_from_its_control_after_the_defaults(name):
     if name == "cycle":
         for label, opts in runs.items():
             assert (study.run_options(a, opts)["lambda_cyc"] > 0) == (label != control), label
+
+
+def test_metaworld_study_reads_the_data_dir_and_reports_the_delta_metrics_only():
+    opts = study.run_options(args(study="metaworld", data_dir="/d"), study.STUDIES["metaworld"][1]["coco"])
+    assert opts["data"] == "/d/metaworld" and opts["eval_horizon"] == 4
+    rows = [{k: v for k, v in fake_row(label, s, arc, 1.0).items() if not k.startswith(("ARC_left", "ARC_right", "ARC_f"))}
+            for label, arc in (("baseline", 0.2), ("coco", 0.5)) for s in range(2)]
+    text = study.report("metaworld", rows)
+    assert "ARC_left" not in text and "ΔARC_ref" in text and "+0.300" in text
