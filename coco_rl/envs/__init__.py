@@ -1,6 +1,7 @@
-"""Pixel environments in the data contract (MiniGrid; later MetaWorld and the world-model env)."""
+"""Pixel environments in the data contract: MiniGrid (pixel and batched pure-state envs), MetaWorld, the world-model env."""
 
 from .minigrid import ENV_ID, CoCoMiniGridEnv, MiniGridState, mirror_state, next_state, render_state
+from .minigrid_state import MiniGridStateEnv
 from .minigrid_torchrl import MiniGridPixelEnv
 
 __all__ = [
@@ -8,6 +9,7 @@ __all__ = [
     "CoCoMiniGridEnv",
     "MiniGridState",
     "MiniGridPixelEnv",
+    "MiniGridStateEnv",
     "mirror_state",
     "next_state",
     "render_state",
