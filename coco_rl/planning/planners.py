@@ -242,6 +242,9 @@ class _GoalPlanner(MPCPlannerBase):
         """The latest call's plan (warm start source), ``[*batch, H, *action]``."""
         self.init_plan: torch.Tensor | None = None
         """The plan the latest call started from."""
+        self.best_actions: torch.Tensor | None = None
+        """The action sequence whose first action the latest call returned, in the env's action
+        form ``[*batch, H, *action]`` (to imagine or draw the plan)."""
         self.config = _options(self.config_class, config, options)
         self._check_spec()  # fail early on an action spec the planner cannot plan
 
@@ -256,6 +259,7 @@ class _GoalPlanner(MPCPlannerBase):
         """Forget the previous plan (call at the start of an episode)."""
         self.plan = None
         self.init_plan = None
+        self.best_actions = None
 
     def _generator(self, seed: int | None) -> torch.Generator | None:
         if seed is None:
@@ -377,6 +381,7 @@ class CEMGoalPlanner(_ContinuousPlanner):
             std = elites.std(dim=nb, unbiased=False) if cfg.elites > 1 else torch.zeros_like(mean)
         best = _gather(actions, cost.argmin(dim=nb, keepdim=True), nb).squeeze(nb)
         self.plan = best if cfg.execute == "best" else mean
+        self.best_actions = self.plan
         return self.plan.select(nb, 0)
 
 
@@ -418,7 +423,7 @@ class MPPIGoalPlanner(_ContinuousPlanner):
             weights = torch.softmax(cfg.gamma * (score - score.amax(dim=nb, keepdim=True)), dim=nb)
             weights = weights.reshape(*weights.shape, *([1] * (actions.ndim - weights.ndim)))
             plan = (weights * actions).sum(dim=nb)
-        self.plan = plan
+        self.plan = self.best_actions = plan
         return plan.select(nb, 0)
 
 
@@ -487,10 +492,11 @@ class CategoricalCEMPlanner(_DiscretePlanner):
             probs = cfg.smoothing * probs + (1.0 - cfg.smoothing) * freq
         self.plan = probs
         if cfg.execute == "best":
-            first = _gather(idx, cost.argmin(dim=nb, keepdim=True), nb).squeeze(nb)[..., 0]
+            seq = _gather(idx, cost.argmin(dim=nb, keepdim=True), nb).squeeze(nb)  # [*batch, H]
         else:
-            first = probs[..., 0, :].argmax(-1)
-        return self._encode(first)
+            seq = probs.argmax(-1)  # the most likely action of every step
+        self.best_actions = self._encode(seq)
+        return self._encode(seq[..., 0])
 
 
 class ExhaustivePlanner(_DiscretePlanner):
@@ -526,6 +532,7 @@ class ExhaustivePlanner(_DiscretePlanner):
         best = costs.argmin(dim=nb)  # first minimum: lexicographic tie-break
         self.sequences, self.costs = seqs, costs
         self.plan = seqs[best]
+        self.best_actions = self._encode(self.plan)
         return self._encode(self.plan[..., 0])
 
 
