@@ -1,0 +1,377 @@
+"""``recipes/plan_worldmodel.py``: closed-loop goal-image MPC with a world model, the true
+simulator or a random policy, on MiniGrid goal reaching or a MetaWorld task.
+
+At every step the planner plans from the real observation (a world model's context is
+its ``context_frames`` latest real frames, through ``env.context``), the first action is
+executed (``action_repeat`` times), until success or the step limit. Writes under
+``out``: ``results.json`` (per-episode success, steps, planning seconds of every
+decision, the config), ``goals.npz`` (each episode's seed and goal frame, VP²'s goal-file
+pair), and ``strips/episode_NNN.png`` (the goal, the executed frames and the first plan's
+imagined frames).
+
+Examples:
+    >>> from coco_rl.planning.recipe import parse_plan_args
+    >>> cfg = parse_plan_args(["preset=debug", "checkpoint=simulator", "planner=exhaustive", "horizon=2"])
+    >>> cfg.checkpoint, cfg.planner, cfg.horizon, cfg.episodes
+    ('simulator', 'exhaustive', 2, 2)
+    >>> parse_plan_args(["horizon=0"])
+    Traceback (most recent call last):
+    ...
+    ValueError: horizon=0: the planning horizon must be >= 1
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..io import atomic_file, write_json
+from ..training.config import apply_overrides, split_pairs
+from .planners import CategoricalCEMPlanner, CEMGoalPlanner, ExhaustivePlanner, MPPIGoalPlanner
+
+__all__ = ["PlanConfig", "PLAN_PRESETS", "parse_plan_args", "run_planning", "format_summary", "summarise",
+           "model_steps_per_decision", "save_strip", "build_agent", "check_config"]
+
+PLANNERS = ("auto", "cem", "exhaustive", "mppi")
+
+
+@dataclass
+class PlanConfig:
+    """Options of ``recipes/plan_worldmodel.py`` (``key=value``; ``preset`` picks the defaults)."""
+
+    preset: str = "cpu"
+    """``cpu`` (the default: one decision <= 2 s on 2 CPU cores with the tiny model) or ``debug`` (seconds)."""
+    checkpoint: str = "simulator"
+    """A world-model checkpoint folder, ``simulator`` (the true MiniGrid dynamics: the upper bound) or ``random``."""
+    task: str = "minigrid"
+    """``minigrid`` (goal reaching on held-out rooms) or a MetaWorld task name (``button-press-topdown``, ...)."""
+    planner: str = "auto"
+    """``cem`` (categorical CEM on MiniGrid, VP²'s CEM on MetaWorld), ``exhaustive`` (MiniGrid), ``mppi`` (MetaWorld), ``auto`` (cem)."""
+    samples: int = 64
+    """Candidate sequences per iteration (CEM, MPPI)."""
+    iterations: int = 2
+    """Refits per decision (CEM, MPPI)."""
+    elites: int = 8
+    """Candidates the CEM refits to."""
+    horizon: int = 4
+    """Planning horizon (model steps per candidate)."""
+    action_repeat: int = 1
+    """Real steps per planned action (for models trained on data collected with repeated actions)."""
+    episodes: int = 20
+    seed: int = 0
+    """MiniGrid: the episodes' seed; both tasks: the planner's and the random policy's seed."""
+    min_distance: int = 3
+    """MiniGrid: fewest moves to the goal pose."""
+    max_distance: int = 8
+    """MiniGrid: most moves to the goal pose."""
+    step_limit: int = 0
+    """MiniGrid: real steps per episode (0: twice the goal's distance)."""
+    data: str = ""
+    """MiniGrid: the Mini-SSMB folder the models trained on (its rooms are excluded exactly; empty: regenerated)."""
+    data_seed: int = 0
+    """Base seed of the training data (Mini-SSMB ``seed``; MetaWorld collection ``seed``)."""
+    train_seeds: int = 6000
+    """MiniGrid without ``data``: the training seeds whose rooms are excluded (Mini-SSMB small: 6000)."""
+    max_steps: int = 50
+    """MetaWorld: real steps per episode."""
+    expert_steps: int = 100
+    """MetaWorld: steps of the scripted expert whose final frame is the goal."""
+    temperature: float = 0.0
+    """World-model decoding: 0 greedy, > 0 sampled (seeded by ``seed``)."""
+    strips: int = -1
+    """PNG strips of the first N episodes (-1: every episode, 0: none)."""
+    threads: int = 0
+    """Torch CPU threads (0: torch's default)."""
+    out: str = "outputs/plan_worldmodel"
+    device: str = "cpu"
+    progress: bool = True
+
+    @classmethod
+    def debug(cls) -> "PlanConfig":
+        """Seconds on a CPU: every code path with tiny budgets."""
+        return cls(preset="debug", samples=16, iterations=1, elites=4, horizon=2, episodes=2, max_distance=4,
+                   max_steps=3, expert_steps=5, out="outputs/plan_worldmodel_debug")
+
+    @classmethod
+    def cpu(cls) -> "PlanConfig":
+        return cls()
+
+
+PLAN_PRESETS = {"debug": PlanConfig.debug, "cpu": PlanConfig.cpu}
+
+
+def parse_plan_args(argv: Sequence[str]) -> PlanConfig:
+    """``["key=value", ...]`` -> a checked :class:`PlanConfig` (``preset=`` first)."""
+    pairs = split_pairs(argv)
+    preset = dict(pairs).get("preset", "cpu")
+    if preset not in PLAN_PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(PLAN_PRESETS)}")
+    cfg = apply_overrides(PLAN_PRESETS[preset](), pairs, skip=("preset",))
+    check_config(cfg)
+    return cfg
+
+
+def check_config(cfg: PlanConfig) -> None:
+    """Raise ``ValueError`` naming the first bad option."""
+    if cfg.horizon < 1:
+        raise ValueError(f"horizon={cfg.horizon}: the planning horizon must be >= 1")
+    for name in ("samples", "iterations", "elites", "action_repeat", "episodes"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")
+    if cfg.elites > cfg.samples:
+        raise ValueError(f"elites={cfg.elites} exceeds samples={cfg.samples}")
+    if cfg.planner not in PLANNERS:
+        raise ValueError(f"planner={cfg.planner!r}: choose one of {', '.join(PLANNERS)}")
+    if not cfg.task:
+        raise ValueError("task= is empty: minigrid or a MetaWorld task name")
+    minigrid = cfg.task == "minigrid"
+    if not minigrid:
+        _metaworld_task(cfg.task)
+    if minigrid and cfg.planner == "mppi":
+        raise ValueError("planner=mppi: MPPI plans continuous actions; MiniGrid's are discrete (cem or exhaustive)")
+    if not minigrid and cfg.planner == "exhaustive":
+        raise ValueError(f"planner=exhaustive: exhaustive search needs discrete actions; task={cfg.task} has "
+                         "continuous ones (cem or mppi)")
+    if not minigrid and cfg.checkpoint == "simulator":
+        raise ValueError(f"checkpoint=simulator: the true-simulator planner exists for task=minigrid only "
+                         f"(MetaWorld's MuJoCo state is not copied per candidate here), not task={cfg.task}")
+    if cfg.checkpoint not in ("simulator", "random"):
+        path = Path(cfg.checkpoint)
+        if not path.is_dir():
+            raise FileNotFoundError(f"checkpoint={cfg.checkpoint}: no such checkpoint folder (a folder written by "
+                                    "recipes/train_worldmodel.py, or simulator / random)")
+
+
+def _metaworld_task(name: str) -> str:
+    try:
+        from ..envs.metaworld import metaworld_task_names
+    except ImportError as err:  # pragma: no cover - the module imports without metaworld
+        raise ValueError(f"task={name!r}: not minigrid, and MetaWorld is unavailable ({err})") from None
+    try:
+        names = metaworld_task_names()
+    except ImportError as err:
+        raise ValueError(f"task={name!r}: not minigrid, and MetaWorld is not installed ({err})") from None
+    short = name[: -len("-v3")] if name.endswith("-v3") else name
+    if short not in names:
+        raise ValueError(f"unknown task {name!r}: minigrid, or a MetaWorld task with a scripted expert "
+                         f"({', '.join(names)})")
+    return short
+
+
+# --------------------------------------------------------------------------- agents
+def _planner(cfg: PlanConfig, env, discrete: bool):
+    kind = "cem" if cfg.planner == "auto" else cfg.planner
+    if discrete:
+        if kind == "cem":
+            return CategoricalCEMPlanner(env, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
+                                         elites=cfg.elites, seed=cfg.seed)
+        if kind == "exhaustive":
+            return ExhaustivePlanner(env, horizon=cfg.horizon)
+        raise ValueError(f"planner={kind}: MPPI plans continuous actions; MiniGrid's are discrete (cem or exhaustive)")
+    if kind == "cem":
+        return CEMGoalPlanner(env, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
+                              elites=cfg.elites, seed=cfg.seed)
+    if kind == "mppi":
+        return MPPIGoalPlanner(env, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations, seed=cfg.seed)
+    raise ValueError(f"planner={kind}: exhaustive search needs discrete actions; this task's are continuous (cem or mppi)")
+
+
+def _budget(cfg: PlanConfig, planner) -> str:
+    if isinstance(planner, ExhaustivePlanner):
+        return f"all {planner._n_actions()}^{cfg.horizon} sequences"
+    return f"{cfg.samples} samples x horizon {cfg.horizon} x {cfg.iterations} iteration(s)"
+
+
+def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
+    """The agent of ``cfg.checkpoint`` and a description of it (``dict``)."""
+    from .mpc import PlannerAgent, RandomAgent, simulator_start, world_model_start
+
+    if cfg.checkpoint == "random":
+        return RandomAgent(real_action_spec, seed=cfg.seed), {"agent": "random", "label": "random policy"}
+    if cfg.checkpoint == "simulator":
+        from ..envs.minigrid_state import MiniGridStateEnv
+
+        env = MiniGridStateEnv(device=cfg.device)
+        planner = _planner(cfg, env, discrete=True)
+        kind = type(planner).__name__
+        return PlannerAgent(planner, simulator_start(env)), {
+            "agent": "simulator", "planner": kind, "budget": _budget(cfg, planner), "label": f"{kind} / true simulator"}
+    from ..envs.world_model_env import CoCoWorldModelEnv
+
+    env = CoCoWorldModelEnv(cfg.checkpoint, device=cfg.device, temperature=cfg.temperature)
+    if cfg.temperature > 0:
+        env.set_seed(cfg.seed)
+    alg, mcfg = env.model.algebra, env.model.config
+    if minigrid and (alg.kind != "discrete" or alg.n != 4):
+        raise ValueError(f"checkpoint={cfg.checkpoint} takes {alg.kind} {mcfg.algebra!r} actions; task=minigrid needs a "
+                         "model trained on Mini-SSMB (4 discrete actions)")
+    if not minigrid and (alg.kind != "continuous" or alg.n != 4):
+        raise ValueError(f"checkpoint={cfg.checkpoint} takes {alg.kind} {mcfg.algebra!r} actions ({alg.n}); "
+                         f"task={cfg.task} needs a MetaWorld model (4-D continuous actions)")
+    planner = _planner(cfg, env, discrete=minigrid)
+    kind = type(planner).__name__
+    return PlannerAgent(planner, world_model_start(env, mcfg.context_frames)), {
+        "agent": "world_model", "planner": kind, "budget": _budget(cfg, planner), "checkpoint": str(cfg.checkpoint),
+        "context_frames": mcfg.context_frames, "label": f"{kind} / {cfg.checkpoint}"}
+
+
+# ------------------------------------------------------------------------ outputs
+_PAD = 128  # grey: padding cells of a strip (MiniGrid's floor is black)
+
+
+def _columns(frames: torch.Tensor, limit: int) -> tuple[torch.Tensor, list[int]]:
+    t = frames.shape[0]
+    if t <= limit:
+        return frames, list(range(t))
+    keep = sorted({round(i * (t - 1) / (limit - 1)) for i in range(limit)})  # evenly, first and last included
+    return frames[keep], keep
+
+
+def save_strip(path: Path, goal: torch.Tensor, frames: torch.Tensor, plan: torch.Tensor | None, title: str,
+               max_columns: int = 16) -> Path:
+    """One episode's PNG: the goal, then the executed frames; below, the first plan's imagined frames."""
+    from ..viz import save_frame_grid
+
+    shown, steps = _columns(frames, max_columns)
+    cols = 1 + max(len(shown), 0 if plan is None else 1 + len(plan))
+    pad = torch.full((3, *goal.shape[-2:]), _PAD, dtype=torch.uint8)
+
+    def row(items):
+        items = list(items)
+        return torch.stack(items + [pad] * (cols - len(items)))
+
+    rows = [row([goal, *shown])]
+    labels = ["real"]
+    if plan is not None:
+        rows.append(row([goal, frames[0], *plan]))
+        labels.append("imagined")
+    col_labels = ["goal"] + [f"t={s}" for s in steps] + [""] * (cols - 1 - len(steps))
+    return save_frame_grid(torch.stack(rows), path, row_labels=labels, col_labels=col_labels, title=title)
+
+
+def _save_goals(path: Path, seeds: list[int], goals: list[torch.Tensor]) -> None:
+    with atomic_file(path) as tmp:
+        np.savez(tmp, seeds=np.asarray(seeds, np.int64), goals=torch.stack(goals).numpy())
+
+
+def summarise(episodes: list[dict]) -> dict:
+    """Success rate, steps and seconds per decision over per-episode records."""
+    n = len(episodes)
+    wins = [e for e in episodes if e["success"]]
+    seconds = [s for e in episodes for s in e["decision_seconds"]]
+    out = {
+        "episodes": n, "successes": len(wins), "success_rate": len(wins) / n if n else float("nan"),
+        "mean_steps_success": float(np.mean([e["steps"] for e in wins])) if wins else float("nan"),
+        "decisions": len(seconds), "seconds_per_decision": float(np.mean(seconds)) if seconds else float("nan"),
+        "max_seconds_per_decision": float(max(seconds)) if seconds else float("nan"),
+    }
+    if episodes and "distance" in episodes[0]:
+        by: dict[int, list[int]] = {}
+        for e in episodes:
+            by.setdefault(int(e["distance"]), []).append(int(e["success"]))
+        out["success_by_distance"] = {str(d): [sum(v), len(v)] for d, v in sorted(by.items())}
+    return out
+
+
+def format_summary(result: dict) -> str:
+    """The printed success table of a :func:`run_planning` result."""
+    s, agent = result["summary"], result["agent"]
+    head = f"{'agent':<44}{'episodes':>9}{'success':>9}{'steps (succ.)':>15}{'s/decision':>12}"
+    label = agent["label"] if len(agent["label"]) <= 42 else "..." + agent["label"][-39:]
+    line = (f"{label:<44}{s['episodes']:>9}{s['success_rate']:>9.3f}{s['mean_steps_success']:>15.2f}"
+            f"{s['seconds_per_decision']:>12.4f}")
+    lines = [result["description"], head, line]
+    if "success_by_distance" in s:
+        lines.append("success by goal distance: " + ", ".join(f"{d} moves {w}/{n}" for d, (w, n) in s["success_by_distance"].items()))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- run
+def run_planning(cfg: PlanConfig) -> dict:
+    """Run every episode; write ``results.json``, ``goals.npz`` and the strips; return the result."""
+    from .mpc import run_episode
+
+    check_config(cfg)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    start_time = time.perf_counter()
+    out = Path(cfg.out)
+    minigrid = cfg.task == "minigrid"
+    if minigrid:
+        from ..envs.minigrid_state import MiniGridStateEnv
+        from .minigrid_goal import MiniGridGoalConfig, MiniGridGoalTask
+
+        task = MiniGridGoalTask(MiniGridGoalConfig(
+            episodes=cfg.episodes, seed=cfg.seed, min_distance=cfg.min_distance, max_distance=cfg.max_distance,
+            step_limit=cfg.step_limit, data=cfg.data, data_seed=cfg.data_seed, train_seeds=cfg.train_seeds))
+        real = MiniGridStateEnv(device=cfg.device)
+        real_spec = real.action_spec
+        describe = (f"task minigrid: {cfg.episodes} held-out rooms (Mini-SSMB test seeds), goals "
+                    f"{cfg.min_distance}-{cfg.max_distance} moves away, step limit "
+                    f"{cfg.step_limit or '2x distance'}, seed {cfg.seed}")
+    else:
+        name = _metaworld_task(cfg.task)
+        from .metaworld_goal import MetaWorldGoalConfig, MetaWorldGoalTask
+
+        task = MetaWorldGoalTask(MetaWorldGoalConfig(task=name, episodes=cfg.episodes, seed=cfg.data_seed,
+                                                     max_steps=cfg.max_steps, expert_steps=cfg.expert_steps),
+                                 device=cfg.device)
+        real = task.env
+        real_spec = real.action_spec
+        describe = (f"task {name}: {cfg.episodes} test-seed resets, goal = the expert's frame after {cfg.expert_steps} "
+                    f"steps, {cfg.max_steps} steps allowed, success at any step")
+    try:
+        agent, about = build_agent(cfg, minigrid, real_spec)
+        if "budget" in about:
+            describe += f"; planner {about['planner']} ({about['budget']})"
+        records, seeds, goals = [], [], []
+        bar = tqdm(range(cfg.episodes), desc="episodes", unit="ep", disable=not cfg.progress)
+        for i in bar:
+            ep = task.episode(i)
+            if minigrid:
+                start = real.start(ep.start)
+                reached = (lambda td, ep=ep: task.reached(real.states(td)[0], ep))
+            else:
+                start, reached = task.start(ep), task.reached
+            r = run_episode(real, start, agent, ep.goal_image, reached, ep.step_limit, cfg.action_repeat)
+            rec = {**ep.to_json(), "success": r.success, "steps": r.steps,
+                   "decision_seconds": r.decision_seconds,
+                   "mean_decision_seconds": float(np.mean(r.decision_seconds)) if r.decision_seconds else float("nan")}
+            records.append(rec)
+            seeds.append(ep.layout_seed if minigrid else ep.seed)
+            goals.append(ep.goal_image)
+            if cfg.strips < 0 or i < cfg.strips:
+                verdict = f"success in {r.steps} steps" if r.success else f"failed ({r.steps} steps)"
+                extra = f", goal {ep.distance} moves away" if minigrid else f", seed {ep.seed}"
+                rec["strip"] = str(save_strip(out / "strips" / f"episode_{i:03d}.png", ep.goal_image, r.frames,
+                                              r.plan_frames, f"episode {i}: {verdict}{extra}"))
+            bar.set_postfix(success=f"{sum(e['success'] for e in records)}/{len(records)}")
+        bar.close()
+    finally:
+        if not minigrid:
+            task.close()
+    _save_goals(out / "goals.npz", seeds, goals)
+    result = {"config": asdict(cfg), "description": describe, "agent": about, "summary": summarise(records),
+              "episodes": records, "seconds": time.perf_counter() - start_time}
+    write_json(out / "results.json", result, default=float)
+    return result
+
+
+
+def model_steps_per_decision(cfg: PlanConfig, n_actions: int = 4) -> int:
+    """Model steps one decision rolls out: candidates x horizon x iterations (exhaustive:
+    ``n_actions ** horizon`` sequences x horizon).
+
+    Examples:
+        >>> model_steps_per_decision(PlanConfig(samples=64, horizon=4, iterations=2))
+        512
+    """
+    if cfg.planner == "exhaustive":
+        return n_actions**cfg.horizon * cfg.horizon
+    return cfg.samples * cfg.horizon * cfg.iterations
