@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-__all__ = ["t_quantile_975", "paired_difference", "format_difference"]
+__all__ = ["t_quantile_975", "mean_interval", "paired_difference", "format_difference"]
 
 # two-sided 95% quantiles t_{0.975, df} of Student's t, df = 1..30 (standard tables)
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
@@ -33,6 +33,28 @@ def t_quantile_975(df: int) -> float:
         return _T975[df - 1]
     z = 1.959964
     return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def mean_interval(x: Sequence[float]) -> dict:
+    """Mean of ``x`` with its 95% t-interval ``mean ± t_{0.975, n-1} · sd / sqrt(n)``:
+    ``mean``, ``low``, ``high``, ``sd``, ``n`` (one value: the interval is ``None``).
+
+    Examples:
+        >>> r = mean_interval([0.5, 0.7, 0.6])
+        >>> round(r["mean"], 4), round(r["low"], 4), round(r["high"], 4)
+        (0.6, 0.3516, 0.8484)
+        >>> mean_interval([0.5])["low"] is None
+        True
+    """
+    n = len(x)
+    if n < 1:
+        raise ValueError("mean_interval needs at least one value")
+    mean = sum(x) / n
+    if n == 1:
+        return {"mean": mean, "low": None, "high": None, "sd": None, "n": 1}
+    sd = math.sqrt(sum((v - mean) ** 2 for v in x) / (n - 1))
+    half = t_quantile_975(n - 1) * sd / math.sqrt(n)
+    return {"mean": mean, "low": mean - half, "high": mean + half, "sd": sd, "n": n}
 
 
 def paired_difference(x: Sequence[float], y: Sequence[float]) -> dict:
