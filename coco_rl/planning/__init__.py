@@ -1,6 +1,11 @@
 """Goal-image MPC planners (VP²'s CEM and MPPI, categorical CEM, exhaustive search) on
 TorchRL's ``MPCPlannerBase``, and the goal-image cost they minimise (``docs/planning.md``).
 
+Submodules, imported on use: :mod:`~coco_rl.planning.minigrid_goal` (MiniGrid goal
+reaching on held-out rooms), :mod:`~coco_rl.planning.metaworld_goal` (MetaWorld goals from
+the scripted expert), :mod:`~coco_rl.planning.mpc` (the closed loop) and
+:mod:`~coco_rl.planning.recipe` (``recipes/plan_worldmodel.py``).
+
 Examples:
     >>> from coco_rl.planning import CEMGoalPlanner, GoalImageCost, MPPIGoalPlanner
     >>> from torchrl.modules.planners import MPCPlannerBase
