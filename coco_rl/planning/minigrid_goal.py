@@ -98,7 +98,12 @@ class GoalEpisode:
     @property
     def goal_image(self) -> torch.Tensor:
         """``render_state(goal)`` as uint8 ``[3, H, W]``."""
-        return torch.from_numpy(np.ascontiguousarray(render_state(self.goal).transpose(2, 0, 1)))
+        return _image(self.goal)
+
+    @property
+    def start_image(self) -> torch.Tensor:
+        """``render_state(start)`` as uint8 ``[3, H, W]``."""
+        return _image(self.start)
 
     def to_json(self) -> dict:
         return {
@@ -107,6 +112,10 @@ class GoalEpisode:
             "goal_pose": [*self.goal.agent_pos, self.goal.agent_dir], "path": list(self.path),
             "layout": self.start.layout.tolist(),
         }
+
+
+def _image(state: MiniGridState) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(render_state(state).transpose(2, 0, 1)))
 
 
 def _pose(state: MiniGridState) -> Pose:

@@ -154,6 +154,8 @@ class EpisodeResult:
     """The executed real frames ``[steps + 1, 3, H, W]`` (the start frame first)."""
     plan_frames: torch.Tensor | None = None
     """The frames the model imagined for the first decision's plan ``[H, 3, H, W]`` (``None``: no model)."""
+    actions: list = field(default_factory=list)
+    """Every decision's action: an index for one-hot actions, a list of floats otherwise."""
 
 
 def run_episode(
@@ -174,12 +176,15 @@ def run_episode(
     td = start
     frames = [td.get("pixels").cpu()]
     seconds: list[float] = []
+    actions: list = []
     plan_frames = None
     steps, success = 0, False
     while steps < step_limit and not success:
         t0 = time.perf_counter()
         action, planned_from = agent.act(frames, td)
         seconds.append(time.perf_counter() - t0)
+        flat = action.detach().cpu()
+        actions.append(int(flat.argmax()) if not flat.is_floating_point() else flat.tolist())
         if plan_frames is None and planned_from is not None:  # the first plan, imagined (not timed)
             plan_frames = agent.imagined(planned_from)
             plan_frames = None if plan_frames is None else plan_frames.cpu()
@@ -190,5 +195,5 @@ def run_episode(
             success = bool(reached(td))
             if success or steps >= step_limit:
                 break
-    return EpisodeResult(success, steps, seconds, torch.stack(frames), plan_frames)
+    return EpisodeResult(success, steps, seconds, torch.stack(frames), plan_frames, actions)
 

@@ -4,8 +4,8 @@ simulator or a random policy, on MiniGrid goal reaching or a MetaWorld task.
 At every step the planner plans from the real observation (a world model's context is
 its ``context_frames`` latest real frames, through ``env.context``), the first action is
 executed (``action_repeat`` times), until success or the step limit. Writes under
-``out``: ``results.json`` (per-episode success, steps, planning seconds of every
-decision, the config), ``goals.npz`` (each episode's seed and goal frame, VP²'s goal-file
+``out``: ``results.json`` (per-episode success, steps, the action and planning seconds
+of every decision, the config), ``goals.npz`` (each episode's seed and goal frame, VP²'s goal-file
 pair), and ``strips/episode_NNN.png`` (the goal, the executed frames and the first plan's
 imagined frames).
 
@@ -341,7 +341,7 @@ def run_planning(cfg: PlanConfig) -> dict:
                 start, reached = task.start(ep), task.reached
             r = run_episode(real, start, agent, ep.goal_image, reached, ep.step_limit, cfg.action_repeat)
             rec = {**ep.to_json(), "success": r.success, "steps": r.steps,
-                   "decision_seconds": r.decision_seconds,
+                   "decision_seconds": r.decision_seconds, "actions": r.actions,
                    "mean_decision_seconds": float(np.mean(r.decision_seconds)) if r.decision_seconds else float("nan")}
             records.append(rec)
             seeds.append(ep.layout_seed if minigrid else ep.seed)
