@@ -5,7 +5,7 @@ every model.
     python benchmarks/planning.py --paired-root outputs/paired_study/equal_compute --seeds 0 1 2 3 4
     python benchmarks/planning.py --models baseline=DIR coco=DIR --seeds 0 1 2
     python benchmarks/planning.py --paired-root outputs/paired_study/equal_compute --report   # tables only
-    python benchmarks/planning.py --throughput --models coco=DIR      # imagined frames/s: cache, no cache, TorchRL CEM
+    python benchmarks/planning.py --throughput --models coco=DIR --random-init   # frames/s: cache, no cache, TorchRL CEM
 
 Every (planner, seed) cell is ``recipes/plan_worldmodel.py`` (:func:`~coco_rl.planning.recipe.run_planning`)
 on the MiniGrid task with seed ``k``: the episodes (rooms, start and goal poses) depend on
@@ -214,9 +214,11 @@ def throughput(args) -> dict:
                                              train_seeds=args.train_seeds)).episode(0)
     frame = ep.start_image  # a real held-out frame: the context of every timed decision
     models = {k: v[args.seeds[0]] for k, v in planners(args).items() if k not in (SIMULATOR, RANDOM)}
-    if not models:  # no checkpoint given: the untrained tiny model (speed does not depend on the weights)
+    if not models or args.random_init:
+        # the untrained tiny model (speed does not depend on the weights) whose window holds the
+        # context and the whole plan (max_frames = 1 + horizon), so that the cache can follow a rollout
         torch.manual_seed(0)
-        models = {"tiny (random init)": CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2))}
+        models[f"tiny init, {1 + args.horizon} frames"] = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=args.horizon))
     cfg = cell_config(args, "simulator", args.seeds[0], Path(args.out))
     steps = model_steps_per_decision(cfg)
     rows = []
@@ -304,6 +306,8 @@ def main(argv=None) -> None:
     parser.add_argument("--report", action="store_true", help="tables from the finished cells only")
     parser.add_argument("--throughput", action="store_true", help="imagined frames/s: cache, no cache, TorchRL CEM")
     parser.add_argument("--repeats", type=int, default=3, help="timed decisions per throughput row")
+    parser.add_argument("--random-init", action="store_true",
+                        help="throughput: also an untrained tiny model whose window holds the whole plan")
     args = parser.parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
