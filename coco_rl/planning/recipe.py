@@ -118,7 +118,7 @@ def parse_plan_args(argv: Sequence[str]) -> PlanConfig:
 
 
 def check_config(cfg: PlanConfig) -> None:
-    """Raise ``ValueError`` naming the first bad option."""
+    """Raise ``ValueError`` naming the first bad option (``FileNotFoundError`` for a missing checkpoint)."""
     if cfg.horizon < 1:
         raise ValueError(f"horizon={cfg.horizon}: the planning horizon must be >= 1")
     for name in ("samples", "iterations", "elites", "action_repeat", "episodes"):
@@ -149,10 +149,8 @@ def check_config(cfg: PlanConfig) -> None:
 
 
 def _metaworld_task(name: str) -> str:
-    try:
-        from ..envs.metaworld import metaworld_task_names
-    except ImportError as err:  # pragma: no cover - the module imports without metaworld
-        raise ValueError(f"task={name!r}: not minigrid, and MetaWorld is unavailable ({err})") from None
+    from ..envs.metaworld import metaworld_task_names  # imports without metaworld; raises ImportError on use
+
     try:
         names = metaworld_task_names()
     except ImportError as err:
