@@ -25,9 +25,10 @@ done cell run with other options stops with an error naming them. Writes
 cores (categorical CEM, 64 samples x horizon 4 x 2 iterations, greedy decoding, one torch
 thread; the benchmark prints the measured times).
 
-``--throughput``: imagined frames per second of the planner on a world-model env with the
-KV cache (``use_cache=True``) and without it (every step recomputes from the token
-window), and of TorchRL's own ``CEMPlanner`` on the same env (it samples Gaussian actions,
+``--throughput``: imagined frames per second of the planner on a world-model env with
+shared candidate prefixes and the KV cache (the env's defaults), with the cache but every
+candidate on its own (``share_prefixes=False``), and with neither (every step of every
+candidate recomputes from its token window: naive per-candidate recomputation), and of TorchRL's own ``CEMPlanner`` on the same env (it samples Gaussian actions,
 projects them on the one-hot spec and ranks by the reward head: a speed reference only).
 
 MetaWorld (secondary; MuJoCo renders ~88 steps/s on CPU) runs through the recipe, e.g.
@@ -50,6 +51,8 @@ from coco_rl.evaluation.stats import format_difference, mean_interval, paired_di
 from coco_rl.planning.recipe import PlanConfig, check_config, model_steps_per_decision, run_planning
 
 SIMULATOR, RANDOM = "true simulator", "random policy"
+# throughput modes: the env shares candidates' prefixes (the default), caches per candidate, or recomputes per step
+SHARED, CACHE, NAIVE = "shared prefixes + cache", "per candidate + cache", "per candidate, no cache"
 TORCHRL, TORCHRL_FLOAT = "torchrl CEMPlanner", "torchrl CEM, float 1-hot"
 # options a finished cell must share with the run asking for it (the others only place or show it)
 IGNORED = ("out", "progress", "strips", "threads", "device")
@@ -223,8 +226,8 @@ def throughput(args) -> dict:
     steps = model_steps_per_decision(cfg)
     rows = []
     for name, ckpt in models.items():
-        for mode in ("cache", "no cache", TORCHRL, TORCHRL_FLOAT):
-            env = CoCoWorldModelEnv(ckpt, device=args.device, use_cache=(mode != "no cache"))
+        for mode in (SHARED, CACHE, NAIVE, TORCHRL, TORCHRL_FLOAT):
+            env = CoCoWorldModelEnv(ckpt, device=args.device, use_cache=(mode != NAIVE), share_prefixes=(mode == SHARED))
             ctx = frame.unsqueeze(0).expand(env.model.config.context_frames, -1, -1, -1).contiguous()
             start = env.context(ctx.to(env.device))
             if mode in (TORCHRL, TORCHRL_FLOAT):
@@ -245,6 +248,7 @@ def throughput(args) -> dict:
             try:
                 planner(start.clone())  # warm-up
                 env.cache_hits = env.cache_misses = 0
+                rows_before = env.rows_computed
                 times = []
                 for _ in range(args.repeats):
                     t0 = time.perf_counter()
@@ -256,7 +260,9 @@ def throughput(args) -> dict:
                              f"(in {Path(where.filename).name}:{where.lineno} {where.name})"})
                 continue
             best = min(times)
+            run, asked = (a - b for a, b in zip(env.rows_computed, rows_before))
             rows.append({"model": name, "mode": mode, "seconds_per_decision": best, "frames_per_decision": steps,
+                         "rows_run_share": run / max(asked, 1),
                          "frames_per_second": steps / best, "cache_hits": env.cache_hits,
                          "cache_misses": env.cache_misses, "max_frames": env.max_frames,
                          "note": "ranks by the reward head" if mode in (TORCHRL, TORCHRL_FLOAT) else ""})
@@ -267,14 +273,21 @@ def throughput(args) -> dict:
 def throughput_table(res: dict) -> str:
     lines = [f"imagined frames/s of one decision ({res['planner']}, {res['samples']} samples x horizon {res['horizon']} x "
              f"{res['iterations']} iterations; best of the repeats, {res['threads'] or 'default'} thread(s))",
-             f"{'model':<22}{'mode':<26}{'s/decision':>11}{'frames/s':>10}{'hits':>6}{'misses':>8}  note"]
+             f"{'model':<22}{'mode':<26}{'s/decision':>11}{'frames/s':>10}{'rows run':>9}{'hits':>6}{'misses':>8}  note"]
     for r in res["rows"]:
         if "frames_per_second" in r:
             lines.append(f"{r['model'][:21]:<22}{r['mode']:<26}{r['seconds_per_decision']:>11.3f}{r['frames_per_second']:>10.0f}"
-                         f"{r['cache_hits']:>6}{r['cache_misses']:>8}  {r['note']}")
+                         f"{r['rows_run_share']:>9.2f}{r['cache_hits']:>6}{r['cache_misses']:>8}  {r['note']}")
         else:
-            lines.append(f"{r['model'][:21]:<22}{r['mode']:<26}{'-':>11}{'-':>10}{'':>6}{'':>8}  {r['note']}")
-    cached = [r for r in res["rows"] if r["mode"] == "cache" and "cache_hits" in r]
+            lines.append(f"{r['model'][:21]:<22}{r['mode']:<26}{'-':>11}{'-':>10}{'':>9}{'':>6}{'':>8}  {r['note']}")
+    lines.append("rows run: the share of the candidates' imagined rows the transformer ran (shared prefixes run each "
+                 "distinct (window, action) once under greedy decoding)")
+    base = {r["model"]: r for r in res["rows"] if r["mode"] == NAIVE and "frames_per_second" in r}
+    for r in res["rows"]:
+        if r["mode"] in (SHARED, CACHE) and "frames_per_second" in r and r["model"] in base:
+            lines.append(f"{r['model']}: {r['mode']} / per-candidate recomputation = "
+                         f"{r['frames_per_second'] / base[r['model']]['frames_per_second']:.2f}x")
+    cached = [r for r in res["rows"] if r["mode"] == CACHE and "cache_hits" in r]
     for r in cached:
         if r["cache_hits"] == 0:
             lines.append(f"note: {r['model']}: the cache never hit. Its window holds max_frames={r['max_frames']} frames, "
