@@ -217,3 +217,29 @@ def test_paper_tasks_have_experts():
 
     assert len(PAPER_TASKS) == 6
     assert all(f"{t}-v3" in ENV_POLICY_MAP for t in PAPER_TASKS)
+
+
+def test_action_repeat_equals_repeated_steps():
+    # one step of action_repeat=2 is two simulator steps under the same action: the same state
+    # and frame as two steps of the plain env, the rewards summed, one rendered frame
+    slow = MetaWorldPixelEnv("reach", seed=3, max_steps=4)
+    fast = MetaWorldPixelEnv("reach", seed=3, max_steps=2, action_repeat=2)
+    try:
+        action = torch.tensor([0.5, -0.3, 0.2, 0.0])
+        s, f = slow.reset(), fast.reset()
+        assert torch.equal(s["pixels"], f["pixels"])
+        for _ in range(2):
+            f = fast.step(f.set("action", action))["next"]
+            s1 = slow.step(s.set("action", action))["next"]
+            s2 = slow.step(s1.clone().set("action", action))["next"]
+            assert torch.allclose(f["state"], s2["state"])
+            assert torch.equal(f["pixels"], s2["pixels"])
+            assert torch.allclose(f["reward"], s1["reward"] + s2["reward"])
+            assert bool(f["success"]) == bool(s1["success"] | s2["success"])
+            s = s2
+        assert bool(f["truncated"]) and not bool(s1["truncated"])  # 2 agent steps = 4 simulator steps
+        with pytest.raises(ValueError, match="action_repeat must be positive, got 0"):
+            MetaWorldPixelEnv("reach", action_repeat=0)
+    finally:
+        slow.close()
+        fast.close()

@@ -217,7 +217,13 @@ class MetaWorldPixelEnv(EnvBase):
         image_size: frame height and width in pixels.
         frame_stack: ``K > 1`` gives ``pixels`` ``[K, 3, H, W]`` (the last ``K`` frames,
             oldest first; the reset frame is repeated at the start of an episode).
-        max_steps: steps per episode; the last one is ``truncated``.
+        max_steps: steps per episode (agent steps, each ``action_repeat`` simulator steps);
+            the last one is ``truncated``.
+        action_repeat: simulator steps per env step, all under the same action: the rewards
+            are summed, ``success`` is true if any of them succeeded, and only the last
+            simulator state is rendered (rendering costs about 30x the physics in software
+            GL, so a repeat of 2 nearly doubles the frames per second over
+            ``FrameSkipTransform``, which renders every simulator step).
         camera: a camera of the MetaWorld scene (``corner``, ``corner2``, ``corner3``,
             ``corner4``, ``topview``, ``behindGripper``, ``gripperPOV``).
         flip: ``"vertical"`` (classic MetaWorld frames, upright), ``"rotate180"`` (the true,
@@ -236,6 +242,7 @@ class MetaWorldPixelEnv(EnvBase):
         image_size: int = 64,
         frame_stack: int = 1,
         max_steps: int = 100,
+        action_repeat: int = 1,
         camera: str = "corner",
         flip: Literal["vertical", "rotate180", "none"] = "vertical",
         state: bool = True,
@@ -251,6 +258,8 @@ class MetaWorldPixelEnv(EnvBase):
             raise ValueError(f"frame_stack must be positive, got {frame_stack}")
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be positive, got {max_steps}")
+        if int(action_repeat) < 1:
+            raise ValueError(f"action_repeat must be positive, got {action_repeat}")
         if flip not in _FLIPS:
             raise ValueError(f"flip must be one of {_FLIPS}, got {flip!r}")
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -259,6 +268,7 @@ class MetaWorldPixelEnv(EnvBase):
         self.image_size = int(image_size)
         self.frame_stack = int(frame_stack)
         self.max_steps = int(max_steps)
+        self.action_repeat = int(action_repeat)
         self.camera = camera
         self.flip = flip
         self.include_state = bool(state)
@@ -273,7 +283,7 @@ class MetaWorldPixelEnv(EnvBase):
         env._set_task_called = True
         env._freeze_rand_vec = False
         env.seeded_rand_vec = True
-        env.max_path_length = self.max_steps
+        env.max_path_length = self.max_steps * self.action_repeat
         self._mw = env
         model = env.model
         try:
@@ -383,14 +393,18 @@ class MetaWorldPixelEnv(EnvBase):
                 f"action {np.round(a, 4).tolist()} is outside [-1, 1] (MetaWorld would clip it silently); "
                 "clip it yourself (e.g. action.clamp(-1, 1)) if that is what you want"
             )
-        obs, reward, _, _, info = self._mw.step(np.clip(a, -1.0, 1.0).astype(np.float32))
+        a = np.clip(a, -1.0, 1.0).astype(np.float32)
+        reward, success = 0.0, False
+        for _ in range(self.action_repeat):
+            obs, r, _, _, info = self._mw.step(a)
+            reward += float(r)
+            success = success or bool(info.get("success", 0.0))
         self._obs = obs
         self._steps += 1
         self._frames.append(self._frame())
-        success = bool(info.get("success", 0.0))
         terminated = self.terminate_on_success and success
         truncated = self._steps >= self.max_steps and not terminated
-        return self._out(float(reward), success, terminated, truncated)
+        return self._out(reward, success, terminated, truncated)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -415,7 +429,8 @@ class MetaWorldPixelEnv(EnvBase):
 
     def __repr__(self) -> str:
         return (f"MetaWorldPixelEnv(task={self.task!r}, image_size={self.image_size}, camera={self.camera!r}, "
-                f"flip={self.flip!r}, frame_stack={self.frame_stack}, max_steps={self.max_steps})")
+                f"flip={self.flip!r}, frame_stack={self.frame_stack}, max_steps={self.max_steps}, "
+                f"action_repeat={self.action_repeat})")
 
 
 class MetaWorldExpertPolicy(TensorDictModuleBase):
