@@ -1,0 +1,291 @@
+"""MBPO with the world model: the model learns from the real replay buffer, imagines short
+rollouts from real observations under the actor, and the actor learns from both.
+
+:class:`WorldModelLearner` holds a :class:`~coco_rl.models.CoCoWorldModel`, its losses
+and optimisers, and three samplers over the real storage (TorchRL replay buffers):
+``[B, C - 1 + H]`` ``SliceSampler`` clips for the transformer (``PredictionLoss`` for
+``world_model="baseline"``, ``CoCoLoss`` with the main job's objective for ``"coco"``),
+uniform frames for the tokenizer (``TokenizerLoss``), and slices ending at imagination
+start states. The reward head is trained with MSE on ``symlog(reward)`` (rewards reach
+10 + 10 here) and imagined rewards are ``symexp`` of its prediction.
+
+Imagination (:meth:`WorldModelLearner.imagine`): ``rollouts`` real slices of
+``max(frame_stack, C)`` transitions are drawn; their last ``C`` frames are the world
+model's context (``CoCoWorldModelEnv.context``) and their last ``frame_stack`` frames the
+first observation stack. TorchRL's ``env.rollout`` then runs ``H`` steps of
+``CoCoWorldModelEnv`` under the agent's noisy policy (exploration type ``RANDOM``). The
+policy's stack of imagined frames comes from :class:`~coco_rl.rl.env.HistoryStack` on the
+model env: each step drops the oldest frame and appends the imagined one, so the first
+stacks hold real frames and the later ones imagined frames, and the actor sees in
+imagination what it sees in the real env. Each rollout is written to the imagined
+storage as one episode in the data contract, preceded by the ``frame_stack - 1`` real
+transitions before its start (their frames fill the stacks; the
+:class:`~coco_rl.rl.replay.NStepFrameStack` batches start at the first imagined step),
+and truncated at its last step (the model env never terminates: MetaWorld does not).
+
+Examples:
+    >>> import torch
+    >>> from coco_rl.rl import DrQV2Agent, DrQV2Config, MBPOConfig, WorldModelLearner
+    >>> from coco_rl.rl.replay import EpisodeWriter, make_storage, toy_episode
+    >>> from torchrl.data import Bounded
+    >>> real = make_storage(100)
+    >>> _ = EpisodeWriter(real).add_episodes(toy_episode(8, batch=2, size=64))
+    >>> cfg = MBPOConfig.debug()
+    >>> learner = WorldModelLearner(real, cfg, frame_stack=3, seed=0)
+    >>> sorted(k for k in learner.update_transformer() if k.startswith("loss_"))   # CoCo: zero and mirror terms
+    ['loss_mir', 'loss_ref', 'loss_reward', 'loss_termination', 'loss_zero']
+    >>> sorted(learner.update_tokenizer())
+    ['loss_l1', 'loss_mse', 'loss_tile', 'psnr']
+    >>> agent = DrQV2Agent(Bounded(-1.0, 1.0, (4,)), (3, 64, 64), DrQV2Config.debug(), seed=0)
+    >>> from coco_rl.rl.mbpo import IMAGINED_KEYS
+    >>> imagined = EpisodeWriter(make_storage(100), keys=IMAGINED_KEYS)
+    >>> learner.imagine(agent.policy, imagined)       # rollouts x (frame_stack - 1 + horizon) transitions
+    8
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import ExplorationType, TransformedEnv, set_exploration_type
+
+from ..envs.world_model_env import CoCoWorldModelEnv
+from ..models import CoCoWorldModel, WorldModelConfig
+from ..models.world_model import PRESETS as WM_SIZES
+from ..objectives import TokenizerLoss, make_loss
+from ..training.optim import decay_param_groups
+from .env import PIXELS, STACK, HistoryStack
+from .replay import EpisodeWriter, frame_buffer, slice_buffer
+
+__all__ = ["MBPOConfig", "WorldModelLearner", "IMAGINED_KEYS", "symlog", "symexp"]
+
+WORLD_MODELS = ("baseline", "coco")
+IMAGINED_KEYS = (PIXELS, "action", ("next", PIXELS), ("next", "reward"), ("next", "done"), ("next", "terminated"),
+                 ("next", "truncated"))
+"""What an imagined transition stores: the data contract."""
+_CLIP_KEYS = (PIXELS, "action", ("next", PIXELS), ("next", "reward"), ("next", "terminated"))
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    """``sign(x) * log(1 + |x|)``."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`symlog`.
+
+    Examples:
+        >>> x = torch.tensor([-20.0, -1.0, 0.0, 0.5, 20.0])
+        >>> torch.allclose(symexp(symlog(x)), x)
+        True
+    """
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+@dataclass
+class MBPOConfig:
+    """The world model and its schedule in MBPO (defaults: iVideoGPT's MBPO on MetaWorld)."""
+
+    world_model: str = "coco"
+    """``baseline`` (teacher-forced cross-entropy, ``PredictionLoss``) or ``coco`` (``CoCoLoss``, the main job's objective)."""
+    wm_size: str = "tiny"
+    """World-model size preset (``tiny``, ``small``, ``medium``, ``ivideogpt``)."""
+    context_frames: int = 1
+    """Real frames the world model conditions on."""
+    horizon: int = 10
+    """Imagined steps per rollout; the world model trains on clips of ``context_frames + horizon`` frames."""
+    pretrain_updates: int = 1_000
+    """World-model updates (tokenizer and transformer each) once the seed frames are in."""
+    rollout_every: int = 200
+    """Frames between imagination rounds."""
+    rollouts: int = 32
+    """Imagined rollouts per round, each from a real observation."""
+    transformer_every: int = 10
+    """Frames between transformer updates after the pretraining."""
+    tokenizer_every: int = 40
+    """Frames between tokenizer updates after the pretraining."""
+    wm_batch: int = 16
+    """Clips per transformer update."""
+    tokenizer_batch: int = 64
+    """Frames per tokenizer update."""
+    wm_lr: float = 3e-4
+    """AdamW learning rate of the transformer."""
+    tokenizer_lr: float = 1e-3
+    """AdamW learning rate of the tokenizer."""
+    weight_decay: float = 0.01
+    """Transformer weight decay (not on norms, biases or embeddings)."""
+    imagined_fraction: float = 0.5
+    """Share of each agent batch drawn from imagined transitions (once there are any)."""
+    imagined_capacity: int = 200_000
+    """Imagined transitions kept (the oldest are overwritten)."""
+    temperature: float = 1.0
+    """Sampling temperature of imagination (0: greedy)."""
+    top_k: int = 100
+    """Sample among the ``top_k`` most likely tokens (0: all)."""
+    lambda_zero: float = 1.0
+    """CoCo: weight of the zero-action term."""
+    lambda_mir: float = 0.1
+    """CoCo: weight of the mirror term."""
+    lambda_cyc: float = 0.0
+    """CoCo: weight of the cycle term (0, as the main job: docs/training.md)."""
+    cf_fraction: float = 0.25
+    """CoCo: share of each clip batch that gets the counterfactual branches."""
+
+    def __post_init__(self):
+        if self.world_model not in WORLD_MODELS:
+            raise ValueError(f"world_model={self.world_model!r}: choose one of {WORLD_MODELS}")
+        if self.wm_size not in WM_SIZES:
+            raise ValueError(f"wm_size={self.wm_size!r}: choose one of {WM_SIZES}")
+        for name in ("context_frames", "horizon", "rollout_every", "rollouts", "transformer_every", "tokenizer_every",
+                     "wm_batch", "tokenizer_batch", "imagined_capacity"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.imagined_fraction < 1.0:
+            raise ValueError(f"imagined_fraction must be in [0, 1), got {self.imagined_fraction}")
+        if self.pretrain_updates < 0 or self.temperature < 0 or self.top_k < 0:
+            raise ValueError("pretrain_updates, temperature and top_k must be >= 0")
+
+    @classmethod
+    def paper(cls) -> "MBPOConfig":
+        """iVideoGPT's schedule with the iVideoGPT-sized transformer (a GPU job)."""
+        return cls(wm_size="ivideogpt")
+
+    @classmethod
+    def cpu(cls) -> "MBPOConfig":
+        """The peers' schedule, scaled to 2 CPU cores: the tiny model, fewer pretraining updates."""
+        return cls(pretrain_updates=300, rollouts=16, wm_batch=8, tokenizer_batch=32)
+
+    @classmethod
+    def debug(cls) -> "MBPOConfig":
+        """Seconds: every code path."""
+        return cls(horizon=2, pretrain_updates=2, rollout_every=10, rollouts=2, transformer_every=4, tokenizer_every=8,
+                   wm_batch=2, tokenizer_batch=4, imagined_capacity=1_000, top_k=10)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def loss_options(self) -> dict:
+        if self.world_model == "baseline":
+            return {}
+        return {"lambda_zero": self.lambda_zero, "lambda_mir": self.lambda_mir, "lambda_cyc": self.lambda_cyc,
+                "cf_fraction": self.cf_fraction}
+
+
+def _scalars(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    return {k: v.detach() for k, v in td.items() if torch.is_tensor(v) and v.numel() == 1}
+
+
+class WorldModelLearner:
+    """The MBPO world model: training on the real storage, imagination under a policy.
+
+    Args:
+        storage: the real transitions (written by an :class:`~coco_rl.rl.replay.EpisodeWriter`).
+        config: :class:`MBPOConfig`.
+        frame_stack: frames per policy observation (the agent's).
+        image_size: frame size (the world model's tokenizer is built for it).
+        device: where the world model trains and imagines.
+        seed: seeds the initial weights and imagination's sampling.
+    """
+
+    def __init__(self, storage, config: MBPOConfig | None = None, *, frame_stack: int = 3, image_size: int = 64,
+                 device: torch.device | str | None = None, seed: int | None = None):
+        self.config = cfg = config if config is not None else MBPOConfig()
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.frame_stack = int(frame_stack)
+        wm_cfg = WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
+                                         horizon=cfg.horizon)
+        if wm_cfg.tokenizer.image_size != image_size:
+            raise ValueError(f"the {cfg.wm_size} world model's tokenizer takes {wm_cfg.tokenizer.image_size}px frames, "
+                             f"the env renders {image_size}px: set image_size={wm_cfg.tokenizer.image_size}")
+        with torch.random.fork_rng() if seed is not None else contextlib.nullcontext():
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.model = CoCoWorldModel(wm_cfg, device=self.device)
+        self.loss = make_loss(cfg.world_model, self.model, cfg.horizon, **cfg.loss_options())
+        self.tokenizer_loss = TokenizerLoss(self.model.tokenizer)
+        self.transformer_optim = torch.optim.AdamW(decay_param_groups(self.model.transformer, cfg.weight_decay),
+                                                   lr=cfg.wm_lr, betas=(0.9, 0.95))
+        self.tokenizer_optim = torch.optim.AdamW(self.model.tokenizer.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
+        self.clips = slice_buffer(storage, cfg.wm_batch, cfg.context_frames - 1 + cfg.horizon)
+        self.frames = frame_buffer(storage, cfg.tokenizer_batch)
+        self.start_len = max(self.frame_stack, cfg.context_frames)
+        self.starts = slice_buffer(storage, cfg.rollouts, self.start_len)
+        self.model_env = CoCoWorldModelEnv(self.model, device=self.device, temperature=cfg.temperature,
+                                           top_k=cfg.top_k or None, terminate=False)
+        if seed is not None:
+            self.model_env.set_seed(seed)
+        self.env = TransformedEnv(self.model_env, HistoryStack(self.frame_stack))
+        self.model.eval()
+        self.updates = {"transformer": 0, "tokenizer": 0}
+
+    # ------------------------------------------------------------------ training
+    def update_transformer(self) -> dict[str, torch.Tensor]:
+        """One transformer step on a clip batch; returns the loss entries (detached)."""
+        clip = self.clips.sample().select(*_CLIP_KEYS).to(self.device)
+        clip.set(("next", "reward"), symlog(clip.get(("next", "reward"))))
+        self.model.transformer.train()
+        try:
+            losses = self.loss(clip)
+            total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+            self.transformer_optim.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.transformer.parameters(), 1.0)
+            self.transformer_optim.step()
+        finally:
+            self.model.eval()
+        self.updates["transformer"] += 1
+        return _scalars(losses)
+
+    def update_tokenizer(self) -> dict[str, torch.Tensor]:
+        """One tokenizer step on uniformly drawn real frames; returns the loss entries (detached)."""
+        pixels = self.frames.sample().get(PIXELS).to(self.device)
+        self.model.tokenizer.train()
+        try:
+            out = self.tokenizer_loss(TensorDict({PIXELS: pixels}, batch_size=pixels.shape[:1]))
+            total = sum(v for k, v in out.items() if k.startswith("loss_"))
+            self.tokenizer_optim.zero_grad(set_to_none=True)
+            total.backward()
+            self.tokenizer_optim.step()
+        finally:
+            self.model.eval()
+        self.updates["tokenizer"] += 1
+        return _scalars(out)
+
+    # ------------------------------------------------------------------ imagination
+    @torch.no_grad()
+    def imagine(self, policy, writer: EpisodeWriter) -> int:
+        """``rollouts`` imagined rollouts of ``horizon`` steps under ``policy`` (its noise on),
+        each from a real observation, written to ``writer``; returns the transitions written."""
+        cfg, k = self.config, self.frame_stack
+        start = self.starts.sample()  # [R, start_len]: real transitions ending at the start state
+        frames = start.get(PIXELS).to(self.device)  # frames t - start_len + 1 .. t
+        td = self.model_env.context(frames[:, self.start_len - cfg.context_frames :])
+        td.set(STACK, frames[:, self.start_len - k :].flatten(1, 2))
+        with set_exploration_type(ExplorationType.RANDOM):
+            roll = self.env.rollout(cfg.horizon, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
+        terminated = roll.get(("next", "terminated"))
+        truncated = torch.zeros_like(terminated)
+        truncated[:, -1] = True
+        imagined = TensorDict({
+            PIXELS: roll.get(PIXELS), "action": roll.get("action"),
+            "next": TensorDict({PIXELS: roll.get(("next", PIXELS)), "reward": symexp(roll.get(("next", "reward"))),
+                                "terminated": terminated, "truncated": truncated, "done": terminated | truncated},
+                               batch_size=roll.shape),
+        }, batch_size=roll.shape).to("cpu")
+        prefix = start[:, self.start_len - k : self.start_len - 1].select(*IMAGINED_KEYS).to("cpu")
+        episodes = torch.cat([prefix, imagined], 1) if k > 1 else imagined
+        return writer.add_episodes(episodes)
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {f"model.{k}": v.detach().clone().contiguous() for k, v in self.model.state_dict().items()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.model.load_state_dict({k[len("model."):]: v for k, v in state.items() if k.startswith("model.")})
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"transformer": self.transformer_optim, "tokenizer": self.tokenizer_optim}
