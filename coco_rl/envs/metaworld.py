@@ -127,6 +127,23 @@ def _gl_context_class():
     return GLContext
 
 
+def _context_releaser(ctx):
+    """A function that unbinds ``ctx`` from the calling thread (EGL), or a no-op.
+
+    An EGL context can be current in one thread only: left bound to the thread that built
+    the env, it cannot be made current by another (``EGL_BAD_ACCESS``), which is what
+    happens when a Ray actor builds the env in one thread and steps it in another. So the
+    renderer unbinds its context after every use (one EGL call per frame)."""
+    if not type(ctx).__module__.startswith("mujoco.egl"):
+        return lambda: None
+    from mujoco import egl
+
+    def release():
+        egl.EGL.eglMakeCurrent(egl.EGL_DISPLAY, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_CONTEXT)
+
+    return release
+
+
 class _OffscreenRenderer:
     """The minimum of ``mujoco.Renderer``: one fixed camera into an ``[H, W, 3]`` uint8 buffer
     in OpenGL's row order (bottom row first), with its own GL context."""
@@ -152,6 +169,8 @@ class _OffscreenRenderer:
         self.camera.fixedcamid = camera_id
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._buf = np.empty((height, width, 3), dtype=np.uint8)
+        self._release = _context_releaser(self._ctx)
+        self._release()
 
     def render(self, data) -> np.ndarray:
         """The frame (a view of an internal buffer, bottom row first)."""
@@ -159,9 +178,12 @@ class _OffscreenRenderer:
         if self._con is None:
             raise RuntimeError("render called after close")
         self._ctx.make_current()
-        m.mjv_updateScene(self._model, data, self.option, None, self.camera, m.mjtCatBit.mjCAT_ALL, self.scene)
-        m.mjr_render(self._rect, self.scene, self._con)
-        m.mjr_readPixels(self._buf, None, self._rect, self._con)
+        try:
+            m.mjv_updateScene(self._model, data, self.option, None, self.camera, m.mjtCatBit.mjCAT_ALL, self.scene)
+            m.mjr_render(self._rect, self.scene, self._con)
+            m.mjr_readPixels(self._buf, None, self._rect, self._con)
+        finally:
+            self._release()
         return self._buf
 
     def close(self) -> None:

@@ -8,6 +8,7 @@
 """
 
 from .augment import RandomShift
+from .config import RLConfig, parse_overrides
 from .drqv2 import DrQV2Agent, DrQV2Config, linear_std
 from .mbpo import MBPOConfig, WorldModelLearner
 from .env import HistoryStack, SuccessBonus, make_metaworld_env, metaworld_env_fn
@@ -15,6 +16,9 @@ from .replay import EpisodeWriter, NStepFrameStack, frame_buffer, make_storage, 
 
 __all__ = [
     "RandomShift",
+    "RLConfig",
+    "parse_overrides",
+    "run",
     "DrQV2Agent",
     "DrQV2Config",
     "linear_std",
@@ -31,3 +35,10 @@ __all__ = [
     "slice_buffer",
     "transition_buffer",
 ]
+
+
+def run(cfg):
+    """Train one run (:func:`coco_rl.rl.runner.run`)."""
+    from .runner import run as _run
+
+    return _run(cfg)

@@ -40,7 +40,7 @@ Examples:
     >>> from coco_rl.rl.mbpo import IMAGINED_KEYS
     >>> imagined = EpisodeWriter(make_storage(100), keys=IMAGINED_KEYS)
     >>> learner.imagine(agent.policy, imagined)       # rollouts x (frame_stack - 1 + horizon) transitions
-    8
+    10
 """
 
 from __future__ import annotations
@@ -162,7 +162,7 @@ class MBPOConfig:
     @classmethod
     def debug(cls) -> "MBPOConfig":
         """Seconds: every code path."""
-        return cls(horizon=2, pretrain_updates=2, rollout_every=10, rollouts=2, transformer_every=4, tokenizer_every=8,
+        return cls(horizon=3, pretrain_updates=2, rollout_every=10, rollouts=2, transformer_every=4, tokenizer_every=8,
                    wm_batch=2, tokenizer_batch=4, imagined_capacity=1_000, top_k=10)
 
     def to_dict(self) -> dict:

@@ -103,7 +103,7 @@ class EpisodeWriter:
         self.keys = tuple(keys)
         self.traj_key = traj_key
         self.next_episode = 0
-        self._pending: dict[int, list[TensorDictBase]] = {}
+        self._pending: dict[tuple[int, int], list[TensorDictBase]] = {}
 
     @property
     def storage(self) -> Storage:
@@ -137,23 +137,29 @@ class EpisodeWriter:
 
     def extend(self, batch: TensorDictBase) -> int:
         """Take a collector batch; returns the transitions of the episodes it completed."""
+        if batch.ndim not in (1, 2):
+            raise ValueError(f"collector batches are [T] or [workers, T], got batch_size {tuple(batch.batch_size)}")
+        rows = batch.shape[0] if batch.ndim == 2 else 1
         flat = batch.reshape(-1)  # [workers, T] -> worker-major: each worker's steps stay in time order
         ids = flat.get(self.traj_key).reshape(-1)
         done = flat.get(("next", "done")).reshape(-1)
         n = ids.shape[0]
         if n == 0:
             return 0
+        # trajectory ids are per worker on some backends (Ray): a run is keyed by (row, id)
+        row = torch.arange(rows, device=ids.device).repeat_interleave(n // rows)
         change = torch.ones(n, dtype=torch.bool, device=ids.device)
-        change[1:] = ids[1:] != ids[:-1]
+        change[1:] = (ids[1:] != ids[:-1]) | (row[1:] != row[:-1])
         starts = change.nonzero().squeeze(-1)
         ends = torch.cat([starts[1:], starts.new_tensor([n])])
         # one host sync per batch for the run boundaries (a handful of runs, not per step)
-        runs = zip(starts.tolist(), ends.tolist(), ids[starts].tolist(), done[ends - 1].tolist())
+        runs = zip(starts.tolist(), ends.tolist(), row[starts].tolist(), ids[starts].tolist(), done[ends - 1].tolist())
         written = 0
-        for s, e, tid, finished in runs:
-            self._pending.setdefault(tid, []).append(flat[s:e].select(*self.keys, strict=False))
+        for s, e, r, tid, finished in runs:
+            key = (r, tid)
+            self._pending.setdefault(key, []).append(flat[s:e].select(*self.keys, strict=False))
             if finished:
-                written += self.add_episodes(torch.cat(self._pending.pop(tid), 0))
+                written += self.add_episodes(torch.cat(self._pending.pop(key), 0))
         return written
 
     def state_dict(self) -> dict:
