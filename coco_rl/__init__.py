@@ -41,7 +41,7 @@ _NAMES = {
     "CategoricalCEMPlanner": ".planning",
     "ExhaustivePlanner": ".planning",
 }
-_SUBMODULES = ("actions", "data", "envs", "metrics", "models", "objectives", "planning", "training", "transforms")
+_SUBMODULES = ("actions", "data", "envs", "metrics", "models", "objectives", "planning", "rl", "training", "transforms")
 
 __all__ = [*_NAMES, "actions", "metrics"]
 

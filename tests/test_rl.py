@@ -1,0 +1,266 @@
+"""coco_rl.rl: random shifts, the n-step frame-stacked batches, DrQ-v2 on TD3Loss, the MBPO
+imagined buffer, the recipe end to end (MetaWorld with MUJOCO_GL=egl) and its errors."""
+
+import importlib.util
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.envs import CatFrames
+
+from coco_rl.rl import DrQV2Agent, DrQV2Config, HistoryStack, MBPOConfig, RandomShift, WorldModelLearner, linear_std
+from coco_rl.rl.config import parse_overrides
+from coco_rl.rl.mbpo import IMAGINED_KEYS
+from coco_rl.rl.replay import EpisodeWriter, NStepFrameStack, make_storage, toy_episode, transition_buffer
+
+SPEC = Bounded(-1.0, 1.0, (4,))
+
+
+# ---------------------------------------------------------------- RandomShift
+def test_random_shift_closed_form():
+    x = torch.randint(0, 256, (5, 9, 12, 10), dtype=torch.uint8)
+    pad = 3
+    padded = F.pad(x.float(), (pad, pad, pad, pad), mode="replicate")
+    dx = torch.tensor([0, 6, 3, 1, 5])
+    dy = torch.tensor([6, 0, 3, 2, 4])
+    out = RandomShift.shift(x, dx, dy, pad)
+    assert out.dtype == torch.uint8 and out.shape == x.shape
+    for i in range(5):
+        # a shift by (dx, dy) is the padded image sliced at column dx, row dy
+        assert torch.equal(out[i].float(), padded[i, :, dy[i] : dy[i] + 12, dx[i] : dx[i] + 10])
+    assert torch.equal(RandomShift.shift(x, torch.full((5,), pad), torch.full((5,), pad), pad), x)  # the centre
+
+
+def test_random_shift_transform_draws_from_its_generator():
+    x = torch.rand(4, 2, 6, 8, 8)  # [B, K, C, H, W]: image_dims=4 moves the K frames of a sample together
+    t = RandomShift(pad=2, in_keys=["a", "b"], image_dims=4, seed=7)
+    out = t(TensorDict(a=x, b=x.clone(), batch_size=[4]))
+    gen = torch.Generator().manual_seed(7)
+    draws = []
+    for _ in ("a", "b"):
+        dx = torch.randint(0, 5, (4,), generator=gen)
+        dy = torch.randint(0, 5, (4,), generator=gen)
+        draws.append((dx, dy))
+    for key, (dx, dy) in zip(("a", "b"), draws):
+        want = RandomShift.shift(x.reshape(4, 12, 8, 8), dx, dy, 2).reshape(x.shape)
+        assert torch.equal(out[key], want)
+    assert not torch.equal(out["a"], out["b"])  # every key draws its own shifts
+    with pytest.raises(ValueError, match="pad must be >= 0, got -1"):
+        RandomShift(pad=-1)
+
+
+# ---------------------------------------------------------------- replay
+def test_nstep_frame_stack_closed_form_and_catframes():
+    gamma, k, n = 0.5, 3, 3
+    td = toy_episode(9, batch=2)  # frame i is filled with i, reward i at step i
+    td["next", "terminated"][1, -1] = True
+    td["next", "done"][1, -1] = True
+    out = NStepFrameStack(k, n, gamma)(td[:, 4:9])  # slices of frame_stack - 1 + n_step = 5: t = 6
+    t = 6
+    assert out["pixels_stack"][:, ::3, 0, 0].tolist() == [[4, 5, 6]] * 2
+    assert out["next", "pixels_stack"][:, ::3, 0, 0].tolist() == [[7, 8, 9]] * 2
+    assert out["next", "pixels"][:, 0, 0, 0].tolist() == [9, 9]
+    assert out["next", "reward"].flatten().tolist() == [t + gamma * (t + 1) + gamma**2 * (t + 2)] * 2
+    assert out["steps_to_next_obs"].tolist() == [n, n]
+    assert out["next", "terminated"].flatten().tolist() == [False, True]  # the window's, not t's
+    assert out["next", "done"].flatten().tolist() == [True, True]  # row 0 is truncated at its end
+    # the stacks are CatFrames' (channels, oldest first)
+    cat = CatFrames(N=k, dim=-3, in_keys=["pixels", ("next", "pixels")], out_keys=["s", ("next", "s")])
+    ref = td[:, 4:9].clone()
+    ref.names = [None, "time"]
+    ref = cat(ref)
+    assert torch.equal(ref["s"][:, k - 1], out["pixels_stack"])
+    assert torch.equal(ref["next", "s"][:, -1], out["next", "pixels_stack"])
+
+
+def test_episode_writer_interleaved_workers():
+    # two workers whose trajectory ids coincide (Ray numbers them per worker), episodes of 4 steps
+    # delivered in chunks of 2: every episode must be written whole and contiguous
+    storage = make_storage(100)
+    writer = EpisodeWriter(storage)
+    eps = toy_episode(4, batch=2)
+    eps["pixels"][1] += 100  # tell the workers apart
+    eps.set(("collector", "traj_ids"), torch.zeros(2, 4, dtype=torch.long))
+    assert writer.extend(eps[:, :2]) == 0 and writer.pending == 4
+    assert writer.extend(eps[:, 2:]) == 8 and writer.pending == 0
+    data = storage[:8]
+    assert data["episode"].tolist() == [0] * 4 + [1] * 4
+    assert data["step"].tolist() == [0, 1, 2, 3] * 2
+    assert data["pixels"][:, 0, 0, 0].tolist() == [0, 1, 2, 3, 100, 101, 102, 103]
+    assert ("collector", "traj_ids") not in data.keys(True)
+
+
+def test_history_stack_reset_and_step():
+    hs = HistoryStack(3)
+    frame = torch.full((2, 3, 4, 4), 5.0)
+    out = hs._reset(TensorDict({}, batch_size=[2]), TensorDict(pixels=frame, batch_size=[2]))
+    assert torch.equal(out["pixels_stack"], frame.repeat(1, 3, 1, 1))  # no context: the frame repeated
+    given = torch.arange(9.0).view(1, 9, 1, 1).expand(2, 9, 4, 4)
+    out = hs._reset(TensorDict(pixels_stack=given, batch_size=[2]), TensorDict(pixels=frame, batch_size=[2]))
+    assert torch.equal(out["pixels_stack"], given)  # real context frames fill the stack
+    nxt = hs._step(out, TensorDict(pixels=frame, batch_size=[2]))
+    assert nxt["pixels_stack"][0, :, 0, 0].tolist() == [3, 4, 5, 6, 7, 8, 5, 5, 5]
+
+
+# ---------------------------------------------------------------- DrQ-v2
+def _agent_and_batch(**cfg):
+    agent = DrQV2Agent(SPEC, (3, 16, 16), DrQV2Config(**{**DrQV2Config.debug().to_dict(), **cfg}), seed=0)
+    storage = make_storage(100)
+    EpisodeWriter(storage).add_episodes(toy_episode(10, batch=3, size=16))
+    torch.manual_seed(0)
+    batch = transition_buffer(storage, 16, agent.config.frame_stack, agent.config.n_step, agent.config.gamma).sample()
+    return agent, batch
+
+
+def test_drqv2_soft_update_closed_form():
+    agent, batch = _agent_and_batch(tau=0.05)
+    target_before = agent.loss.target_qvalue_network_params.clone()
+    agent.update(batch)
+    online = agent.loss.qvalue_network_params
+    target = agent.loss.target_qvalue_network_params
+    for key, value in target.items(True, True):
+        want = (1 - 0.05) * target_before[key] + 0.05 * online[key].detach()
+        torch.testing.assert_close(value, want)
+
+
+def test_drqv2_critic_loss_decreases_and_actor_shares_policy():
+    agent, batch = _agent_and_batch(lr=1e-3, shift_pad=0)
+    first = agent.update(batch)["loss_critic"]
+    for _ in range(100):  # a fixed batch and slowly moving targets: regression toward the n-step targets
+        last = agent.update(batch)["loss_critic"]
+    assert last < 0.2 * first
+    # the policy acts with the weights the loss trains (no copy)
+    p = next(agent.actor.parameters())
+    assert any(v.data_ptr() == p.data_ptr() for v in agent.loss.actor_network_params.values(True, True))
+    with pytest.raises(KeyError, match="lacks"):
+        agent.update(batch.exclude("pixels_stack"))
+
+
+def test_noise_schedule_closed_form():
+    cfg = DrQV2Config.debug()  # std 1.0 -> 0.1 over 200 frames
+    agent = DrQV2Agent(SPEC, (3, 16, 16), cfg, seed=0)
+    for frames, std in ((0, 1.0), (100, 0.55), (200, 0.1), (300, 0.1)):
+        agent.set_frames(frames)
+        assert linear_std(frames, 1.0, 0.1, 200) == pytest.approx(std)
+        assert float(agent.exploration.sigma) == pytest.approx(std, abs=1e-5)  # TorchRL's annealing
+        assert agent.loss.policy_noise == pytest.approx(std)  # the target smoothing noise follows it
+    paper = DrQV2Config.paper()
+    assert [linear_std(f, paper.std_init, paper.std_end, paper.std_frames) for f in (0, 50_000, 100_000)] == \
+        pytest.approx([1.0, 0.55, 0.1])
+    with pytest.raises(ValueError, match="frames go forward only"):
+        agent.set_frames(10)
+
+
+# ---------------------------------------------------------------- MBPO
+def test_imagined_buffer_data_contract():
+    real = make_storage(200)
+    eps = toy_episode(8, batch=3, size=64)
+    EpisodeWriter(real).add_episodes(eps)
+    cfg = MBPOConfig.debug()
+    learner = WorldModelLearner(real, cfg, frame_stack=3, seed=0)
+    agent = DrQV2Agent(SPEC, (3, 64, 64), DrQV2Config.debug(), seed=0)
+    imagined = EpisodeWriter(make_storage(200), keys=IMAGINED_KEYS)
+    written = learner.imagine(agent.policy, imagined)
+    length = 3 - 1 + cfg.horizon
+    assert written == cfg.rollouts * length
+    data = imagined.storage[:written].reshape(cfg.rollouts, length)
+    keys = set(data.exclude("index").keys(True, True))
+    assert keys == set(IMAGINED_KEYS) | {"episode", "step"}
+    assert data["pixels"].shape == (cfg.rollouts, length, 3, 64, 64) and data["pixels"].dtype == torch.uint8
+    assert data["next", "pixels"].shape == data["pixels"].shape and data["next", "pixels"].dtype == torch.uint8
+    assert data["action"].shape == (cfg.rollouts, length, 4) and bool((data["action"].abs() <= 1).all())
+    for key in ("reward", "done", "terminated", "truncated"):
+        assert data["next", key].shape == (cfg.rollouts, length, 1)
+    # the prefix is real (frames 0..7 of a toy episode are filled with their index) and the first
+    # imagined step starts from the real frame after it; only the last step is truncated
+    real_start = data["pixels"][:, 2, 0, 0, 0]
+    assert torch.equal(data["pixels"][:, 0, 0, 0, 0], real_start - 2)
+    assert torch.equal(data["next", "pixels"][:, 1, 0, 0, 0], real_start)
+    assert data["next", "truncated"][..., 0].tolist() == [[False] * (length - 1) + [True]] * cfg.rollouts
+    assert not data["next", "terminated"].any()
+    # the agent's batches come out of it as out of the real buffer
+    batch = transition_buffer(imagined.storage, 4, 3, 3, 0.99).sample()
+    assert batch["pixels_stack"].shape == (4, 9, 64, 64)
+
+
+# ---------------------------------------------------------------- configuration errors
+def test_config_errors_name_the_value():
+    with pytest.raises(ValueError, match="algo='ppo': choose drqv2 or mbpo"):
+        parse_overrides(["algo=ppo"])
+    with pytest.raises(ValueError, match="world_model='dreamer'"):
+        parse_overrides(["world_model=dreamer"])
+    with pytest.raises(ValueError, match="backend='slurm'"):
+        parse_overrides(["backend=slurm"])
+    with pytest.raises(ValueError, match="unknown option 'colour'"):
+        parse_overrides(["colour=red"])
+    with pytest.raises(ValueError, match="collect_steps=7 must divide episode_steps=100"):
+        parse_overrides(["collect_steps=7"])
+    with pytest.raises(ValueError, match="horizon=2 < n_step=3"):
+        parse_overrides(["algo=mbpo", "horizon=2"])
+    with pytest.raises(ValueError, match="hidden_dim must be >= 1, got 0"):
+        parse_overrides(["hidden_dim=0"])
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
+def test_ray_backend_without_ray_names_the_extra():
+    from coco_rl.rl.runner import ray_options
+
+    with pytest.raises(ImportError, match=r"coco_rl\[ray\]"):
+        ray_options(parse_overrides(["backend=ray", "workers=2"]))
+
+
+# ---------------------------------------------------------------- the recipe (MetaWorld)
+def _metaworld_or_skip():
+    pytest.importorskip("metaworld")
+    from coco_rl.envs import MetaWorldPixelEnv
+
+    try:
+        env = MetaWorldPixelEnv("reach", seed=0, max_steps=2)
+        env.reset()
+        env.close()
+    except RuntimeError as e:  # no usable OpenGL backend on this machine
+        pytest.skip(f"MuJoCo offscreen rendering unavailable: {e}")
+
+
+def test_unknown_task_names_it():
+    _metaworld_or_skip()
+    from coco_rl.rl.runner import check_task
+
+    assert check_task("reach-v3") == "reach"
+    with pytest.raises(ValueError, match="task='make-coffee' is not a MetaWorld v3 task"):
+        check_task("make-coffee")
+
+
+@pytest.mark.parametrize("algo", ["drqv2", "mbpo"])
+def test_recipe_debug_end_to_end(tmp_path, algo):
+    _metaworld_or_skip()
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+    from mbpo_metaworld import main
+
+    out = tmp_path / algo
+    args = ["preset=debug", f"algo={algo}", f"out={out}", "progress=false", "task=reach"]
+    result = main(args + ["total_frames=40"])
+    assert result["frames"] == 40 and [h["frames"] for h in result["history"]] == [0, 40]
+    for name in ("metrics.json", "success.png", "state/state.json", "state/agent.safetensors", "state/real/buffer.json"):
+        assert (out / name).is_file(), name
+    assert (out / "logs" / "scalars" / "eval" / "success_rate.csv").is_file()
+    assert result["agent_updates"] > 0
+    if algo == "mbpo":
+        assert result["world_model_updates"]["transformer"] > 0 and result["imagined_transitions"] > 0
+    # a second session continues the first: the real buffer and the counters come back
+    with pytest.raises(FileExistsError, match="resume=true"):
+        main(args + ["total_frames=60"])
+    more = main(args + ["total_frames=60", "resume=true"])
+    assert more["frames"] == 60 and more["resumes"] == 1 and more["agent_updates"] > result["agent_updates"]
+    assert [h["frames"] for h in more["history"]] == [0, 40, 60]
+    state = json.loads((out / "state" / "state.json").read_text())
+    assert json.loads((out / "state" / "real" / "buffer.json").read_text())["n"] == 30  # 60 frames / repeat 2
+    assert state["frames"] == 60
+    with pytest.raises(ValueError, match=r"agent.hidden_dim=32 there, 64 here"):
+        main(args + ["total_frames=80", "resume=true", "hidden_dim=64"])
