@@ -1,0 +1,261 @@
+"""DrQ-v2 against MBPO with the baseline and the CoCo world model on MetaWorld (issue 13), and
+the collectors' environment throughput with 1, 2 and 4 workers.
+
+    python benchmarks/mbpo.py                                   # CPU scale: 2 tasks x 3 seeds x 3 methods
+    python benchmarks/mbpo.py --report                          # the table and curves of what has run
+    python benchmarks/mbpo.py --throughput --workers 1 2 4      # env steps/s per worker count
+    python benchmarks/mbpo.py --preset paper --tasks button-press-topdown-wall coffee-push door-lock hammer \\
+        handle-pull-side plate-slide --seeds 0 1 2 3 4 --frames 100000 --set demos=5 device=cuda   # full protocol
+
+Every run is ``recipes/mbpo_metaworld.py`` in its own process (``--threads`` torch threads),
+one at a time, under ``<out>/<task>/<method>/seed<seed>``. Resumable: a run whose
+``metrics.json`` reached ``--frames`` is skipped, one with a saved ``state/`` continues
+(``resume=true``), others start. The methods: ``drqv2`` (model-free), ``mbpo-baseline``
+(MBPO, the world model trained with the plain cross-entropy), ``mbpo-coco`` (MBPO, CoCo's
+objective). Success rates (success at any step of an evaluation episode) are read at the
+``--at`` frame counts (multiples of ``eval_every``; the last evaluation at or before) and
+reported as the mean over seeds with its 95% t-interval; MBPO-CoCo against MBPO-baseline
+and against DrQ-v2 also as paired differences (same seed: same env starts and
+initialisation). Writes ``<out>/summary.json``, ``<out>/summary.md`` and ``<out>/curves.png``.
+
+``--throughput`` times TorchRL ``Collector``s with ``num_collectors`` = 1, 2, 4 (processes
+on this machine; uniform random actions unless ``--with-policy``, which acts with the
+DrQ-v2 policy of the preset) for ``--steps`` agent steps after a warm-up batch and
+reports agent steps and simulator frames per second; ``<out>/throughput.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = {"drqv2": ["algo=drqv2"], "mbpo-baseline": ["algo=mbpo", "world_model=baseline"],
+           "mbpo-coco": ["algo=mbpo", "world_model=coco"]}
+CPU_TASKS = ("button-press-topdown-wall", "plate-slide")
+
+
+def run_dir(out: Path, task: str, method: str, seed: int) -> Path:
+    return out / task / method / f"seed{seed}"
+
+
+def _status(path: Path, frames: int) -> str:
+    metrics = path / "metrics.json"
+    if metrics.is_file() and json.loads(metrics.read_text())["frames"] >= frames:
+        return "done"
+    return "resume" if (path / "state" / "state.json").is_file() else "new"
+
+
+def run_all(args) -> None:
+    out = Path(args.out)
+    jobs = [(t, m, s) for t in args.tasks for m in args.methods for s in args.seeds]
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
+    env.setdefault("MUJOCO_GL", "egl")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    for i, (task, method, seed) in enumerate(jobs):
+        path = run_dir(out, task, method, seed)
+        status = _status(path, args.frames)
+        print(f"[{i + 1}/{len(jobs)}] {task} {method} seed {seed}: {status}", flush=True)
+        if status == "done":
+            continue
+        cmd = [sys.executable, str(ROOT / "recipes" / "mbpo_metaworld.py"), f"preset={args.preset}", f"task={task}",
+               *METHODS[method], f"seed={seed}", f"total_frames={args.frames}", f"out={path}",
+               f"progress={str(not args.quiet).lower()}", *args.set]
+        if status == "resume":
+            cmd.append("resume=true")
+        start = time.perf_counter()
+        rc = subprocess.run(cmd, env=env).returncode
+        print(f"    exit {rc} after {time.perf_counter() - start:.0f} s", flush=True)
+        if rc != 0 and not args.keep_going:
+            raise SystemExit(f"run {path} failed (exit {rc}); rerun to resume it, or --keep-going")
+
+
+def _at(history: list[dict], frames: int) -> float | None:
+    rows = [h for h in history if h["frames"] <= frames]
+    return rows[-1]["success_rate"] if rows else None
+
+
+def _interval(values: list[float]) -> dict:
+    from coco_rl.evaluation.stats import t_quantile_975
+
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return {"mean": mean, "low": float("nan"), "high": float("nan"), "n": n}
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    half = t_quantile_975(n - 1) * sd / math.sqrt(n)
+    return {"mean": mean, "low": mean - half, "high": mean + half, "n": n}
+
+
+def report(args) -> dict:
+    from coco_rl.evaluation.stats import format_difference, paired_difference
+
+    out = Path(args.out)
+    at = args.at or [args.frames]
+    table, curves, paired = {}, {}, {}
+    for task in args.tasks:
+        for method in args.methods:
+            histories = {}
+            for seed in args.seeds:
+                path = run_dir(out, task, method, seed) / "metrics.json"
+                if path.is_file():
+                    histories[seed] = json.loads(path.read_text())["history"]
+            if not histories:
+                continue
+            curves[(task, method)] = histories
+            for frames in at:
+                values = {s: v for s, h in histories.items() if (v := _at(h, frames)) is not None and h[-1]["frames"] >= frames}
+                if values:
+                    table[(task, method, frames)] = {**_interval(list(values.values())), "per_seed": values}
+        for a, b in (("mbpo-coco", "mbpo-baseline"), ("mbpo-coco", "drqv2"), ("mbpo-baseline", "drqv2")):
+            for frames in at:
+                x, y = table.get((task, a, frames)), table.get((task, b, frames))
+                if x and y:
+                    seeds = sorted(set(x["per_seed"]) & set(y["per_seed"]))
+                    if len(seeds) >= 2:
+                        paired[(task, a, b, frames)] = paired_difference([x["per_seed"][s] for s in seeds],
+                                                                         [y["per_seed"][s] for s in seeds])
+    lines = ["| task | method | " + " | ".join(f"success @ {f:,} frames" for f in at) + " |",
+             "|---|---|" + "---|" * len(at)]
+    for task in args.tasks:
+        for method in args.methods:
+            cells = []
+            for frames in at:
+                r = table.get((task, method, frames))
+                cells.append("" if r is None else f"{r['mean']:.2f} [{r['low']:.2f}, {r['high']:.2f}] (n={r['n']})")
+            if any(cells):
+                lines.append(f"| {task} | {method} | " + " | ".join(cells) + " |")
+    if paired:
+        lines += ["", "| task | paired difference | frames | mean [95% CI] |", "|---|---|---|---|"]
+        for (task, a, b, frames), r in paired.items():
+            lines.append(f"| {task} | {a} - {b} | {frames:,} | {format_difference(r)} |")
+    text = "\n".join(lines)
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.md").write_text(text + "\n")
+    summary = {"table": [{"task": t, "method": m, "frames": f, **r} for (t, m, f), r in table.items()],
+               "paired": [{"task": t, "a": a, "b": b, "frames": f, **r} for (t, a, b, f), r in paired.items()]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    if curves:
+        _plot(curves, args.tasks, args.methods, out / "curves.png")
+    return summary
+
+
+def _plot(curves: dict, tasks, methods, path: Path) -> None:
+    from coco_rl.viz import _pyplot
+
+    plt = _pyplot()
+    shown = [t for t in tasks if any((t, m) in curves for m in methods)]
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.5 * len(shown), 3.2), squeeze=False)
+    for ax, task in zip(axes[0], shown):
+        for method in methods:
+            histories = curves.get((task, method))
+            if not histories:
+                continue
+            grid = sorted({h["frames"] for hist in histories.values() for h in hist})
+            stats = [_interval([v for hist in histories.values() if hist[-1]["frames"] >= f
+                                and (v := _at(hist, f)) is not None] or [float("nan")]) for f in grid]
+            mean = [s["mean"] for s in stats]
+            ax.plot(grid, mean, label=method)
+            if all(s["n"] >= 2 for s in stats):
+                ax.fill_between(grid, [s["low"] for s in stats], [s["high"] for s in stats], alpha=0.2)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("frames")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"curves: {path}")
+
+
+def throughput(args) -> dict:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    from coco_rl.rl.config import parse_overrides
+    from coco_rl.rl.env import metaworld_env_fn
+
+    torch.set_num_threads(args.threads)
+    cfg = parse_overrides([f"preset={args.preset}", f"task={args.tasks[0]}", *args.set])
+    env_fn = metaworld_env_fn(cfg.task, action_repeat=cfg.action_repeat, episode_steps=cfg.episode_steps,
+                              frame_stack=cfg.agent.frame_stack, image_size=cfg.image_size)
+    policy = None
+    if args.with_policy:
+        from coco_rl.rl import DrQV2Agent
+
+        probe = env_fn()
+        policy = DrQV2Agent(probe.action_spec, (3, cfg.image_size, cfg.image_size), cfg.agent).policy
+        probe.close()
+    rows = []
+    for w in args.workers:
+        fpb = w * cfg.collect_steps
+        total = math.ceil(args.steps / fpb) * fpb + fpb  # the first batch is the warm-up
+        kwargs = dict(frames_per_batch=fpb, total_frames=total, auto_register_policy_transforms=False)
+        if w > 1:
+            kwargs.update(num_collectors=w, sync=True)
+            if policy is not None:  # as the recipe syncs its policy; a random policy has no weights
+                kwargs["weight_sync_schemes"] = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+        t0 = time.perf_counter()
+        collector = Collector(env_fn, policy, **kwargs)
+        steps, start = 0, None
+        for i, batch in enumerate(collector):
+            if i == 0:
+                start = time.perf_counter()  # envs built and warm
+                setup = start - t0
+                continue
+            steps += batch.numel()
+        seconds = time.perf_counter() - start
+        collector.shutdown()
+        row = {"workers": w, "agent_steps": steps, "seconds": seconds, "steps_per_second": steps / seconds,
+               "frames_per_second": steps * cfg.action_repeat / seconds, "setup_seconds": setup}
+        rows.append(row)
+        print(f"workers {w}: {row['steps_per_second']:.1f} agent steps/s = {row['frames_per_second']:.1f} frames/s "
+              f"({steps} steps in {seconds:.1f} s; setup {setup:.1f} s)", flush=True)
+    result = {"task": cfg.task, "policy": "DrQ-v2" if args.with_policy else "uniform random", "threads": args.threads,
+              "cpu_count": os.cpu_count(), "collect_steps": cfg.collect_steps, "rows": rows}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "throughput.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tasks", nargs="+", default=list(CPU_TASKS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--preset", default="cpu", choices=["debug", "cpu", "paper"])
+    p.add_argument("--frames", type=int, default=30_000, help="environment frames per run")
+    p.add_argument("--at", nargs="+", type=int, default=[10_000, 20_000, 30_000],
+                   help="frame counts of the table (multiples of eval_every)")
+    p.add_argument("--set", nargs="*", default=[], help="more key=value options of every run")
+    p.add_argument("--threads", type=int, default=2, help="torch threads per run")
+    p.add_argument("--out", default="outputs/bench_mbpo")
+    p.add_argument("--report", action="store_true", help="only the table and curves of what has run")
+    p.add_argument("--throughput", action="store_true", help="only the collector throughput")
+    p.add_argument("--workers", nargs="+", type=int, default=[1, 2, 4])
+    p.add_argument("--steps", type=int, default=400, help="--throughput: agent steps timed per worker count")
+    p.add_argument("--with-policy", action="store_true", help="--throughput: act with the DrQ-v2 policy")
+    p.add_argument("--keep-going", action="store_true", help="go on after a failed run")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+    if args.throughput:
+        return throughput(args)
+    if not args.report:
+        run_all(args)
+    return report(args)
+
+
+if __name__ == "__main__":
+    main()
