@@ -264,3 +264,18 @@ def test_recipe_debug_end_to_end(tmp_path, algo):
     assert state["frames"] == 60
     with pytest.raises(ValueError, match=r"agent.hidden_dim=32 there, 64 here"):
         main(args + ["total_frames=80", "resume=true", "hidden_dim=64"])
+
+
+def test_world_model_init_from_a_checkpoint(tmp_path):
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
+
+    real = make_storage(50)
+    EpisodeWriter(real).add_episodes(toy_episode(8, batch=1, size=64))
+    cfg = MBPOConfig.debug()
+    trained = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=cfg.horizon))
+    path = save_checkpoint(trained, tmp_path / "ckpt")
+    learner = WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path)}), seed=1)
+    for key, value in trained.state_dict().items():
+        assert torch.equal(learner.model.state_dict()[key], value)
+    with pytest.raises(ValueError, match="differs from this run's"):
+        WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path), "horizon": 4}))

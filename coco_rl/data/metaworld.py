@@ -127,6 +127,7 @@ def collect_metaworld(
     camera: str = "corner",
     progress: bool = True,
     overwrite: bool = False,
+    action_repeat: int = 1,
 ) -> Path:
     """Collect noisy-expert MetaWorld episodes into a trajectory dataset at ``root``.
 
@@ -139,6 +140,8 @@ def collect_metaworld(
         seed: base seed (see :func:`episode_seed`).
         image_size: frame size (square).
         max_steps: steps per episode.
+        action_repeat: simulator steps per recorded step (the RL recipes use 2: a world model
+            for ``recipes/mbpo_metaworld.py wm_init=`` must see the same steps).
         camera: MetaWorld camera (frames upright, see :class:`~coco_rl.envs.metaworld.MetaWorldPixelEnv`).
         progress: tqdm progress bar and a summary line at the end.
         overwrite: replace an existing dataset.
@@ -173,7 +176,8 @@ def collect_metaworld(
     bar = tqdm(total=len(tasks) * sum(counts.values()), desc="metaworld episodes", unit="ep", disable=not progress)
     start = time.perf_counter()
     for k, task in enumerate(tasks):
-        env = MetaWorldPixelEnv(task, image_size=image_size, max_steps=max_steps, camera=camera)
+        env = MetaWorldPixelEnv(task, image_size=image_size, max_steps=max_steps, camera=camera,
+                                action_repeat=action_repeat)
         policy = MetaWorldExpertPolicy(task, noise=noise)
         policies[env.task] = type(policy.expert).__name__
         try:
@@ -204,6 +208,7 @@ def collect_metaworld(
         "seed": seed,
         "image_size": image_size,
         "max_steps": max_steps,
+        "action_repeat": action_repeat,
         "camera": camera,
         "flip": "vertical",
         "render": {"shadows": False, "multisample": 0, "reflections": False,
@@ -243,13 +248,14 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--max-steps", type=int, default=100)
     parser.add_argument("--camera", default="corner")
+    parser.add_argument("--action-repeat", type=int, default=1, help="simulator steps per recorded step")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     return collect_metaworld(
         args.root, args.tasks, args.episodes, args.test_episodes, args.noise, args.seed,
         image_size=args.image_size, max_steps=args.max_steps, camera=args.camera,
-        overwrite=args.overwrite, progress=not args.quiet,
+        overwrite=args.overwrite, progress=not args.quiet, action_repeat=args.action_repeat,
     )
 
 

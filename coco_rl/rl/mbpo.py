@@ -54,7 +54,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ExplorationType, TransformedEnv, set_exploration_type
 
 from ..envs.world_model_env import CoCoWorldModelEnv
-from ..models import CoCoWorldModel, WorldModelConfig
+from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint
 from ..models.world_model import PRESETS as WM_SIZES
 from ..objectives import TokenizerLoss, make_loss
 from ..training.optim import decay_param_groups
@@ -94,6 +94,9 @@ class MBPOConfig:
     """``baseline`` (teacher-forced cross-entropy, ``PredictionLoss``) or ``coco`` (``CoCoLoss``, the main job's objective)."""
     wm_size: str = "tiny"
     """World-model size preset (``tiny``, ``small``, ``medium``, ``ivideogpt``)."""
+    wm_init: str = ""
+    """A world-model checkpoint to start from (e.g. trained with ``torchrun recipes/train_worldmodel.py`` on
+    MetaWorld demonstrations; its config must be this one's: size, ``metaworld`` actions, context, horizon)."""
     context_frames: int = 1
     """Real frames the world model conditions on."""
     horizon: int = 10
@@ -205,6 +208,12 @@ class WorldModelLearner:
             if seed is not None:
                 torch.manual_seed(seed)
             self.model = CoCoWorldModel(wm_cfg, device=self.device)
+        if cfg.wm_init:
+            init = load_checkpoint(cfg.wm_init, device=self.device)
+            if init.config != self.model.config:
+                raise ValueError(f"wm_init={cfg.wm_init}: its world-model config {init.config} differs from this run's "
+                                 f"{self.model.config} (wm_size, context_frames, horizon and the metaworld actions must match)")
+            self.model.load_state_dict(init.state_dict())
         self.loss = make_loss(cfg.world_model, self.model, cfg.horizon, **cfg.loss_options())
         self.tokenizer_loss = TokenizerLoss(self.model.tokenizer)
         self.transformer_optim = torch.optim.AdamW(decay_param_groups(self.model.transformer, cfg.weight_decay),
