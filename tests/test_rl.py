@@ -279,3 +279,17 @@ def test_world_model_init_from_a_checkpoint(tmp_path):
         assert torch.equal(learner.model.state_dict()[key], value)
     with pytest.raises(ValueError, match="differs from this run's"):
         WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path), "horizon": 4}))
+
+
+def test_imagined_reward_clamped_to_the_trained_range():
+    real = make_storage(50)
+    EpisodeWriter(real).add_episodes(toy_episode(8, batch=1, size=64))  # rewards 0..7
+    learner = WorldModelLearner(real, MBPOConfig.debug(), seed=0)
+    big = torch.tensor([[-3.0], [0.5], [30.0]])
+    assert torch.equal(learner.imagined_reward(big), torch.sign(big) * torch.expm1(big.abs()))  # nothing seen yet
+    for _ in range(3):
+        learner.update_transformer()
+    low, high = learner.reward_range.tolist()
+    assert 0.0 <= low and high <= torch.log1p(torch.tensor(7.0)).item() + 1e-6
+    out = learner.imagined_reward(big)
+    assert out.min() >= torch.expm1(torch.tensor(low)) - 1e-6 and out.max() <= torch.expm1(torch.tensor(high)) + 1e-5

@@ -6,8 +6,8 @@ and optimisers, and three samplers over the real storage (TorchRL replay buffers
 ``[B, C - 1 + H]`` ``SliceSampler`` clips for the transformer (``PredictionLoss`` for
 ``world_model="baseline"``, ``CoCoLoss`` with the main job's objective for ``"coco"``),
 uniform frames for the tokenizer (``TokenizerLoss``), and slices ending at imagination
-start states. The reward head is trained with MSE on ``symlog(reward)`` (rewards reach
-10 + 10 here) and imagined rewards are ``symexp`` of its prediction.
+start states. The reward head is trained with MSE on ``symlog(reward)`` (an agent step's
+reward reaches 2 x 10 + 10 here: two simulator steps and the success bonus) and imagined rewards are ``symexp`` of its prediction.
 
 Imagination (:meth:`WorldModelLearner.imagine`): ``rollouts`` real slices of
 ``max(frame_stack, C)`` transitions are drawn; their last ``C`` frames are the world
@@ -220,7 +220,7 @@ class WorldModelLearner:
                                                    lr=cfg.wm_lr, betas=(0.9, 0.95))
         self.tokenizer_optim = torch.optim.AdamW(self.model.tokenizer.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
         self.clips = slice_buffer(storage, cfg.wm_batch, cfg.context_frames - 1 + cfg.horizon)
-        self.frames = frame_buffer(storage, cfg.tokenizer_batch)
+        self.frame_samples = frame_buffer(storage, cfg.tokenizer_batch)
         self.start_len = max(self.frame_stack, cfg.context_frames)
         self.starts = slice_buffer(storage, cfg.rollouts, self.start_len)
         self.model_env = CoCoWorldModelEnv(self.model, device=self.device, temperature=cfg.temperature,
@@ -230,12 +230,18 @@ class WorldModelLearner:
         self.env = TransformedEnv(self.model_env, HistoryStack(self.frame_stack))
         self.model.eval()
         self.updates = {"transformer": 0, "tokenizer": 0}
+        # the range of symlog rewards seen in training clips: imagined rewards are clamped to it,
+        # so an untrained reward head cannot hand the critic symexp of a large prediction
+        self.reward_range = torch.tensor([float("inf"), float("-inf")], device=self.device)
 
     # ------------------------------------------------------------------ training
     def update_transformer(self) -> dict[str, torch.Tensor]:
         """One transformer step on a clip batch; returns the loss entries (detached)."""
         clip = self.clips.sample().select(*_CLIP_KEYS).to(self.device)
-        clip.set(("next", "reward"), symlog(clip.get(("next", "reward"))))
+        target = symlog(clip.get(("next", "reward")))
+        clip.set(("next", "reward"), target)
+        self.reward_range = torch.stack([torch.minimum(self.reward_range[0], target.min()),
+                                         torch.maximum(self.reward_range[1], target.max())])
         self.model.transformer.train()
         try:
             losses = self.loss(clip)
@@ -251,7 +257,7 @@ class WorldModelLearner:
 
     def update_tokenizer(self) -> dict[str, torch.Tensor]:
         """One tokenizer step on uniformly drawn real frames; returns the loss entries (detached)."""
-        pixels = self.frames.sample().get(PIXELS).to(self.device)
+        pixels = self.frame_samples.sample().get(PIXELS).to(self.device)
         self.model.tokenizer.train()
         try:
             out = self.tokenizer_loss(TensorDict({PIXELS: pixels}, batch_size=pixels.shape[:1]))
@@ -281,7 +287,7 @@ class WorldModelLearner:
         truncated[:, -1] = True
         imagined = TensorDict({
             PIXELS: roll.get(PIXELS), "action": roll.get("action"),
-            "next": TensorDict({PIXELS: roll.get(("next", PIXELS)), "reward": symexp(roll.get(("next", "reward"))),
+            "next": TensorDict({PIXELS: roll.get(("next", PIXELS)), "reward": self.imagined_reward(roll.get(("next", "reward"))),
                                 "terminated": terminated, "truncated": truncated, "done": terminated | truncated},
                                batch_size=roll.shape),
         }, batch_size=roll.shape).to("cpu")
@@ -289,12 +295,23 @@ class WorldModelLearner:
         episodes = torch.cat([prefix, imagined], 1) if k > 1 else imagined
         return writer.add_episodes(episodes)
 
+    def imagined_reward(self, predicted: torch.Tensor) -> torch.Tensor:
+        """``symexp`` of the reward head's symlog prediction, clamped to the symlog range of
+        the rewards the head was trained on (unclamped before any training)."""
+        if bool(torch.isfinite(self.reward_range).all()):  # once per imagination round
+            predicted = predicted.clamp(self.reward_range[0], self.reward_range[1])
+        return symexp(predicted)
+
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, torch.Tensor]:
-        return {f"model.{k}": v.detach().clone().contiguous() for k, v in self.model.state_dict().items()}
+        out = {f"model.{k}": v.detach().clone().contiguous() for k, v in self.model.state_dict().items()}
+        out["reward_range"] = self.reward_range.clone()
+        return out
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         self.model.load_state_dict({k[len("model."):]: v for k, v in state.items() if k.startswith("model.")})
+        if "reward_range" in state:
+            self.reward_range = state["reward_range"].to(self.device)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"transformer": self.transformer_optim, "tokenizer": self.tokenizer_optim}
