@@ -7,7 +7,9 @@ and optimisers, and three samplers over the real storage (TorchRL replay buffers
 ``world_model="baseline"``, ``CoCoLoss`` with the main job's objective for ``"coco"``),
 uniform frames for the tokenizer (``TokenizerLoss``), and slices ending at imagination
 start states. The reward head is trained with MSE on ``symlog(reward)`` (an agent step's
-reward reaches 2 x 10 + 10 here: two simulator steps and the success bonus) and imagined rewards are ``symexp`` of its prediction.
+reward reaches 2 x 10 + 10 here: two simulator steps and the success bonus); imagined
+rewards are ``symexp`` of its prediction, clamped to the symlog range of the rewards it
+was trained on.
 
 Imagination (:meth:`WorldModelLearner.imagine`): ``rollouts`` real slices of
 ``max(frame_stack, C)`` transitions are drawn; their last ``C`` frames are the world
