@@ -192,6 +192,12 @@ class NStepFrameStack(Transform):
         n_step: steps of the return.
         gamma: discount.
         in_key, out_key: the single frame and the stack.
+
+    Examples:
+        >>> from coco_rl.rl.replay import NStepFrameStack, toy_episode
+        >>> out = NStepFrameStack(frame_stack=2, n_step=2, gamma=0.5)(toy_episode(6, batch=1)[:, 2:5])  # t = 3
+        >>> out["pixels_stack"][0, ::3, 0, 0].tolist(), out["next", "reward"].item(), out["next", "pixels"][0, 0, 0, 0].item()
+        ([2, 3], 5.0, 5)
     """
 
     def __init__(self, frame_stack: int = 3, n_step: int = 3, gamma: float = 0.99,

@@ -116,7 +116,13 @@ def collect_demos(env, task: str, episodes: int, seed: int, noise: float, steps:
 
 
 def format_history(history: list[dict]) -> str:
-    """The evaluation table: one row per evaluation."""
+    """The evaluation table: one row per evaluation.
+
+    Examples:
+        >>> print(format_history([{"frames": 2000, "success_rate": 0.5, "final_success_rate": 0.4, "return": 812.3}]))
+           frames  success  final    return
+             2000    0.500  0.400     812.3
+    """
     lines = [f"{'frames':>9} {'success':>8} {'final':>6} {'return':>9}"]
     for h in history:
         lines.append(f"{h['frames']:>9} {h['success_rate']:>8.3f} {h['final_success_rate']:>6.3f} {h['return']:>9.1f}")
