@@ -82,15 +82,9 @@ def _at(history: list[dict], frames: int) -> float | None:
 
 
 def _interval(values: list[float]) -> dict:
-    from coco_rl.evaluation.stats import t_quantile_975
+    from coco_rl.evaluation.stats import mean_interval
 
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return {"mean": mean, "low": float("nan"), "high": float("nan"), "n": n}
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    half = t_quantile_975(n - 1) * sd / math.sqrt(n)
-    return {"mean": mean, "low": mean - half, "high": mean + half, "n": n}
+    return mean_interval(values)
 
 
 def report(args) -> dict:
@@ -128,7 +122,12 @@ def report(args) -> dict:
             cells = []
             for frames in at:
                 r = table.get((task, method, frames))
-                cells.append("" if r is None else f"{r['mean']:.2f} [{r['low']:.2f}, {r['high']:.2f}] (n={r['n']})")
+                if r is None:
+                    cells.append("")
+                elif r["low"] is None:  # one seed: no interval
+                    cells.append(f"{r['mean']:.2f} (n=1)")
+                else:
+                    cells.append(f"{r['mean']:.2f} [{r['low']:.2f}, {r['high']:.2f}] (n={r['n']})")
             if any(cells):
                 lines.append(f"| {task} | {method} | " + " | ".join(cells) + " |")
     if paired:
