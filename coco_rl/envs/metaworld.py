@@ -127,6 +127,23 @@ def _gl_context_class():
     return GLContext
 
 
+def _context_releaser(ctx):
+    """A function that unbinds ``ctx`` from the calling thread (EGL), or a no-op.
+
+    An EGL context can be current in one thread only: left bound to the thread that built
+    the env, it cannot be made current by another (``EGL_BAD_ACCESS``), which is what
+    happens when a Ray actor builds the env in one thread and steps it in another. So the
+    renderer unbinds its context after every use (one EGL call per frame)."""
+    if not type(ctx).__module__.startswith("mujoco.egl"):
+        return lambda: None
+    from mujoco import egl
+
+    def release():
+        egl.EGL.eglMakeCurrent(egl.EGL_DISPLAY, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_CONTEXT)
+
+    return release
+
+
 class _OffscreenRenderer:
     """The minimum of ``mujoco.Renderer``: one fixed camera into an ``[H, W, 3]`` uint8 buffer
     in OpenGL's row order (bottom row first), with its own GL context."""
@@ -152,6 +169,8 @@ class _OffscreenRenderer:
         self.camera.fixedcamid = camera_id
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._buf = np.empty((height, width, 3), dtype=np.uint8)
+        self._release = _context_releaser(self._ctx)
+        self._release()
 
     def render(self, data) -> np.ndarray:
         """The frame (a view of an internal buffer, bottom row first)."""
@@ -159,9 +178,12 @@ class _OffscreenRenderer:
         if self._con is None:
             raise RuntimeError("render called after close")
         self._ctx.make_current()
-        m.mjv_updateScene(self._model, data, self.option, None, self.camera, m.mjtCatBit.mjCAT_ALL, self.scene)
-        m.mjr_render(self._rect, self.scene, self._con)
-        m.mjr_readPixels(self._buf, None, self._rect, self._con)
+        try:
+            m.mjv_updateScene(self._model, data, self.option, None, self.camera, m.mjtCatBit.mjCAT_ALL, self.scene)
+            m.mjr_render(self._rect, self.scene, self._con)
+            m.mjr_readPixels(self._buf, None, self._rect, self._con)
+        finally:
+            self._release()
         return self._buf
 
     def close(self) -> None:
@@ -217,7 +239,13 @@ class MetaWorldPixelEnv(EnvBase):
         image_size: frame height and width in pixels.
         frame_stack: ``K > 1`` gives ``pixels`` ``[K, 3, H, W]`` (the last ``K`` frames,
             oldest first; the reset frame is repeated at the start of an episode).
-        max_steps: steps per episode; the last one is ``truncated``.
+        max_steps: steps per episode (agent steps, each ``action_repeat`` simulator steps);
+            the last one is ``truncated``.
+        action_repeat: simulator steps per env step, all under the same action: the rewards
+            are summed, ``success`` is true if any of them succeeded, and only the last
+            simulator state is rendered (rendering costs about 30x the physics in software
+            GL, so a repeat of 2 nearly doubles the frames per second over
+            ``FrameSkipTransform``, which renders every simulator step).
         camera: a camera of the MetaWorld scene (``corner``, ``corner2``, ``corner3``,
             ``corner4``, ``topview``, ``behindGripper``, ``gripperPOV``).
         flip: ``"vertical"`` (classic MetaWorld frames, upright), ``"rotate180"`` (the true,
@@ -236,6 +264,7 @@ class MetaWorldPixelEnv(EnvBase):
         image_size: int = 64,
         frame_stack: int = 1,
         max_steps: int = 100,
+        action_repeat: int = 1,
         camera: str = "corner",
         flip: Literal["vertical", "rotate180", "none"] = "vertical",
         state: bool = True,
@@ -251,6 +280,8 @@ class MetaWorldPixelEnv(EnvBase):
             raise ValueError(f"frame_stack must be positive, got {frame_stack}")
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be positive, got {max_steps}")
+        if int(action_repeat) < 1:
+            raise ValueError(f"action_repeat must be positive, got {action_repeat}")
         if flip not in _FLIPS:
             raise ValueError(f"flip must be one of {_FLIPS}, got {flip!r}")
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -259,6 +290,7 @@ class MetaWorldPixelEnv(EnvBase):
         self.image_size = int(image_size)
         self.frame_stack = int(frame_stack)
         self.max_steps = int(max_steps)
+        self.action_repeat = int(action_repeat)
         self.camera = camera
         self.flip = flip
         self.include_state = bool(state)
@@ -273,7 +305,7 @@ class MetaWorldPixelEnv(EnvBase):
         env._set_task_called = True
         env._freeze_rand_vec = False
         env.seeded_rand_vec = True
-        env.max_path_length = self.max_steps
+        env.max_path_length = self.max_steps * self.action_repeat
         self._mw = env
         model = env.model
         try:
@@ -383,14 +415,18 @@ class MetaWorldPixelEnv(EnvBase):
                 f"action {np.round(a, 4).tolist()} is outside [-1, 1] (MetaWorld would clip it silently); "
                 "clip it yourself (e.g. action.clamp(-1, 1)) if that is what you want"
             )
-        obs, reward, _, _, info = self._mw.step(np.clip(a, -1.0, 1.0).astype(np.float32))
+        a = np.clip(a, -1.0, 1.0).astype(np.float32)
+        reward, success = 0.0, False
+        for _ in range(self.action_repeat):
+            obs, r, _, _, info = self._mw.step(a)
+            reward += float(r)
+            success = success or bool(info.get("success", 0.0))
         self._obs = obs
         self._steps += 1
         self._frames.append(self._frame())
-        success = bool(info.get("success", 0.0))
         terminated = self.terminate_on_success and success
         truncated = self._steps >= self.max_steps and not terminated
-        return self._out(float(reward), success, terminated, truncated)
+        return self._out(reward, success, terminated, truncated)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -415,7 +451,8 @@ class MetaWorldPixelEnv(EnvBase):
 
     def __repr__(self) -> str:
         return (f"MetaWorldPixelEnv(task={self.task!r}, image_size={self.image_size}, camera={self.camera!r}, "
-                f"flip={self.flip!r}, frame_stack={self.frame_stack}, max_steps={self.max_steps})")
+                f"flip={self.flip!r}, frame_stack={self.frame_stack}, max_steps={self.max_steps}, "
+                f"action_repeat={self.action_repeat})")
 
 
 class MetaWorldExpertPolicy(TensorDictModuleBase):
