@@ -68,6 +68,8 @@ STUDIES = {
     "metaworld": ("baseline", {
         "baseline": {"loss": "baseline", **_METAWORLD},
         "coco": {**_METAWORLD},
+        # the inverse actions supervised with real transitions: does the cycle make actions matter here?
+        "coco, cycle from the true frame": {"lambda_cyc": 1.0, "cycle_context": "true", **_METAWORLD},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
