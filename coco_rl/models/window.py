@@ -244,25 +244,19 @@ class WindowImaginer:
         else:
             self.hits += 1
             kv, rows = found
-        # the cache rows this step runs: one per distinct (history, action) under greedy decoding
-        groups = None
-        if self.share and temperature == 0:
-            history = rows if rows is not None else torch.arange(b, device=tokens.device)
-            groups = unique_rows(history, action)
-            if groups is None:
-                if rows is not None:
-                    kv.reorder(rows)
-            else:
-                first, out_rows = groups
-                kv.reorder(history[first])
-        elif rows is not None:
-            kv.reorder(rows)  # every row steps on its own (sampling draws per row)
+        # the rows this step runs: one per distinct (cache row, action) under greedy decoding;
+        # sampled rows each draw their own frame
+        history = rows if rows is not None else torch.arange(b, device=tokens.device)
+        groups = unique_rows(history, action) if self.share and temperature == 0 else None
         if groups is None:
+            if rows is not None:
+                kv.reorder(rows)
             self.rows_computed += b
             new, reward, term = tf.extend_frame(kv, action, index, **pick)
             held_rows = None
         else:
             first, held_rows = groups
+            kv.reorder(history[first])
             self.rows_computed += len(first)
             step_index = index if isinstance(index, int) else index[first]
             new, reward, term = (z[held_rows] for z in tf.extend_frame(kv, action[first], step_index, **pick))
