@@ -32,6 +32,7 @@ import statistics
 import time
 from pathlib import Path
 
+from coco_rl.io import differing_options as _differing, label_slug
 from coco_rl.training import TrainConfig, run
 from coco_rl.training.config import apply_overrides, split_pairs
 
@@ -86,7 +87,7 @@ def fmt(values):
 
 def _slug(label: str) -> str:
     # "+ x" (warm-started) and "x" (from scratch) must not share a folder
-    return "".join(ch if ch.isalnum() else "_" for ch in label.replace("+", "plus")).strip("_")
+    return label_slug(label.replace("+", "plus"))
 
 
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "init", "progress", "resume")
@@ -114,8 +115,7 @@ def row_options(cfg: TrainConfig, init_label: str | None) -> dict:
 def differing_options(a: dict, b: dict, ignore=()) -> dict[str, tuple]:
     """``{key: (a's value, b's value)}`` for every option other than ``ignore`` and
     :data:`LOCATION_KEYS` where the two option sets disagree (a missing key reads ``None``)."""
-    skip = set(ignore) | set(LOCATION_KEYS) | {"seed"}
-    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}
+    return _differing(a, b, ignore=(*ignore, *LOCATION_KEYS, "seed"))
 
 
 def _own_keys(label: str) -> set[str]:

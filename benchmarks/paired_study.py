@@ -38,6 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from coco_rl.evaluation.stats import format_difference, paired_difference
+from coco_rl.io import differing_options, label_slug
 from coco_rl.training import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,10 +76,6 @@ STUDIES = {
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
 
 
-def _slug(label: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in label).strip("_")
-
-
 def run_options(args, options: dict) -> dict:
     """The full ``TrainConfig`` fields of one run (``steps="ratio"`` resolved)."""
     opts = dict(options)
@@ -95,12 +92,11 @@ def run_options(args, options: dict) -> dict:
 
 
 def differing(a: dict, b: dict) -> dict:
-    skip = set(LOCATION_KEYS)
-    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}
+    return differing_options(a, b, ignore=LOCATION_KEYS)
 
 
 def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) -> dict:
-    out = Path(args.out) / args.study / f"seed{seed}" / _slug(label)
+    out = Path(args.out) / args.study / f"seed{seed}" / label_slug(label)
     metrics = out / "metrics.json"
     want = {**options, "seed": seed}
     if metrics.exists():
@@ -212,14 +208,14 @@ def main() -> None:
     rows = []
     if args.report:
         for label, seed, opts in todo:
-            metrics = out / args.study / f"seed{seed}" / _slug(label) / "metrics.json"
+            metrics = out / args.study / f"seed{seed}" / label_slug(label) / "metrics.json"
             if metrics.exists():
                 rows.append(row(label, seed, json.loads(metrics.read_text())))
     else:
         if not (tokenizer / "config.json").exists():  # the first run trains the shared tokenizer
             label, seed, opts = todo[0]
             rows.append(row(label, seed, train(args, label, seed, opts, None)))
-            first = out / args.study / f"seed{seed}" / _slug(label) / "tokenizer"
+            first = out / args.study / f"seed{seed}" / label_slug(label) / "tokenizer"
             tmp = out / ".tokenizer.tmp"
             shutil.rmtree(tmp, ignore_errors=True)
             shutil.copytree(first, tmp)

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import torch
 
-from coco_rl.io import atomic_file, write_json
+from coco_rl.io import atomic_file, differing_options, label_slug, write_json
 from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
 from coco_rl.planning.recipe import PlanConfig, check_config, model_steps_per_decision, run_planning
 
@@ -56,10 +56,6 @@ SHARED, CACHE, NAIVE = "shared prefixes + cache", "per candidate + cache", "per 
 TORCHRL, TORCHRL_FLOAT = "torchrl CEMPlanner", "torchrl CEM, float 1-hot"
 # options a finished cell must share with the run asking for it (the others only place or show it)
 IGNORED = ("out", "progress", "strips", "threads", "device")
-
-
-def _slug(label: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in label).strip("_")
 
 
 def planners(args) -> dict[str, dict[int, str]]:
@@ -99,13 +95,13 @@ def cell_config(args, checkpoint: str, seed: int, out: Path) -> PlanConfig:
 
 
 def run_cell(args, label: str, seed: int, checkpoint: str) -> dict:
-    out = Path(args.out) / "cells" / _slug(label) / f"seed{seed}"
+    out = Path(args.out) / "cells" / label_slug(label) / f"seed{seed}"
     cfg = cell_config(args, checkpoint, seed, out)
     done = out / "results.json"
     if done.exists():
         old = json.loads(done.read_text())["config"]
         new = vars(cfg)
-        diff = {k: (old.get(k), new[k]) for k in new if k not in IGNORED and old.get(k) != new[k]}
+        diff = differing_options(old, new, ignore=IGNORED)
         if diff:
             detail = ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
             raise SystemExit(f"{done}: cell {label!r} seed {seed} was run with other options: {detail}; "

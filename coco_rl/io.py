@@ -1,4 +1,6 @@
-"""Atomic writes, SHA-256 checksums, JSON files and the state-dict check, in one place.
+"""Atomic writes, SHA-256 checksums, JSON files and the state-dict check, in one place,
+and the two helpers of resumable studies (a run's folder name, the options two recorded
+runs disagree on).
 
 Everything the library writes to disk (datasets, checkpoints, train states, metrics, figures)
 goes through :func:`atomic_directory` or :func:`atomic_file`: the content is built under a
@@ -41,6 +43,8 @@ __all__ = [
     "read_json",
     "sha256_file",
     "check_state_dict",
+    "label_slug",
+    "differing_options",
 ]
 
 _CHUNK = 1 << 22
@@ -169,3 +173,26 @@ def check_state_dict(
     if bad:
         raise error(f"{source} does not match {target}: wrong shapes: " + "; ".join(bad[:6])
                     + ("..." if len(bad) > 6 else ""))
+
+
+def label_slug(label: str) -> str:
+    """A run label as a folder name: every character but letters and digits becomes ``_``.
+
+    Examples:
+        >>> label_slug("coco, cycle from the true frame")
+        'coco__cycle_from_the_true_frame'
+    """
+    return "".join(ch if ch.isalnum() else "_" for ch in label).strip("_")
+
+
+def differing_options(a: Mapping[str, Any], b: Mapping[str, Any], ignore=()) -> dict[str, tuple]:
+    """``{key: (a's value, b's value)}`` for every key of either option set, other than
+    ``ignore``, where they disagree (a missing key reads ``None``): why a finished run
+    cannot stand for the one asked for.
+
+    Examples:
+        >>> differing_options({"steps": 800, "out": "a"}, {"steps": 400, "out": "b", "lr": 1e-3}, ignore=("out",))
+        {'lr': (None, 0.001), 'steps': (800, 400)}
+    """
+    skip = set(ignore)
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}
