@@ -81,14 +81,8 @@ def _at(history: list[dict], frames: int) -> float | None:
     return rows[-1]["success_rate"] if rows else None
 
 
-def _interval(values: list[float]) -> dict:
-    from coco_rl.evaluation.stats import mean_interval
-
-    return mean_interval(values)
-
-
 def report(args) -> dict:
-    from coco_rl.evaluation.stats import format_difference, paired_difference
+    from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
 
     out = Path(args.out)
     at = args.at or [args.frames]
@@ -106,7 +100,7 @@ def report(args) -> dict:
             for frames in at:
                 values = {s: v for s, h in histories.items() if (v := _at(h, frames)) is not None and h[-1]["frames"] >= frames}
                 if values:
-                    table[(task, method, frames)] = {**_interval(list(values.values())), "per_seed": values}
+                    table[(task, method, frames)] = {**mean_interval(list(values.values())), "per_seed": values}
         for a, b in (("mbpo-coco", "mbpo-baseline"), ("mbpo-coco", "drqv2"), ("mbpo-baseline", "drqv2")):
             for frames in at:
                 x, y = table.get((task, a, frames)), table.get((task, b, frames))
@@ -147,6 +141,7 @@ def report(args) -> dict:
 
 
 def _plot(curves: dict, tasks, methods, path: Path) -> None:
+    from coco_rl.evaluation.stats import mean_interval
     from coco_rl.viz import _pyplot
 
     plt = _pyplot()
@@ -158,7 +153,7 @@ def _plot(curves: dict, tasks, methods, path: Path) -> None:
             if not histories:
                 continue
             grid = sorted({h["frames"] for hist in histories.values() for h in hist})
-            stats = [_interval([v for hist in histories.values() if hist[-1]["frames"] >= f
+            stats = [mean_interval([v for hist in histories.values() if hist[-1]["frames"] >= f
                                 and (v := _at(hist, f)) is not None] or [float("nan")]) for f in grid]
             mean = [s["mean"] for s in stats]
             ax.plot(grid, mean, label=method)
