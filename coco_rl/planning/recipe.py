@@ -32,7 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..io import atomic_file, write_json
-from ..training.config import apply_overrides, split_pairs
+from ..training.config import apply_overrides, preset_config, split_pairs
 from .planners import CategoricalCEMPlanner, CEMGoalPlanner, ExhaustivePlanner, MPPIGoalPlanner
 
 __all__ = ["PlanConfig", "PLAN_PRESETS", "parse_plan_args", "run_planning", "format_summary", "summarise",
@@ -109,10 +109,7 @@ PLAN_PRESETS = {"debug": PlanConfig.debug, "cpu": PlanConfig.cpu}
 def parse_plan_args(argv: Sequence[str]) -> PlanConfig:
     """``["key=value", ...]`` -> a checked :class:`PlanConfig` (``preset=`` first)."""
     pairs = split_pairs(argv)
-    preset = dict(pairs).get("preset", "cpu")
-    if preset not in PLAN_PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(PLAN_PRESETS)}")
-    cfg = apply_overrides(PLAN_PRESETS[preset](), pairs, skip=("preset",))
+    cfg = apply_overrides(preset_config(pairs, PLAN_PRESETS), pairs, skip=("preset",))
     check_config(cfg)
     return cfg
 

@@ -28,7 +28,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from ..training.config import _convert, split_pairs
+from ..training.config import _convert, preset_config, split_pairs
 from .drqv2 import DrQV2Config
 from .mbpo import MBPOConfig
 
@@ -166,10 +166,7 @@ def parse_overrides(argv: Sequence[str]) -> RLConfig:
     then each key sets the run's field of that name, else the agent's, else the world model's."""
     _check_unique_names()
     pairs = split_pairs(argv)
-    preset = dict(pairs).get("preset", "cpu")
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(PRESETS)}")
-    cfg = PRESETS[preset]()
+    cfg = preset_config(pairs, PRESETS)
     targets = [(cfg, _fields(cfg)), (cfg.agent, _fields(cfg.agent)), (cfg.mbpo, _fields(cfg.mbpo))]
     names = [n for _, f in targets for n in f if n not in ("preset", "agent", "mbpo")]
     for key, value in pairs:

@@ -159,13 +159,19 @@ def apply_overrides(cfg, pairs: Sequence[tuple[str, str]], skip: tuple[str, ...]
     return cfg
 
 
+def preset_config(pairs: Sequence[tuple[str, str]], presets: dict, default: str = "cpu"):
+    """The config of the ``preset=`` among ``pairs`` (``default`` without one), built by
+    ``presets[name]()``; an unknown name is an error listing the presets."""
+    preset = dict(pairs).get("preset", default)
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(presets)}")
+    return presets[preset]()
+
+
 def parse_overrides(argv: Sequence[str]) -> TrainConfig:
     """``["key=value", ...]`` -> :class:`TrainConfig`; ``preset=`` is applied first."""
     pairs = split_pairs(argv)
-    preset = dict(pairs).get("preset", "cpu")
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets are {sorted(PRESETS)}")
-    cfg = apply_overrides(PRESETS[preset](), pairs, skip=("preset",))
+    cfg = apply_overrides(preset_config(pairs, PRESETS), pairs, skip=("preset",))
     if cfg.loss not in ("baseline", "msc2", "asc2", "coco"):
         raise ValueError(f"loss={cfg.loss!r}: choose baseline, msc2, asc2 or coco")
     return cfg
