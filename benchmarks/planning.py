@@ -31,9 +31,16 @@ candidate on its own (``share_prefixes=False``), and with neither (every step of
 candidate recomputes from its token window: naive per-candidate recomputation), and of TorchRL's own ``CEMPlanner`` on the same env (it samples Gaussian actions,
 projects them on the one-hot spec and ranks by the reward head: a speed reference only).
 
-MetaWorld (secondary; MuJoCo renders ~88 steps/s on CPU) runs through the recipe, e.g.
-``MUJOCO_GL=egl python recipes/plan_worldmodel.py task=button-press-topdown-wall
-checkpoint=CKPT planner=mppi episodes=2 max_steps=20 expert_steps=60 samples=32 horizon=3``.
+``--task`` names the tasks: ``minigrid`` (the default) and/or MetaWorld task names (VP²-style:
+the goal is the scripted expert's frame from the episode's seeded reset, success is
+MetaWorld's ``success`` at any step; cells ``<out>/cells/<task>/<planner>/seed<k>/``). Every
+seed plans the same MetaWorld test resets (paired), with its own models and planner seed.
+MetaWorld has no simulator row: its MuJoCo state is not copied per candidate, so the
+MetaWorld rows compare the models with the random policy, unnormalised::
+
+    MUJOCO_GL=egl python benchmarks/planning.py --task plate-slide button-press-topdown-wall \
+        --paired-root outputs/paired_metaworld/metaworld --labels baseline coco --seeds 0 1 2 \
+        --episodes 4 --max-steps 40 --horizon 5 --out outputs/bench/planning_metaworld
 """
 
 from __future__ import annotations
@@ -58,9 +65,11 @@ TORCHRL, TORCHRL_FLOAT = "torchrl CEMPlanner", "torchrl CEM, float 1-hot"
 IGNORED = ("out", "progress", "strips", "threads", "device")
 
 
-def planners(args) -> dict[str, dict[int, str]]:
-    """``label -> {seed: checkpoint}`` (``simulator`` / ``random`` / a folder)."""
-    out = {SIMULATOR: {s: "simulator" for s in args.seeds}, RANDOM: {s: "random" for s in args.seeds}}
+def planners(args, task: str = "minigrid") -> dict[str, dict[int, str]]:
+    """``label -> {seed: checkpoint}`` (``simulator`` / ``random`` / a folder); no simulator off MiniGrid."""
+    out = {SIMULATOR: {s: "simulator" for s in args.seeds}} if task == "minigrid" else {}
+    out[RANDOM] = {s: "random" for s in args.seeds}
+    keep = getattr(args, "labels", None)
     for item in args.models or []:
         if "=" not in item:
             raise SystemExit(f"--models takes name=DIR, got {item!r}")
@@ -73,6 +82,8 @@ def planners(args) -> dict[str, dict[int, str]]:
         for seed in args.seeds:
             folder = root / f"seed{seed}"
             labels = sorted(p.name for p in folder.iterdir() if (p / "checkpoint").is_dir()) if folder.is_dir() else []
+            if keep:
+                labels = [label for label in labels if label in keep]
             if not labels:
                 raise SystemExit(f"--paired-root {root}: no {folder}/<label>/checkpoint folders for seed {seed}")
             for label in labels:
@@ -84,19 +95,30 @@ def planners(args) -> dict[str, dict[int, str]]:
     return out
 
 
-def cell_config(args, checkpoint: str, seed: int, out: Path) -> PlanConfig:
-    cfg = PlanConfig(checkpoint=checkpoint, task="minigrid", planner=args.planner, samples=args.samples,
-                     iterations=args.iterations, elites=args.elites, horizon=args.horizon, episodes=args.episodes,
-                     seed=seed, min_distance=args.min_distance, max_distance=args.max_distance, data=args.data,
-                     data_seed=args.data_seed, train_seeds=args.train_seeds, strips=args.strips,
-                     threads=args.threads, out=str(out), device=args.device, progress=False)
+def cell_dir(args, task: str, label: str, seed: int) -> Path:
+    """MiniGrid's cells keep their first layout (``cells/<planner>/seed<k>``); other tasks nest by task."""
+    parts = () if task == "minigrid" else (label_slug(task),)
+    return Path(args.out, "cells", *parts, label_slug(label), f"seed{seed}")
+
+
+def cell_config(args, checkpoint: str, seed: int, out: Path, task: str = "minigrid") -> PlanConfig:
+    fields = dict(checkpoint=checkpoint, task=task, planner=args.planner, samples=args.samples,
+                  iterations=args.iterations, elites=args.elites, horizon=args.horizon, episodes=args.episodes,
+                  seed=seed, data_seed=args.data_seed, strips=args.strips, threads=args.threads, out=str(out),
+                  device=args.device, progress=False, action_repeat=getattr(args, "action_repeat", 1))
+    if task == "minigrid":
+        fields.update(min_distance=args.min_distance, max_distance=args.max_distance, data=args.data,
+                      train_seeds=args.train_seeds)
+    else:
+        fields.update(max_steps=args.max_steps, expert_steps=args.expert_steps)
+    cfg = PlanConfig(**fields)
     check_config(cfg)
     return cfg
 
 
-def run_cell(args, label: str, seed: int, checkpoint: str) -> dict:
-    out = Path(args.out) / "cells" / label_slug(label) / f"seed{seed}"
-    cfg = cell_config(args, checkpoint, seed, out)
+def run_cell(args, label: str, seed: int, checkpoint: str, task: str = "minigrid") -> dict:
+    out = cell_dir(args, task, label, seed)
+    cfg = cell_config(args, checkpoint, seed, out, task)
     done = out / "results.json"
     if done.exists():
         old = json.loads(done.read_text())["config"]
@@ -112,8 +134,9 @@ def run_cell(args, label: str, seed: int, checkpoint: str) -> dict:
     t0 = time.perf_counter()
     result = run_planning(cfg)
     s = result["summary"]
-    print(f"{label:<16} seed {seed}: success {s['successes']}/{s['episodes']}, {s['seconds_per_decision']:.3f} s/decision "
-          f"(max {s['max_seconds_per_decision']:.3f}), {time.perf_counter() - t0:.0f}s", flush=True)
+    print(f"{task} {label:<16} seed {seed}: success {s['successes']}/{s['episodes']}, "
+          f"{s['seconds_per_decision']:.3f} s/decision (max {s['max_seconds_per_decision']:.3f}), "
+          f"{time.perf_counter() - t0:.0f}s", flush=True)
     return result
 
 
@@ -122,7 +145,8 @@ def row(label: str, seed: int, result: dict) -> dict:
     return {"label": label, "seed": seed, "success_rate": s["success_rate"], "successes": s["successes"],
             "episodes": s["episodes"], "seconds_per_decision": s["seconds_per_decision"],
             "max_seconds_per_decision": s["max_seconds_per_decision"], "decisions": s["decisions"],
-            "mean_steps_success": s["mean_steps_success"], "checkpoint": result["config"]["checkpoint"]}
+            "mean_steps_success": s["mean_steps_success"], "checkpoint": result["config"]["checkpoint"],
+            "goal_error_ratio": s.get("goal_error_ratio", float("nan"))}
 
 
 def summary(rows: list[dict]) -> dict:
@@ -144,6 +168,8 @@ def summary(rows: list[dict]) -> dict:
             "normalised": mine / sim_mean if sim_mean and sim_mean == sim_mean else float("nan"),
             "seconds_per_decision": sum(r["seconds_per_decision"] * r["decisions"] for r in rs) / decisions if decisions else float("nan"),
             "max_seconds_per_decision": max(r["max_seconds_per_decision"] for r in rs),
+            # cells run before the goal error was recorded have none
+            "goal_error_ratio": mean_interval([r.get("goal_error_ratio", float("nan")) for r in rs]),
         }
     if "baseline" in by:
         for label, seeds in by.items():
@@ -152,30 +178,50 @@ def summary(rows: list[dict]) -> dict:
                 continue
             out[label]["minus_baseline"] = paired_difference([seeds[s]["success_rate"] for s in common],
                                                              [by["baseline"][s]["success_rate"] for s in common])
+            ours = [seeds[s].get("goal_error_ratio", float("nan")) for s in common]
+            theirs = [by["baseline"][s].get("goal_error_ratio", float("nan")) for s in common]
+            if all(v == v for v in ours + theirs):
+                out[label]["goal_error_minus_baseline"] = paired_difference(ours, theirs)
     return out
 
 
-def report(args, summ: dict) -> str:
+def _interval(ci: dict | None) -> str:
+    if not ci or ci["mean"] != ci["mean"]:
+        return "n/a"
+    return f"{ci['mean']:.3f}" + (f" [{ci['low']:.3f}, {ci['high']:.3f}]" if ci["low"] is not None else "")
+
+
+def report(args, summ: dict, task: str = "minigrid") -> str:
     budget = (f"all 4^{args.horizon} sequences" if args.planner == "exhaustive"
               else f"{args.samples} samples x horizon {args.horizon} x {args.iterations} iterations")
-    lines = [f"MiniGrid goal reaching: {args.episodes} episodes per seed (held-out rooms, goals {args.min_distance}-"
-             f"{args.max_distance} moves, 2x distance steps), planner {args.planner} ({budget}), "
-             f"{args.threads or 'default'} torch thread(s)", "",
-             "| planner | seeds | success (mean [95% t-interval, clipped to 0..1]) | normalised by simulator | s / decision (mean, max) |",
-             "|---|---|---|---|---|"]
+    if task == "minigrid":
+        head = (f"MiniGrid goal reaching: {args.episodes} episodes per seed (held-out rooms, goals {args.min_distance}-"
+                f"{args.max_distance} moves, 2x distance steps)")
+    else:
+        head = (f"MetaWorld {task}: {args.episodes} test resets per seed (goal: the expert's frame after "
+                f"{args.expert_steps} steps, {args.max_steps} steps allowed, action repeat "
+                f"{getattr(args, 'action_repeat', 1)}; no simulator planner: not normalised)")
+    lines = [f"{head}, planner {args.planner} ({budget}), {args.threads or 'default'} torch thread(s)", "",
+             "| planner | seeds | success (mean [95% t-interval, clipped to 0..1]) | normalised by simulator | s / decision (mean, max) | goal error left (final / start) |",
+             "|---|---|---|---|---|---|"]
     for label, s in summ.items():
         ci = s["success"]
         interval = f" [{max(ci['low'], 0.0):.3f}, {min(ci['high'], 1.0):.3f}]" if ci["low"] is not None else ""
-        lines.append(f"| {label} | {','.join(map(str, s['seeds']))} | {ci['mean']:.3f}{interval} | {s['normalised']:.3f} | "
-                     f"{s['seconds_per_decision']:.3f}, {s['max_seconds_per_decision']:.3f} |")
+        norm = f"{s['normalised']:.3f}" if s["normalised"] == s["normalised"] else "n/a"
+        lines.append(f"| {label} | {','.join(map(str, s['seeds']))} | {ci['mean']:.3f}{interval} | {norm} | "
+                     f"{s['seconds_per_decision']:.3f}, {s['max_seconds_per_decision']:.3f} | {_interval(s['goal_error_ratio'])} |")
     diffs = [(label, s["minus_baseline"]) for label, s in summ.items() if "minus_baseline" in s]
     if diffs:
         lines += ["", "Paired by seed (the same episodes), success rate minus baseline's, mean [95% t-interval]:", ""]
         lines += [f"- {label} − baseline: {format_difference(d)}" for label, d in diffs]
+    diffs = [(label, s["goal_error_minus_baseline"]) for label, s in summ.items() if "goal_error_minus_baseline" in s]
+    if diffs:
+        lines += ["", "Goal error left (final / start; lower is closer to the goal) minus baseline's, paired by seed:", ""]
+        lines += [f"- {label} − baseline: {format_difference(d)}" for label, d in diffs]
     return "\n".join(lines) + "\n"
 
 
-def plot(summ: dict, path: Path):
+def plot(summ: dict, path: Path, task: str = "minigrid"):
     from coco_rl.viz import _pyplot, save_figure
 
     plt = _pyplot()
@@ -194,7 +240,9 @@ def plot(summ: dict, path: Path):
     ax.set_xticklabels([f"{lb}\n{summ[lb]['seconds_per_decision']:.2f} s/decision" for lb in labels], fontsize=8)
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.05)
-    fig.suptitle("MiniGrid goal reaching (mean over seeds, 95% t-interval; dashed: the true simulator)", fontsize=9)
+    title = "MiniGrid goal reaching" if task == "minigrid" else f"MetaWorld {task}"
+    note = "; dashed: the true simulator" if SIMULATOR in summ else ""
+    fig.suptitle(f"{title} (mean over seeds, 95% t-interval{note})", fontsize=9)
     return save_figure(fig, path)
 
 
@@ -298,7 +346,10 @@ def main(argv=None) -> None:
     parser.add_argument("--paired-root", default=None, help="a paired study folder: seed{k}/{label}/checkpoint")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--episodes", type=int, default=20, help="episodes per (planner, seed) cell")
-    parser.add_argument("--planner", choices=["cem", "exhaustive"], default="cem")
+    parser.add_argument("--task", nargs="+", default=["minigrid"], help="minigrid and/or MetaWorld task names")
+    parser.add_argument("--labels", nargs="+", default=None, help="--paired-root: only these model labels")
+    parser.add_argument("--planner", choices=["cem", "exhaustive", "mppi"], default="cem",
+                        help="cem: categorical CEM on MiniGrid, VP²'s CEM on MetaWorld; mppi: MetaWorld only")
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument("--iterations", type=int, default=2)
     parser.add_argument("--elites", type=int, default=8)
@@ -306,7 +357,10 @@ def main(argv=None) -> None:
     parser.add_argument("--min-distance", type=int, default=3)
     parser.add_argument("--max-distance", type=int, default=8)
     parser.add_argument("--data", default="", help="the Mini-SSMB folder the models trained on (exact held-out rooms)")
-    parser.add_argument("--data-seed", type=int, default=0)
+    parser.add_argument("--data-seed", type=int, default=0, help="base seed of the models' training data")
+    parser.add_argument("--max-steps", type=int, default=40, help="MetaWorld: real steps per episode")
+    parser.add_argument("--expert-steps", type=int, default=100, help="MetaWorld: expert steps to the goal frame")
+    parser.add_argument("--action-repeat", type=int, default=1, help="real steps per planned action")
     parser.add_argument("--train-seeds", type=int, default=6000)
     parser.add_argument("--strips", type=int, default=2, help="PNG strips of the first N episodes of each cell")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
@@ -326,21 +380,31 @@ def main(argv=None) -> None:
         print(throughput_table(res))
         print(f"json: {write_json(out / 'throughput.json', res)}")
         return
-    rows = []
-    for seed in args.seeds:
-        for label, ckpts in planners(args).items():
-            result = run_cell(args, label, seed, ckpts[seed])
-            if result:
-                rows.append(row(label, seed, result))
-    if not rows:
+    texts, results = [], {}
+    for task in args.task:
+        rows = []
+        for seed in args.seeds:
+            for label, ckpts in planners(args, task).items():
+                result = run_cell(args, label, seed, ckpts[seed], task)
+                if result:
+                    rows.append(row(label, seed, result))
+        if not rows:
+            print(f"{task}: no finished cells under {out / 'cells'}")
+            continue
+        summ = summary(rows)
+        texts.append(report(args, summ, task))
+        print(texts[-1])
+        name = "planning.png" if task == "minigrid" else f"planning_{label_slug(task)}.png"
+        print(f"plot: {plot(summ, out / name, task)}")
+        results[task] = {"rows": rows, "summary": summ}
+    if not results:
         raise SystemExit(f"no finished cells under {out / 'cells'}")
-    summ = summary(rows)
-    text = report(args, summ)
-    print(text)
-    write_json(out / "planning.json", {"options": vars(args), "rows": rows, "summary": summ}, default=float)
+    # a MiniGrid-only run keeps the first layout of planning.json (rows, summary at the top)
+    body = results["minigrid"] if list(results) == ["minigrid"] else {"tasks": results}
+    write_json(out / "planning.json", {"options": vars(args), **body}, default=float)
     with atomic_file(out / "planning.md") as tmp:
-        tmp.write_text(text)
-    print(f"plot: {plot(summ, out / 'planning.png')}   json: {out / 'planning.json'}")
+        tmp.write_text("\n".join(texts))
+    print(f"json: {out / 'planning.json'}")
 
 
 if __name__ == "__main__":

@@ -291,3 +291,37 @@ def test_benchmark_paired_root_and_resume_refusal(tmp_path):
     (cell / "results.json").write_text(json.dumps({"config": {**old, "horizon": 5}, "summary": {}}))
     with pytest.raises(SystemExit, match=r"horizon=5 \(now 4\)"):
         bench.run_cell(args, bench.SIMULATOR, 0, "simulator")
+
+
+def test_goal_error_and_its_summary_by_hand():
+    from coco_rl.planning.recipe import goal_error, summarise
+
+    goal = torch.zeros(3, 2, 2, dtype=torch.uint8)
+    frame = goal.clone()
+    frame[0, 0, 0] = 255  # one channel of one pixel fully off: 1 / 12 of the entries
+    assert goal_error(frame, goal) == pytest.approx(1 / 12)
+    eps = [{"success": False, "steps": 3, "decision_seconds": [0.1], "goal_error_start": 0.4, "goal_error_final": 0.1},
+           {"success": True, "steps": 2, "decision_seconds": [0.2], "goal_error_start": 0.2, "goal_error_final": 0.0},
+           {"success": True, "steps": 0, "decision_seconds": [], "goal_error_start": 0.0, "goal_error_final": 0.0}]
+    # the third starts on its goal and is left out of the ratio: (0.25 + 0) / 2
+    assert summarise(eps)["goal_error_ratio"] == pytest.approx(0.125)
+
+
+def test_benchmark_metaworld_tasks_have_no_simulator_and_nest_their_cells(tmp_path):
+    root = tmp_path / "paired"
+    for label in ("baseline", "coco", "coco__cycle"):
+        (root / "seed0" / label / "checkpoint").mkdir(parents=True)
+    a = argparse.Namespace(models=None, paired_root=str(root), seeds=[0], labels=["baseline", "coco"], out=str(tmp_path))
+    assert list(bench.planners(a, "plate-slide")) == [bench.RANDOM, "baseline", "coco"]
+    assert list(bench.planners(a))[0] == bench.SIMULATOR
+    assert bench.cell_dir(a, "plate-slide", "coco", 0) == tmp_path / "cells" / "plate_slide" / "coco" / "seed0"
+    assert bench.cell_dir(a, "minigrid", bench.SIMULATOR, 1) == tmp_path / "cells" / "true_simulator" / "seed1"
+    rows = [{**fake("baseline", s, 0.0), "goal_error_ratio": g} for s, g in enumerate([0.9, 0.8])]
+    rows += [{**fake("coco", s, 0.1), "goal_error_ratio": g} for s, g in enumerate([0.7, 0.7])]
+    summ = bench.summary(rows)
+    assert summ["coco"]["normalised"] != summ["coco"]["normalised"]  # nan: no simulator row
+    assert summ["coco"]["goal_error_minus_baseline"]["mean"] == pytest.approx(-0.15)
+    text = bench.report(argparse.Namespace(episodes=4, expert_steps=100, max_steps=40, action_repeat=2, planner="cem",
+                                           samples=64, horizon=5, iterations=2, threads=1), summ, "plate-slide")
+    assert "MetaWorld plate-slide" in text and "action repeat 2" in text and "| n/a |" in text
+    assert "coco − baseline: -0.150" in text

@@ -255,8 +255,14 @@ def _save_goals(path: Path, seeds: list[int], goals: list[torch.Tensor]) -> None
         np.savez(tmp, seeds=np.asarray(seeds, np.int64), goals=torch.stack(goals).numpy())
 
 
+def goal_error(frame: torch.Tensor, goal: torch.Tensor) -> float:
+    """Mean squared pixel error (in ``[0, 1]`` units) of a uint8 frame ``[3, H, W]`` to the goal image."""
+    return float(((frame.float() - goal.float()) / 255).pow(2).mean())
+
+
 def summarise(episodes: list[dict]) -> dict:
-    """Success rate, steps and seconds per decision over per-episode records."""
+    """Success rate, steps, seconds per decision and the goal error left (final / start,
+    averaged over episodes whose start differs from the goal) over per-episode records."""
     n = len(episodes)
     wins = [e for e in episodes if e["success"]]
     seconds = [s for e in episodes for s in e["decision_seconds"]]
@@ -266,6 +272,9 @@ def summarise(episodes: list[dict]) -> dict:
         "decisions": len(seconds), "seconds_per_decision": float(np.mean(seconds)) if seconds else float("nan"),
         "max_seconds_per_decision": float(max(seconds)) if seconds else float("nan"),
     }
+    ratios = [e["goal_error_final"] / e["goal_error_start"] for e in episodes
+              if e.get("goal_error_start", 0.0) > 0.0]
+    out["goal_error_ratio"] = float(np.mean(ratios)) if ratios else float("nan")
     if episodes and "distance" in episodes[0]:
         by: dict[int, list[int]] = {}
         for e in episodes:
@@ -277,10 +286,10 @@ def summarise(episodes: list[dict]) -> dict:
 def format_summary(result: dict) -> str:
     """The printed success table of a :func:`run_planning` result."""
     s, agent = result["summary"], result["agent"]
-    head = f"{'agent':<44}{'episodes':>9}{'success':>9}{'steps (succ.)':>15}{'s/decision':>12}"
+    head = f"{'agent':<44}{'episodes':>9}{'success':>9}{'steps (succ.)':>15}{'s/decision':>12}{'goal err left':>15}"
     label = agent["label"] if len(agent["label"]) <= 42 else "..." + agent["label"][-39:]
     line = (f"{label:<44}{s['episodes']:>9}{s['success_rate']:>9.3f}{s['mean_steps_success']:>15.2f}"
-            f"{s['seconds_per_decision']:>12.4f}")
+            f"{s['seconds_per_decision']:>12.4f}{s.get('goal_error_ratio', float('nan')):>15.3f}")
     lines = [result["description"], head, line]
     if "success_by_distance" in s:
         lines.append("success by goal distance: " + ", ".join(f"{d} moves {w}/{n}" for d, (w, n) in s["success_by_distance"].items()))
@@ -336,6 +345,9 @@ def run_planning(cfg: PlanConfig) -> dict:
                 start, reached = task.start(ep), task.reached
             r = run_episode(real, start, agent, ep.goal_image, reached, ep.step_limit, cfg.action_repeat)
             rec = {**ep.to_json(), "success": r.success, "steps": r.steps,
+                   # a graded reading where success is rare: how much of the pixel gap to the goal is left
+                   "goal_error_start": goal_error(r.frames[0], ep.goal_image),
+                   "goal_error_final": goal_error(r.frames[-1], ep.goal_image),
                    "decision_seconds": r.decision_seconds, "actions": r.actions,
                    "mean_decision_seconds": float(np.mean(r.decision_seconds)) if r.decision_seconds else float("nan")}
             records.append(rec)
