@@ -11,8 +11,8 @@ t-interval.
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
-``--jobs`` at a time. All runs of a study share the data and one tokenizer (trained by the
-first run); a seed fixes the world model's initialisation and the batch order, so the
+``--jobs`` at a time. All runs of a study share the data and one tokenizer (trained first,
+alone, from the first run's options and seed, into ``<out>/tokenizer``); a seed fixes the world model's initialisation and the batch order, so the
 runs of one seed differ only in their options. **Equal compute**: the control of
 ``equal_compute`` (the plain loss) gets ``round(R * steps)`` steps, ``R`` being the ratio of
 CoCo's training-step time to the baseline's measured on the same machine and thread count
@@ -37,9 +37,12 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import torch
+
 from coco_rl.evaluation.stats import format_difference, paired_difference
 from coco_rl.io import differing_options, label_slug
 from coco_rl.training import TrainConfig
+from coco_rl.training.trainer import train_tokenizer_only
 
 ROOT = Path(__file__).resolve().parents[1]
 METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
@@ -119,6 +122,23 @@ def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) ->
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-3000:]}")
     print(f"done  {label!r} seed {seed}", flush=True)
     return json.loads(metrics.read_text())
+
+
+def train_shared_tokenizer(args, seed: int, options: dict, tokenizer: Path) -> None:
+    """The study's tokenizer, alone and first (with every thread the jobs will use), from the
+    first run's options and seed; then all runs start from it at once."""
+    job = Path(args.out) / ".tokenizer_job"
+    shutil.rmtree(job, ignore_errors=True)
+    cfg = dataclasses.replace(TrainConfig(**options), seed=seed, out=str(job), data_dir=args.data_dir, progress=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, args.threads * args.jobs))
+    print(f"tokenizer: {cfg.tokenizer_steps} steps on {cfg.data}", flush=True)
+    try:
+        trained = train_tokenizer_only(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    trained.replace(tokenizer)  # the same file system: complete, then visible under its name
+    shutil.rmtree(job, ignore_errors=True)
 
 
 def row(label: str, seed: int, done: dict) -> dict:
@@ -212,15 +232,8 @@ def main() -> None:
             if metrics.exists():
                 rows.append(row(label, seed, json.loads(metrics.read_text())))
     else:
-        if not (tokenizer / "config.json").exists():  # the first run trains the shared tokenizer
-            label, seed, opts = todo[0]
-            rows.append(row(label, seed, train(args, label, seed, opts, None)))
-            first = out / args.study / f"seed{seed}" / label_slug(label) / "tokenizer"
-            tmp = out / ".tokenizer.tmp"
-            shutil.rmtree(tmp, ignore_errors=True)
-            shutil.copytree(first, tmp)
-            tmp.replace(tokenizer)
-            todo = todo[1:]
+        if not (tokenizer / "config.json").exists():
+            train_shared_tokenizer(args, todo[0][1], todo[0][2], tokenizer)
         with ThreadPoolExecutor(args.jobs) as pool:
             futures = [(label, seed, pool.submit(train, args, label, seed, opts, tokenizer)) for label, seed, opts in todo]
             rows += [row(label, seed, f.result()) for label, seed, f in futures]

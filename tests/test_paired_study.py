@@ -1,6 +1,7 @@
 """benchmarks/paired_study.py: options, resume checks and the paired table (fake runs)."""
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -79,3 +80,32 @@ def test_metaworld_study_reads_the_data_dir_and_reports_the_delta_metrics_only()
             for label, arc in (("baseline", 0.2), ("coco", 0.5)) for s in range(2)]
     text = study.report("metaworld", rows)
     assert "ARC_left" not in text and "ΔARC_ref" in text and "+0.300" in text
+
+
+def test_the_shared_tokenizer_is_trained_alone_and_reused_by_a_run(tmp_path, ssmb_root):
+    import torch
+
+    from coco_rl.models import load_checkpoint
+    from coco_rl.training import TrainConfig
+
+    a = args(out=str(tmp_path / "study"), data_dir=str(tmp_path))
+    opts = dataclasses.asdict(dataclasses.replace(TrainConfig.debug(), data=str(ssmb_root), tokenizer_steps=3))
+    target = tmp_path / "study" / "tokenizer"
+    target.parent.mkdir()
+    threads = torch.get_num_threads()
+    study.train_shared_tokenizer(a, 7, opts, target)
+    assert torch.get_num_threads() == threads  # restored for the caller
+    assert not (tmp_path / "study" / ".tokenizer_job").exists()
+    tok = load_checkpoint(target)
+    meta = json.loads((target / "config.json").read_text())
+    assert meta["training"]["tokenizer_steps"] == 3
+    # a run given that tokenizer loads it instead of training one; another seed trains another
+    from coco_rl.training.trainer import train_tokenizer_only
+
+    again = dataclasses.replace(TrainConfig(**opts), out=str(tmp_path / "run"), tokenizer=str(target))
+    assert train_tokenizer_only(again) == target and not (tmp_path / "run" / "tokenizer").exists()
+    fresh = load_checkpoint(train_tokenizer_only(dataclasses.replace(again, tokenizer="", out=str(tmp_path / "b"))))
+    assert any(not torch.equal(v, fresh.tokenizer.state_dict()[k]) for k, v in tok.tokenizer.state_dict().items())
+    reused = load_checkpoint(train_tokenizer_only(dataclasses.replace(again, tokenizer="", out=str(tmp_path / "b"))))
+    for k, v in fresh.tokenizer.state_dict().items():  # the second call reused <out>/tokenizer
+        assert torch.equal(v, reused.tokenizer.state_dict()[k]), k

@@ -49,7 +49,7 @@ from .config import TrainConfig
 from ..evaluation import branch, delta, save_curves, spread_indices
 from .optim import decay_param_groups
 
-__all__ = ["run", "Distributed", "fit_tokenizer", "tokenize_stream", "fit_world_model", "finalise", "step_seed"]
+__all__ = ["run", "train_tokenizer_only", "Distributed", "fit_tokenizer", "tokenize_stream", "fit_world_model", "finalise", "step_seed"]
 
 
 class Distributed:
@@ -356,9 +356,8 @@ def finalise(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, history: list
     return result
 
 
-def run(cfg: TrainConfig) -> dict:
-    """Run the main job; returns the final metrics (also written to ``<out>/metrics.json``)."""
-    t_start = time.perf_counter()
+def _setup(cfg: TrainConfig):
+    """The data, the freshly seeded model, its tokenizer fitted (phase 1), the logger and the metadata so far."""
     ddp = Distributed(cfg.device)
     torch.manual_seed(cfg.seed)  # the model's initial weights
     out = Path(cfg.out)
@@ -370,6 +369,23 @@ def run(cfg: TrainConfig) -> dict:
     model, meta = build_model(cfg, data, ddp)
     meta = {"config": asdict(cfg), "dataset": str(root), "world_size": ddp.world, **meta}
     meta.update(fit_tokenizer(cfg, model, data, ddp, logger))
+    return ddp, data, model, logger, meta
+
+
+def train_tokenizer_only(cfg: TrainConfig) -> Path:
+    """Phase 1 alone, so that several runs can start from one tokenizer at once
+    (``tokenizer=<path>``): returns the checkpoint holding ``cfg``'s tokenizer, ``<out>/tokenizer``
+    when trained (for ``cfg``'s data and seed) or reused there, else ``cfg.init`` / ``cfg.tokenizer``."""
+    ddp, *_ = _setup(cfg)
+    ddp.barrier()
+    ddp.close()
+    return Path(cfg.init or cfg.tokenizer or Path(cfg.out) / "tokenizer")
+
+
+def run(cfg: TrainConfig) -> dict:
+    """Run the main job; returns the final metrics (also written to ``<out>/metrics.json``)."""
+    t_start = time.perf_counter()
+    ddp, data, model, logger, meta = _setup(cfg)
     stream = tokenize_stream(model, data.train, ddp.device, cfg.progress and ddp.main)
     fit = fit_world_model(cfg, model, data, stream, ddp, logger, meta)
     if "resumed_from" in fit:
