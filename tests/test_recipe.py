@@ -70,7 +70,7 @@ def _state_tensors(path):
     from safetensors.torch import load_file
 
     return {**{f"model.{k}": v for k, v in load_file(str(path / "model.safetensors")).items()},
-            **load_file(str(path / "optimizer.safetensors"))}
+            **{f"opt.{k}": v for k, v in load_file(str(path / "optimizer.safetensors")).items()}}
 
 
 def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(smoke, tmp_path, monkeypatch):

@@ -13,7 +13,7 @@
   imagination under the actor) and :class:`MBPOConfig`;
 * :mod:`~coco_rl.rl.config`, :mod:`~coco_rl.rl.runner`: :class:`RLConfig` and the resumable
   loop of ``recipes/mbpo_metaworld.py`` over TorchRL's ``Collector``;
-* :mod:`~coco_rl.rl.checkpoint`: optimiser and tensor state without pickles.
+* optimiser and tensor state without pickles: :mod:`coco_rl.training.state` (shared with the main job).
 
 See ``docs/rl.md``.
 """

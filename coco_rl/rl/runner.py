@@ -46,7 +46,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm.auto import tqdm
 
 from ..io import atomic_directory, read_json, write_json
-from .checkpoint import load_optimizer, load_tensors, rng_state, save_optimizer, save_tensors, set_rng_state
+from ..training.state import load_optimizer, load_tensors, rng_state, save_optimizer, save_tensors, set_rng_state
 from .config import RLConfig
 from .drqv2 import DrQV2Agent
 from .env import STACK, make_metaworld_env, metaworld_env_fn

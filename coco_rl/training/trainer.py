@@ -34,7 +34,6 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
@@ -48,6 +47,7 @@ from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
 from ..evaluation import branch, delta, save_curves, spread_indices
 from .optim import decay_param_groups
+from .state import load_optimizer, load_tensors, save_optimizer, save_tensors
 
 __all__ = ["run", "train_tokenizer_only", "Distributed", "fit_tokenizer", "tokenize_stream", "fit_world_model", "finalise", "step_seed"]
 
@@ -250,34 +250,16 @@ def tokenize_stream(model: CoCoWorldModel, ds: MiniSSMB, device, progress: bool,
 # ------------------------------------------------------------------ phase 3: world model
 def _save_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer, step: int, history: list, meta: dict) -> None:
     with atomic_directory(path, overwrite=True) as tmp:
-        save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
-        sd = opt.state_dict()
-        tensors = {}
-        for idx, state in sd["state"].items():
-            for name, value in state.items():
-                tensors[f"opt.{idx}.{name}"] = value.detach().contiguous().cpu() if torch.is_tensor(value) else torch.tensor(value)
-        save_file(tensors, str(tmp / "optimizer.safetensors"))
-        write_json(tmp / "state.json", {
-            "step": step, "history": history, "param_groups": sd["param_groups"], "meta": meta,
-            "model_config": model.config.to_dict(),
-        })
+        save_tensors(model.state_dict(), tmp / "model.safetensors")
+        save_optimizer(opt, tmp, "optimizer")
+        write_json(tmp / "state.json", {"step": step, "history": history, "meta": meta,
+                                        "model_config": model.config.to_dict()})
 
 
 def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -> tuple[int, list, dict]:
     state = read_json(path / "state.json", what="train state")
-    model.load_state_dict(load_file(str(path / "model.safetensors")))
-    tensors = load_file(str(path / "optimizer.safetensors"))
-    per_param: dict[int, dict] = {}
-    for key, value in tensors.items():
-        if key.startswith("opt."):
-            _, idx, name = key.split(".", 2)
-            per_param.setdefault(int(idx), {})[name] = value
-    saved = [len(g["params"]) for g in state["param_groups"]]
-    wanted = [len(g["params"]) for g in opt.param_groups]
-    if saved != wanted:
-        raise ValueError(f"{path}: its optimiser has parameter groups of sizes {saved}, this run's has {wanted} "
-                         "(written by a trainer without the no-weight-decay group?); resume=false or delete it")
-    opt.load_state_dict({"state": per_param, "param_groups": state["param_groups"]})
+    model.load_state_dict(load_tensors(path / "model.safetensors", next(model.parameters()).device))
+    load_optimizer(opt, path, "optimizer")
     return state["step"], state["history"], state.get("meta", {})
 
 

@@ -1,4 +1,5 @@
-"""Resumable RL state on disk without pickles: safetensors for tensors, JSON for the rest.
+"""Resumable training state without pickles (the main job's ``train_state``, the RL runner's
+checkpoints): safetensors for tensors, JSON for the rest.
 
 A checkpoint is one folder written atomically (:func:`coco_rl.io.atomic_directory`: built
 under a temporary name, then renamed), so an interrupted save leaves the previous
@@ -9,7 +10,7 @@ hyperparameters (JSON); replay buffers are TensorDict memmaps
 Examples:
     >>> import tempfile, torch
     >>> from pathlib import Path
-    >>> from coco_rl.rl.checkpoint import load_optimizer, save_optimizer
+    >>> from coco_rl.training.state import load_optimizer, save_optimizer
     >>> net = torch.nn.Linear(2, 1)
     >>> opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     >>> net(torch.ones(1, 2)).sum().backward(); opt.step()
