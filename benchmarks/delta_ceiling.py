@@ -27,7 +27,7 @@ import json
 import torch
 
 from coco_rl.data.trajectories import TrajectoryDataset
-from coco_rl.evaluation.delta import WorldModelRollout, clip_batch
+from coco_rl.evaluation.delta import WorldModelRollout, clip_batch, tokenizer_ceiling
 from coco_rl.frames import to_uint8
 from coco_rl.metrics import arc_delta
 from coco_rl.models import load_checkpoint
@@ -41,29 +41,26 @@ def measure(checkpoint: str, data: str, horizon: int, max_clips: int, batch: int
     clips = test.clips(c - 1 + horizon)[:max_clips]
     rollout = WorldModelRollout(model)
     alg = model.algebra
-    parts = {k: [] for k in ("current", "future", "oracle", "ref", "inv", "recon")}
+    parts = {k: [] for k in ("current", "future", "ref", "inv", "recon")}
     for i in range(0, len(clips), batch):
         b = clip_batch(test, clips[i : i + batch], c)
         ctx = rollout.prepare_context(b["context"])
         actions = b["actions"].to(torch.float32)
         parts["current"].append(b["current"])
         parts["future"].append(b["future"])
-        parts["oracle"].append(to_uint8(model.decode(model.encode(b["future"]))))
         parts["recon"].append(to_uint8(model.decode(model.encode(b["current"]))))
         parts["ref"].append(rollout(ctx, actions))
         parts["inv"].append(rollout(ctx, alg.inverse_action(actions)[0]))  # per-step inverses, in order
-    cat = {k: torch.cat(v) for k, v in parts.items()}
-    as_float = {k: v.float() / 255 for k, v in cat.items()}
-    f = as_float
-    oracle = arc_delta(f["current"], f["future"], f["oracle"], f["oracle"])
+    f = {k: torch.cat(v).float() / 255 for k, v in parts.items()}
     model_arc = arc_delta(f["current"], f["future"], f["ref"], f["inv"])
     # the change measured from D(E(s_t)): shift every prediction by s_t - D(E(s_t))
     shift = (f["current"] - f["recon"])[:, None]
     recon = arc_delta(f["current"], f["future"], f["ref"] + shift, f["inv"] + shift)
-    oracle_recon = arc_delta(f["current"], f["future"], f["oracle"] + shift, f["oracle"] + shift)
+    # the oracle over the split's K-step clips (the model's own clips when it has one context frame)
+    ceiling = tokenizer_ceiling(model, test, horizon, max_clips, batch)
     return {
         "checkpoint": checkpoint, "clips": len(clips), "horizon": horizon,
-        "ARC_ref_ceiling": float(oracle["arc_ref"]), "ARC_ref_ceiling_recon": float(oracle_recon["arc_ref"]),
+        "ARC_ref_ceiling": ceiling["ARC_ref_ceiling"], "ARC_ref_ceiling_recon": ceiling["ARC_ref_ceiling_recon"],
         "ARC_ref": float(model_arc["arc_ref"]), "ARC_inv": float(model_arc["arc_inv"]),
         "ARC_ref_recon": float(recon["arc_ref"]), "ARC_inv_recon": float(recon["arc_inv"]),
     }

@@ -49,6 +49,7 @@ from tqdm.auto import tqdm
 from ..actions import ActionAlgebra, get_algebra
 from ..metrics.controllability import (
     add_sums,
+    arc_delta,
     arc_delta_from_sums,
     arc_delta_sums,
     drift_energy_from_sums,
@@ -60,7 +61,7 @@ from ..models.world_model import CoCoWorldModel
 from ..viz import save_frame_grid
 from .common import spread_indices
 
-__all__ = ["COLUMNS", "WorldModelRollout", "clip_batch", "evaluate", "save_grid"]
+__all__ = ["COLUMNS", "WorldModelRollout", "clip_batch", "evaluate", "save_grid", "tokenizer_ceiling"]
 
 COLUMNS = ("ARC_ref", "ARC_inv", "DE", "DE_mse", "PSNR", "SSIM")
 
@@ -257,6 +258,48 @@ def evaluate(
     if fvd is not None:
         table["FVD"] = float(fvd(torch.cat(real_videos), torch.cat(fake_videos)))
     return table
+
+
+@torch.no_grad()
+def tokenizer_ceiling(tokenizer, dataset, horizon: int = 4, max_clips: int = 300, batch: int = 32) -> dict[str, float]:
+    """What a tokenizer leaves of delta-form ARC_ref on ``dataset``'s clips: the score of the
+    oracle that predicts the true future through it, ``D(E(s_{t+k}))`` (no world model on this
+    tokenizer scores above ``ARC_ref_ceiling``), and the same measured from ``D(E(s_t))``
+    (``ARC_ref_ceiling_recon``: how much of the true change the tokens carry at all).
+    ``tokenizer`` has ``encode`` / ``decode`` (a :class:`~coco_rl.models.VideoTokenizer` or a
+    world model); also returns the test PSNR of the reconstructed futures.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from coco_rl.data.trajectories import make_trajectory, write_trajectories, TrajectoryDataset
+        >>> frames = torch.zeros(4, 3, 64, 64, dtype=torch.uint8)
+        >>> frames[1:, :, :8, :8], frames[2:, :, 8:16, :8], frames[3:, :, 16:24, :8] = 200, 200, 200
+        >>> root = write_trajectories(tempfile.mkdtemp() + "/d", {"test": [make_trajectory(frames, torch.zeros(3, 4))]},
+        ...                           source="toy")
+        >>> class Exact:  # a lossless tokenizer: the oracle is the truth
+        ...     def encode(self, x): return x
+        ...     def decode(self, x): return x.float() / 255
+        >>> out = tokenizer_ceiling(Exact(), TrajectoryDataset(root, "test"), horizon=2)
+        >>> out["clips"], round(out["ARC_ref_ceiling"], 6), round(out["ARC_ref_ceiling_recon"], 6)
+        (1, 1.0, 1.0)
+    """
+    clips = dataset.clips(horizon)[:max_clips]
+    if len(clips) == 0:
+        raise ValueError(f"{dataset.root}: no clip of {horizon} steps in its {dataset.split} split")
+    parts: dict[str, list] = {"current": [], "future": [], "oracle": [], "recon": []}
+    for i in range(0, len(clips), batch):
+        b = clip_batch(dataset, clips[i : i + batch], 1)
+        parts["current"].append(b["current"])
+        parts["future"].append(b["future"])
+        parts["oracle"].append(to_uint8(tokenizer.decode(tokenizer.encode(b["future"]))))
+        parts["recon"].append(to_uint8(tokenizer.decode(tokenizer.encode(b["current"]))))
+    f = {k: torch.cat(v).float() / 255 for k, v in parts.items()}
+    oracle = arc_delta(f["current"], f["future"], f["oracle"], f["oracle"])
+    shift = (f["current"] - f["recon"])[:, None]  # the change measured from D(E(s_t)) instead of s_t
+    oracle_recon = arc_delta(f["current"], f["future"], f["oracle"] + shift, f["oracle"] + shift)
+    return {"clips": len(clips), "horizon": horizon, "ARC_ref_ceiling": float(oracle["arc_ref"]),
+            "ARC_ref_ceiling_recon": float(oracle_recon["arc_ref"]),
+            "PSNR_tokenizer": float(psnr(torch.cat(parts["oracle"]).flatten(0, 1), torch.cat(parts["future"]).flatten(0, 1)).mean())}
 
 
 @torch.no_grad()
