@@ -95,7 +95,9 @@ def run_options(args, options: dict) -> dict:
 
 
 def differing(a: dict, b: dict) -> dict:
-    return differing_options(a, b, ignore=LOCATION_KEYS)
+    # a run recorded before an option existed ran as its default does
+    defaults = dataclasses.asdict(TrainConfig())
+    return differing_options({**defaults, **a}, {**defaults, **b}, ignore=LOCATION_KEYS)
 
 
 def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) -> dict:

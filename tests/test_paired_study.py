@@ -56,6 +56,12 @@ def test_a_finished_run_with_other_options_is_refused(tmp_path):
     assert study.train(a, "coco", 0, opts, None)["meta"]["config"]["seed"] == 0  # equal options: reused
     with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\)"):
         study.train(a, "coco", 0, {**opts, "lr": 0.5}, None)
+    # recorded before tokenizer_grid existed: it ran as the default (0) does, not as 16
+    older = {k: v for k, v in opts.items() if k != "tokenizer_grid"}
+    (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**older, "seed": 0}}, "final": {}}))
+    assert study.train(a, "coco", 0, opts, None)["meta"]["config"]["seed"] == 0
+    with pytest.raises(SystemExit, match=r"tokenizer_grid=0 \(now 16\)"):
+        study.train(a, "coco", 0, {**opts, "tokenizer_grid": 16}, None)
 
 
 @pytest.mark.parametrize("name", list(study.STUDIES))

@@ -202,3 +202,14 @@ def test_imagine_any_horizon_slides_like_the_env(context_frames, horizon, cache)
     env = CoCoWorldModelEnv(m, use_cache=cache == "full", terminate=False)
     rollout = env.rollout(horizon, Scripted(), tensordict=env.context(px), auto_reset=False)
     assert torch.equal(rollout["next", "tokens"][:, :, -1], out["tokens"])
+
+
+def test_a_finer_token_grid_gives_four_times_the_tokens():
+    """tokenizer_grid=16: 4x4-pixel patches, 256 tokens per frame, the transformer synced to them."""
+    model = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1, tokenizer_grid=16))
+    frames = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    tokens = model.encode(frames)
+    assert tokens.shape == (2, 256) and model.config.transformer.tokens_per_frame == 256
+    assert model.decode(tokens).shape == (2, 3, 64, 64)
+    with pytest.raises(ValueError, match="not a multiple of grid"):
+        WorldModelConfig.preset("tiny", tokenizer_grid=12)
