@@ -8,6 +8,7 @@ t-interval.
     python benchmarks/paired_study.py --study cycle --report           # the tables only
     python benchmarks/paired_study.py --study decoding --steps 1000 --seeds 0 1 2
     python benchmarks/paired_study.py --study metaworld --steps 6000 --seeds 0 1 2 --out outputs/paired_metaworld
+    python benchmarks/paired_study.py --study metaworld_grid16 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_grid16
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -74,6 +75,11 @@ STUDIES = {
         "coco": {**_METAWORLD},
         # the inverse actions supervised with real transitions: does the cycle make actions matter here?
         "coco, cycle from the true frame": {"lambda_cyc": 1.0, "cycle_context": "true", **_METAWORLD},
+    }),
+    # the same on a 16 x 16 token grid (4x4-pixel patches): a tokenizer that draws the arm
+    "metaworld_grid16": ("baseline", {
+        "baseline": {"loss": "baseline", "tokenizer_grid": 16, **_METAWORLD},
+        "coco": {"tokenizer_grid": 16, **_METAWORLD},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
