@@ -42,6 +42,7 @@ import torch
 
 from coco_rl.evaluation.stats import format_difference, paired_difference
 from coco_rl.io import differing_options, label_slug
+from coco_rl.models import WorldModelConfig
 from coco_rl.training import TrainConfig
 from coco_rl.training.trainer import train_tokenizer_only
 
@@ -149,6 +150,17 @@ def train_shared_tokenizer(args, seed: int, options: dict, tokenizer: Path) -> N
     shutil.rmtree(job, ignore_errors=True)
 
 
+def check_shared_tokenizer(tokenizer: Path, options: dict) -> None:
+    """Stop, naming both, when ``<out>/tokenizer`` is of another architecture than a run's
+    (another study's tokenizer under the same ``--out``)."""
+    have = json.loads((tokenizer / "config.json").read_text())["model"]["tokenizer"]
+    want = dataclasses.asdict(WorldModelConfig.preset(options["size"], tokenizer_grid=options.get("tokenizer_grid", 0)).tokenizer)
+    want["levels"] = list(want["levels"])
+    if have != want:
+        raise SystemExit(f"{tokenizer} is a tokenizer {have}, the runs of this study need {want}: "
+                         "give the study its own --out")
+
+
 def row(label: str, seed: int, done: dict) -> dict:
     final = done["final"]
     per = final.get("ARC_per_action", {})
@@ -242,6 +254,8 @@ def main() -> None:
     else:
         if not (tokenizer / "config.json").exists():
             train_shared_tokenizer(args, todo[0][1], todo[0][2], tokenizer)
+        for _, _, opts in todo:
+            check_shared_tokenizer(tokenizer, opts)
         with ThreadPoolExecutor(args.jobs) as pool:
             futures = [(label, seed, pool.submit(train, args, label, seed, opts, tokenizer)) for label, seed, opts in todo]
             rows += [row(label, seed, f.result()) for label, seed, f in futures]

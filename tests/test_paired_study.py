@@ -115,3 +115,14 @@ def test_the_shared_tokenizer_is_trained_alone_and_reused_by_a_run(tmp_path, ssm
     reused = load_checkpoint(train_tokenizer_only(dataclasses.replace(again, tokenizer="", out=str(tmp_path / "b"))))
     for k, v in fresh.tokenizer.state_dict().items():  # the second call reused <out>/tokenizer
         assert torch.equal(v, reused.tokenizer.state_dict()[k]), k
+
+
+def test_a_shared_tokenizer_of_another_architecture_is_refused(tmp_path):
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
+
+    tok = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1)), tmp_path / "tokenizer")
+    grid8 = study.run_options(args(study="metaworld"), study.STUDIES["metaworld"][1]["coco"])
+    study.check_shared_tokenizer(tok, grid8)  # the same architecture: fine
+    grid16 = study.run_options(args(study="metaworld_grid16"), study.STUDIES["metaworld_grid16"][1]["coco"])
+    with pytest.raises(SystemExit, match=r"'grid': 8.*'grid': 16.*its own --out"):
+        study.check_shared_tokenizer(tok, grid16)
