@@ -171,17 +171,19 @@ def summary(rows: list[dict]) -> dict:
             # cells run before the goal error was recorded have none
             "goal_error_ratio": mean_interval([r.get("goal_error_ratio", float("nan")) for r in rs]),
         }
-    if "baseline" in by:
+    # every model against the baseline model and against the random policy, paired by seed
+    for ref, key in (("baseline", "baseline"), (RANDOM, "random")):
         for label, seeds in by.items():
-            common = sorted(set(seeds) & set(by["baseline"]))
-            if label in ("baseline", SIMULATOR, RANDOM) or len(common) < 2:
+            common = sorted(set(seeds) & set(by.get(ref, {})))
+            if label in (ref, SIMULATOR, RANDOM) or len(common) < 2:
                 continue
-            out[label]["minus_baseline"] = paired_difference([seeds[s]["success_rate"] for s in common],
-                                                             [by["baseline"][s]["success_rate"] for s in common])
+            other = by[ref]
+            out[label][f"minus_{key}"] = paired_difference([seeds[s]["success_rate"] for s in common],
+                                                           [other[s]["success_rate"] for s in common])
             ours = [seeds[s].get("goal_error_ratio", float("nan")) for s in common]
-            theirs = [by["baseline"][s].get("goal_error_ratio", float("nan")) for s in common]
+            theirs = [other[s].get("goal_error_ratio", float("nan")) for s in common]
             if all(v == v for v in ours + theirs):
-                out[label]["goal_error_minus_baseline"] = paired_difference(ours, theirs)
+                out[label][f"goal_error_minus_{key}"] = paired_difference(ours, theirs)
     return out
 
 
@@ -210,14 +212,15 @@ def report(args, summ: dict, task: str = "minigrid") -> str:
         norm = f"{s['normalised']:.3f}" if s["normalised"] == s["normalised"] else "n/a"
         lines.append(f"| {label} | {','.join(map(str, s['seeds']))} | {ci['mean']:.3f}{interval} | {norm} | "
                      f"{s['seconds_per_decision']:.3f}, {s['max_seconds_per_decision']:.3f} | {_interval(s['goal_error_ratio'])} |")
-    diffs = [(label, s["minus_baseline"]) for label, s in summ.items() if "minus_baseline" in s]
-    if diffs:
-        lines += ["", "Paired by seed (the same episodes), success rate minus baseline's, mean [95% t-interval]:", ""]
-        lines += [f"- {label} − baseline: {format_difference(d)}" for label, d in diffs]
-    diffs = [(label, s["goal_error_minus_baseline"]) for label, s in summ.items() if "goal_error_minus_baseline" in s]
-    if diffs:
-        lines += ["", "Goal error left (final / start; lower is closer to the goal) minus baseline's, paired by seed:", ""]
-        lines += [f"- {label} − baseline: {format_difference(d)}" for label, d in diffs]
+    for key, ref in (("baseline", "baseline"), ("random", RANDOM)):
+        diffs = [(label, s[f"minus_{key}"]) for label, s in summ.items() if f"minus_{key}" in s]
+        if diffs:
+            lines += ["", f"Paired by seed (the same episodes), success rate minus the {ref}'s, mean [95% t-interval]:", ""]
+            lines += [f"- {label} − {ref}: {format_difference(d)}" for label, d in diffs]
+        diffs = [(label, s[f"goal_error_minus_{key}"]) for label, s in summ.items() if f"goal_error_minus_{key}" in s]
+        if diffs:
+            lines += ["", f"Goal error left (final / start; lower is closer to the goal) minus the {ref}'s, paired by seed:", ""]
+            lines += [f"- {label} − {ref}: {format_difference(d)}" for label, d in diffs]
     return "\n".join(lines) + "\n"
 
 

@@ -318,6 +318,7 @@ def test_benchmark_metaworld_tasks_have_no_simulator_and_nest_their_cells(tmp_pa
     assert bench.cell_dir(a, "minigrid", bench.SIMULATOR, 1) == tmp_path / "cells" / "true_simulator" / "seed1"
     rows = [{**fake("baseline", s, 0.0), "goal_error_ratio": g} for s, g in enumerate([0.9, 0.8])]
     rows += [{**fake("coco", s, 0.1), "goal_error_ratio": g} for s, g in enumerate([0.7, 0.7])]
+    rows += [{**fake(bench.RANDOM, s, 0.0), "goal_error_ratio": g} for s, g in enumerate([0.85, 0.95])]
     summ = bench.summary(rows)
     assert summ["coco"]["normalised"] != summ["coco"]["normalised"]  # nan: no simulator row
     assert summ["coco"]["goal_error_minus_baseline"]["mean"] == pytest.approx(-0.15)
@@ -325,3 +326,7 @@ def test_benchmark_metaworld_tasks_have_no_simulator_and_nest_their_cells(tmp_pa
                                            samples=64, horizon=5, iterations=2, threads=1), summ, "plate-slide")
     assert "MetaWorld plate-slide" in text and "action repeat 2" in text and "| n/a |" in text
     assert "coco − baseline: -0.150" in text
+    # against the random policy too, the baseline included: 0.7 - 0.85, 0.7 - 0.95 and 0.9 - 0.85, 0.8 - 0.95
+    assert summ["coco"]["goal_error_minus_random"]["mean"] == pytest.approx(-0.2)
+    assert summ["baseline"]["goal_error_minus_random"]["mean"] == pytest.approx(-0.05)
+    assert "baseline − random policy: -0.050" in text and "minus_random" not in summ[bench.RANDOM]
