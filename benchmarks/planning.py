@@ -38,7 +38,7 @@ seed plans the same MetaWorld test resets (paired), with its own models and plan
 MetaWorld has no simulator row: its MuJoCo state is not copied per candidate, so the
 MetaWorld rows compare the models with the random policy, unnormalised::
 
-    MUJOCO_GL=egl python benchmarks/planning.py --task plate-slide button-press-topdown-wall \
+    MUJOCO_GL=egl python benchmarks/planning.py --task button-press-topdown-wall coffee-push \
         --paired-root outputs/paired_metaworld/metaworld --labels baseline coco --seeds 0 1 2 \
         --episodes 4 --max-steps 40 --horizon 5 --out outputs/bench/planning_metaworld
 """
