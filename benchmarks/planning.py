@@ -361,7 +361,8 @@ def main(argv=None) -> None:
     parser.add_argument("--max-distance", type=int, default=8)
     parser.add_argument("--data", default="", help="the Mini-SSMB folder the models trained on (exact held-out rooms)")
     parser.add_argument("--data-seed", type=int, default=0, help="base seed of the models' training data")
-    parser.add_argument("--max-steps", type=int, default=40, help="MetaWorld: real steps per episode")
+    parser.add_argument("--max-steps", type=int, default=100,
+                        help="MetaWorld: real steps per episode (the experts need 52-65 on the paper tasks)")
     parser.add_argument("--expert-steps", type=int, default=100, help="MetaWorld: expert steps to the goal frame")
     parser.add_argument("--action-repeat", type=int, default=1, help="real steps per planned action")
     parser.add_argument("--train-seeds", type=int, default=6000)

@@ -231,6 +231,7 @@ def test_recipe_runs_one_tiny_metaworld_episode(tmp_path):
     result = run_planning(cfg)
     ep = result["episodes"][0]
     assert ep["seed"] % 2 == 1 and ep["steps"] <= 3 and isinstance(ep["expert_success"], bool)
+    assert ep["expert_first_success"] == -1 or 1 <= ep["expert_first_success"] <= 5  # debug: 5 expert steps
     assert result["agent"]["planner"] == "MPPIGoalPlanner"
     goals = np.load(tmp_path / "mw" / "goals.npz")
     assert goals["seeds"].tolist() == [ep["seed"]] and goals["goals"].shape == (1, 3, 64, 64)
@@ -305,6 +306,11 @@ def test_goal_error_and_its_summary_by_hand():
            {"success": True, "steps": 0, "decision_seconds": [], "goal_error_start": 0.0, "goal_error_final": 0.0}]
     # the third starts on its goal and is left out of the ratio: (0.25 + 0) / 2
     assert summarise(eps)["goal_error_ratio"] == pytest.approx(0.125)
+    # MetaWorld records: the expert's first success against the step limit
+    for e, first in zip(eps, (50, 30, -1)):
+        e.update(expert_first_success=first, step_limit=40)
+    summ = summarise(eps)
+    assert summ["expert_first_success_mean"] == pytest.approx(40.0) and summ["episodes_limit_below_expert"] == 1
 
 
 def test_benchmark_metaworld_tasks_have_no_simulator_and_nest_their_cells(tmp_path):

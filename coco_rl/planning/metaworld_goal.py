@@ -68,10 +68,13 @@ class MetaWorldGoalEpisode:
     expert_success: bool
     """Whether the expert succeeded on the way to the goal frame."""
     step_limit: int
+    expert_first_success: int = -1
+    """The step after which the expert first succeeded (1-based; -1: never): a planner allowed
+    fewer steps than this cannot do what the expert did."""
 
     def to_json(self) -> dict:
         return {"index": self.index, "seed": self.seed, "expert_success": self.expert_success,
-                "step_limit": self.step_limit}
+                "expert_first_success": self.expert_first_success, "step_limit": self.step_limit}
 
 
 class MetaWorldGoalTask:
@@ -112,8 +115,10 @@ class MetaWorldGoalTask:
             self.env.set_seed(seed)
             td = self.env.rollout(self.config.expert_steps, self.expert, auto_reset=True, break_when_any_done=False)
             goal = td.get(("next", "pixels"))[-1].cpu().clone()
-            ever = bool(td.get(("next", "success")).any())
-            self._episodes[i] = MetaWorldGoalEpisode(i, seed, goal, ever, self.config.max_steps)
+            success = td.get(("next", "success")).reshape(-1)  # (expert_steps,)
+            ever = bool(success.any())
+            first = int(success.nonzero()[0, 0]) + 1 if ever else -1
+            self._episodes[i] = MetaWorldGoalEpisode(i, seed, goal, ever, self.config.max_steps, first)
         return self._episodes[i]
 
     def start(self, episode: MetaWorldGoalEpisode) -> TensorDictBase:

@@ -78,8 +78,8 @@ class PlanConfig:
     """Base seed of the training data (Mini-SSMB ``seed``; MetaWorld collection ``seed``)."""
     train_seeds: int = 6000
     """MiniGrid without ``data``: the training seeds whose rooms are excluded (Mini-SSMB small: 6000)."""
-    max_steps: int = 50
-    """MetaWorld: real steps per episode."""
+    max_steps: int = 100
+    """MetaWorld: real steps per episode (the experts first succeed after 52-65 steps of the paper tasks: allow at least that)."""
     expert_steps: int = 100
     """MetaWorld: steps of the scripted expert whose final frame is the goal."""
     temperature: float = 0.0
@@ -275,6 +275,12 @@ def summarise(episodes: list[dict]) -> dict:
     ratios = [e["goal_error_final"] / e["goal_error_start"] for e in episodes
               if e.get("goal_error_start", 0.0) > 0.0]
     out["goal_error_ratio"] = float(np.mean(ratios)) if ratios else float("nan")
+    firsts = [e["expert_first_success"] for e in episodes if e.get("expert_first_success", -1) > 0]
+    if firsts:
+        out["expert_first_success_mean"] = float(np.mean(firsts))
+        # real steps the planner had against the expert's: what the expert did is out of reach past the limit
+        out["episodes_limit_below_expert"] = sum(
+            1 for e in episodes if 0 < e.get("step_limit", 0) < e.get("expert_first_success", -1))
     if episodes and "distance" in episodes[0]:
         by: dict[int, list[int]] = {}
         for e in episodes:
@@ -291,6 +297,9 @@ def format_summary(result: dict) -> str:
     line = (f"{label:<44}{s['episodes']:>9}{s['success_rate']:>9.3f}{s['mean_steps_success']:>15.2f}"
             f"{s['seconds_per_decision']:>12.4f}{s.get('goal_error_ratio', float('nan')):>15.3f}")
     lines = [result["description"], head, line]
+    if s.get("episodes_limit_below_expert"):
+        lines.append(f"note: in {s['episodes_limit_below_expert']} of {s['episodes']} episodes the expert first succeeded "
+                     f"after more steps than allowed (expert mean {s['expert_first_success_mean']:.1f}): raise max_steps")
     if "success_by_distance" in s:
         lines.append("success by goal distance: " + ", ".join(f"{d} moves {w}/{n}" for d, (w, n) in s["success_by_distance"].items()))
     return "\n".join(lines)
