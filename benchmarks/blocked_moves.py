@@ -21,6 +21,7 @@ import argparse
 
 import torch
 
+from coco_rl.actions import get_algebra
 from coco_rl.data import MiniSSMB
 from coco_rl.models import load_checkpoint
 
@@ -59,8 +60,8 @@ def main(argv=None) -> None:
     train, test = MiniSSMB(args.data, "train"), MiniSSMB(args.data, "test")
     a, b = train.data["action"][:], train.data["blocked"][:]
     a = a.argmax(-1) if a.ndim > 1 else a
-    names = ("left", "right", "forward", "noop")
-    counts = ", ".join(f"{names[k]} {int(((a == k) & b).sum())} / {int(((a == k) & ~b).sum())}" for k in range(4))
+    names = get_algebra(train.algebra_name).names
+    counts = ", ".join(f"{name} {int(((a == k) & b).sum())} / {int(((a == k) & ~b).sum())}" for k, name in enumerate(names))
     print(f"training transitions by action, blocked / free cell ahead: {counts} "
           f"(blocked states: {float(b.float().mean()):.1%})")
     print("| checkpoint | action | cell ahead | states | nearest branch right | mse to the true branch |")

@@ -63,6 +63,8 @@ SHARED, CACHE, NAIVE = "shared prefixes + cache", "per candidate + cache", "per 
 TORCHRL, TORCHRL_FLOAT = "torchrl CEMPlanner", "torchrl CEM, float 1-hot"
 # options a finished cell must share with the run asking for it (the others only place or show it)
 IGNORED = ("out", "progress", "strips", "threads", "device")
+# the planners every model is paired with: (label, key of its differences in the summary)
+REFERENCES = (("baseline", "baseline"), (RANDOM, "random"))
 
 
 def planners(args, task: str = "minigrid") -> dict[str, dict[int, str]]:
@@ -172,7 +174,7 @@ def summary(rows: list[dict]) -> dict:
             "goal_error_ratio": mean_interval([r.get("goal_error_ratio", float("nan")) for r in rs]),
         }
     # every model against the baseline model and against the random policy, paired by seed
-    for ref, key in (("baseline", "baseline"), (RANDOM, "random")):
+    for ref, key in REFERENCES:
         for label, seeds in by.items():
             common = sorted(set(seeds) & set(by.get(ref, {})))
             if label in (ref, SIMULATOR, RANDOM) or len(common) < 2:
@@ -212,7 +214,7 @@ def report(args, summ: dict, task: str = "minigrid") -> str:
         norm = f"{s['normalised']:.3f}" if s["normalised"] == s["normalised"] else "n/a"
         lines.append(f"| {label} | {','.join(map(str, s['seeds']))} | {ci['mean']:.3f}{interval} | {norm} | "
                      f"{s['seconds_per_decision']:.3f}, {s['max_seconds_per_decision']:.3f} | {_interval(s['goal_error_ratio'])} |")
-    for key, ref in (("baseline", "baseline"), ("random", RANDOM)):
+    for ref, key in REFERENCES:
         diffs = [(label, s[f"minus_{key}"]) for label, s in summ.items() if f"minus_{key}" in s]
         if diffs:
             lines += ["", f"Paired by seed (the same episodes), success rate minus the {ref}'s, mean [95% t-interval]:", ""]

@@ -93,8 +93,8 @@ def main() -> None:
     print(f"tokenizer {args.size} ({params / 1e6:.2f} M parameters), {args.steps} steps of {args.batch} frames in {seconds:.0f}s "
           f"({torch.get_num_threads()} threads)")
     print(f"held-out frames        {len(truth)}")
-    print(f"PSNR (dB)              {psnr(recon, truth).mean():.2f}")
-    print(f"SSIM                   {ssim(recon, truth).mean():.4f}")
+    print(f"PSNR (dB)              {figures['PSNR']:.2f}")
+    print(f"SSIM                   {figures['SSIM']:.4f}")
     print(f"codes used             {usage['codes_used']} / {tok.vocab_size} (perplexity {usage['perplexity']:.1f})")
     print(f"exact frames           {float((recon == truth).flatten(1).all(-1).double().mean()):.3f}")
     if isinstance(test, MiniSSMB):
