@@ -9,6 +9,7 @@ t-interval.
     python benchmarks/paired_study.py --study decoding --steps 1000 --seeds 0 1 2
     python benchmarks/paired_study.py --study metaworld --steps 6000 --seeds 0 1 2 --out outputs/paired_metaworld
     python benchmarks/paired_study.py --study metaworld_grid16 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_grid16
+    python benchmarks/paired_study.py --study metaworld_explore --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -81,6 +82,13 @@ STUDIES = {
     "metaworld_grid16": ("baseline", {
         "baseline": {"loss": "baseline", "tokenizer_grid": 16, **_METAWORLD},
         "coco": {"tokenizer_grid": 16, **_METAWORLD},
+    }),
+    # behaviour data that decouples the action from the state: half the steps uniform random,
+    # action repeat 4 so that a step moves the arm past the tokenizer's error
+    # (python -m coco_rl.data.metaworld --root <data-dir>/metaworld_explore --action-repeat 4 --explore 0.5)
+    "metaworld_explore": ("baseline", {
+        "baseline": {"loss": "baseline", **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
+        "coco": {**_METAWORLD, "data": "{data_dir}/metaworld_explore"},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")

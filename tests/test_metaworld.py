@@ -174,6 +174,30 @@ def test_expert_noise_clipped_and_seeded():
         e.close()
 
 
+def test_expert_explore_mixes_uniform_actions():
+    state = MetaWorldPixelEnv(TASK, seed=0, max_steps=2, image_size=16)
+    try:
+        s = state.reset()["state"].numpy()
+    finally:
+        state.close()
+    expert = MetaWorldExpertPolicy(TASK).act(s)
+    pol = MetaWorldExpertPolicy(TASK, noise=0.0, seed=0, explore=0.5)
+    acts = np.stack([pol.act(s) for _ in range(400)])
+    own = np.all(acts == expert, axis=1)
+    # Binomial(400, 0.5): 0.5 +- 0.1 is over 4 standard deviations
+    assert 0.4 < own.mean() < 0.6
+    explored = acts[~own]
+    assert np.abs(explored).max() <= 1.0 and np.abs(explored.mean(0)).max() < 0.15
+    # uniform on [-1, 1]: variance 1/3
+    assert np.allclose(explored.var(0), 1 / 3, atol=0.08)
+    # explore=0 draws nothing extra: the noise stream of an expert-only policy
+    a = MetaWorldExpertPolicy(TASK, noise=0.3, seed=5, explore=0.0)
+    b = MetaWorldExpertPolicy(TASK, noise=0.3, seed=5)
+    assert all(np.array_equal(a.act(s), b.act(s)) for _ in range(5))
+    with pytest.raises(ValueError, match="explore"):
+        MetaWorldExpertPolicy(TASK, explore=1.5)
+
+
 def test_episode_seeds_disjoint():
     train = {episode_seed(0, k, "train", i) for k in range(6) for i in range(100)}
     test = {episode_seed(0, k, "test", i) for k in range(6) for i in range(100)}

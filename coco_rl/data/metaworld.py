@@ -128,6 +128,7 @@ def collect_metaworld(
     progress: bool = True,
     overwrite: bool = False,
     action_repeat: int = 1,
+    explore: float = 0.0,
 ) -> Path:
     """Collect noisy-expert MetaWorld episodes into a trajectory dataset at ``root``.
 
@@ -142,6 +143,9 @@ def collect_metaworld(
         max_steps: steps per episode.
         action_repeat: simulator steps per recorded step (the RL recipes use 2: a world model
             for ``recipes/mbpo_metaworld.py wm_init=`` must see the same steps).
+        explore: probability per step of a uniform random action in place of the noisy
+            expert's (:class:`~coco_rl.envs.metaworld.MetaWorldExpertPolicy`); 0 keeps the
+            expert-only data, whose actions are nearly a function of the state.
         camera: MetaWorld camera (frames upright, see :class:`~coco_rl.envs.metaworld.MetaWorldPixelEnv`).
         progress: tqdm progress bar and a summary line at the end.
         overwrite: replace an existing dataset.
@@ -163,6 +167,8 @@ def collect_metaworld(
         raise ValueError(f"at most {_MAX_EPISODES} episodes per task and split")
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
+    if not 0.0 <= explore <= 1.0:
+        raise ValueError(f"explore is a probability in [0, 1], got {explore}")
     root = Path(root)
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
@@ -178,7 +184,7 @@ def collect_metaworld(
     for k, task in enumerate(tasks):
         env = MetaWorldPixelEnv(task, image_size=image_size, max_steps=max_steps, camera=camera,
                                 action_repeat=action_repeat)
-        policy = MetaWorldExpertPolicy(task, noise=noise)
+        policy = MetaWorldExpertPolicy(task, noise=noise, explore=explore)
         policies[env.task] = type(policy.expert).__name__
         try:
             for split in splits:
@@ -205,6 +211,7 @@ def collect_metaworld(
         "tasks": tasks,
         "episodes_per_task": counts,
         "noise": noise,
+        "explore": explore,
         "seed": seed,
         "image_size": image_size,
         "max_steps": max_steps,
@@ -213,7 +220,8 @@ def collect_metaworld(
         "flip": "vertical",
         "render": {"shadows": False, "multisample": 0, "reflections": False,
                    "mujoco_gl": os.environ.get("MUJOCO_GL", "")},
-        "policy": "MetaWorld scripted expert, clip(clip(expert, -1, 1) + N(0, noise^2), -1, 1)",
+        "policy": ("MetaWorld scripted expert, clip(clip(expert, -1, 1) + N(0, noise^2), -1, 1); "
+                   "with probability explore per step U([-1, 1]^4) instead"),
         "expert_classes": policies,
         "action_layout": ["dx", "dy", "dz", "gripper"],
         "state_observation": "MetaWorld 39-d, goal observable (MT1 setting)",
@@ -249,6 +257,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--max-steps", type=int, default=100)
     parser.add_argument("--camera", default="corner")
     parser.add_argument("--action-repeat", type=int, default=1, help="simulator steps per recorded step")
+    parser.add_argument("--explore", type=float, default=0.0,
+                        help="probability per step of a uniform random action instead of the expert's")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -256,6 +266,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         args.root, args.tasks, args.episodes, args.test_episodes, args.noise, args.seed,
         image_size=args.image_size, max_steps=args.max_steps, camera=args.camera,
         overwrite=args.overwrite, progress=not args.quiet, action_repeat=args.action_repeat,
+        explore=args.explore,
     )
 
 

@@ -461,15 +461,30 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
 
     The expert's action is clipped to [-1, 1] (what MetaWorld would execute), Gaussian noise
     of std ``noise`` is added and the result clipped to [-1, 1] again; that is the action
-    written (and so the one the env applies and a rollout records).
+    written (and so the one the env applies and a rollout records). With ``explore > 0``,
+    each step independently takes instead, with that probability, an action drawn uniformly
+    from [-1, 1]^4: an expert-only collection makes the action nearly a function of the
+    state (the bias of the paper), and these steps break that link while the expert's
+    steps still carry the episode through the task.
 
     Args:
         task: MetaWorld task name (with or without ``-v3``).
         noise: std of the Gaussian action noise (0: the deterministic expert).
         seed: seed of the noise generator (``reseed`` sets it again, e.g. per episode).
+        explore: probability per step of a uniform random action instead of the expert's.
+
+    Examples:
+        >>> import pytest; _ = pytest.importorskip("metaworld")
+        >>> import numpy as np
+        >>> from coco_rl.envs import MetaWorldExpertPolicy
+        >>> policy = MetaWorldExpertPolicy("reach", noise=0.0, seed=0, explore=1.0)
+        >>> a = policy.act(np.zeros(39))
+        >>> a.shape, a.dtype, bool((np.abs(a) <= 1).all())
+        ((4,), dtype('float32'), True)
     """
 
-    def __init__(self, task: str, noise: float = 0.0, seed: int | Sequence[int] | None = None):
+    def __init__(self, task: str, noise: float = 0.0, seed: int | Sequence[int] | None = None,
+                 explore: float = 0.0):
         super().__init__()
         _, _, policies = _import_metaworld()
         name = _env_name(task)
@@ -477,9 +492,12 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
             raise ValueError(f"MetaWorld has no scripted policy for {task!r}")
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
+        if not 0.0 <= explore <= 1.0:
+            raise ValueError(f"explore is a probability in [0, 1], got {explore}")
         self.task = name[: -len("-v3")]
         self.expert = policies.ENV_POLICY_MAP[name]()
         self.noise = float(noise)
+        self.explore = float(explore)
         self.in_keys = ["state"]
         self.out_keys = ["action"]
         self.reseed(seed)
@@ -494,6 +512,9 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
             warnings.simplefilter("ignore")
             a = np.asarray(self.expert.get_action(np.asarray(state, dtype=np.float64)), dtype=np.float64)
         a = np.clip(a, -1.0, 1.0)
+        # no draw at explore=0: expert-only collections keep the noise stream they always had
+        if self.explore > 0 and self.rng.random() < self.explore:
+            return self.rng.uniform(-1.0, 1.0, size=a.shape).astype(np.float32)
         if self.noise > 0:
             a = np.clip(a + self.rng.normal(0.0, self.noise, size=a.shape), -1.0, 1.0)
         return a.astype(np.float32)
