@@ -115,6 +115,17 @@ def _agent_and_batch(**cfg):
     return agent, batch
 
 
+@pytest.mark.parametrize("stride, side", [(1, 25), (2, 3)])
+def test_encoder_stride_output_size(stride, side):
+    # 64 -> 31 (3x3, stride 2, no padding), then floor((n - 3) / stride) + 1 three times
+    from coco_rl.rl.drqv2 import PixelEncoder
+
+    enc = PixelEncoder(9, channels=32, layers=4, stride=stride)
+    assert enc(torch.zeros(2, 9, 64, 64, dtype=torch.uint8)).shape == (2, 32 * side * side)
+    with pytest.raises(ValueError, match="conv_stride"):
+        DrQV2Config(conv_stride=0)
+
+
 def test_drqv2_soft_update_closed_form():
     agent, batch = _agent_and_batch(tau=0.05)
     target_before = agent.loss.target_qvalue_network_params.clone()

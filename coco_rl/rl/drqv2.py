@@ -81,7 +81,9 @@ class DrQV2Config:
     conv_channels: int = 32
     """Channels of every encoder convolution."""
     conv_layers: int = 4
-    """Encoder convolutions (the first with stride 2, the others 1)."""
+    """Encoder convolutions (the first with stride 2, the others ``conv_stride``)."""
+    conv_stride: int = 1
+    """Stride of the encoder's convolutions after the first (DrQ-v2: 1; 2 costs ~1/20 the compute on CPUs)."""
     feature_dim: int = 50
     """Width of the actor's and critics' trunk (linear + LayerNorm + tanh)."""
     hidden_dim: int = 1024
@@ -112,7 +114,7 @@ class DrQV2Config:
     """Frames of uniformly random actions before learning starts (2,000 agent steps at action repeat 2)."""
 
     def __post_init__(self):
-        for name in ("frame_stack", "conv_channels", "conv_layers", "feature_dim", "hidden_dim", "batch_size",
+        for name in ("frame_stack", "conv_channels", "conv_layers", "conv_stride", "feature_dim", "hidden_dim", "batch_size",
                      "n_step", "std_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -156,10 +158,10 @@ def linear_std(frames: int, init: float, end: float, duration: int) -> float:
 class PixelEncoder(nn.Module):
     """uint8 stacks ``[..., C, H, W]`` -> features ``[..., D]``: ``x / 255 - 0.5`` then a TorchRL ``ConvNet``."""
 
-    def __init__(self, in_channels: int, channels: int = 32, layers: int = 4):
+    def __init__(self, in_channels: int, channels: int = 32, layers: int = 4, stride: int = 1):
         super().__init__()
         self.convnet = ConvNet(in_features=in_channels, num_cells=[channels] * layers, kernel_sizes=3,
-                               strides=[2] + [1] * (layers - 1), paddings=0, activation_class=nn.ReLU)
+                               strides=[2] + [stride] * (layers - 1), paddings=0, activation_class=nn.ReLU)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         x = pixels.to(torch.float32) / 255.0 - 0.5 if pixels.dtype == torch.uint8 else pixels.to(torch.float32) - 0.5
@@ -230,7 +232,7 @@ class DrQV2Agent:
         with fork:
             if seed is not None:
                 torch.manual_seed(seed)
-            self.encoder_net = PixelEncoder(c * cfg.frame_stack, cfg.conv_channels, cfg.conv_layers)
+            self.encoder_net = PixelEncoder(c * cfg.frame_stack, cfg.conv_channels, cfg.conv_layers, cfg.conv_stride)
             with torch.no_grad():
                 repr_dim = self.encoder_net(torch.zeros(1, c * cfg.frame_stack, h, w)).shape[-1]
             actor_net = _Actor(repr_dim, action_dim, cfg.feature_dim, cfg.hidden_dim)
