@@ -10,6 +10,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld --steps 6000 --seeds 0 1 2 --out outputs/paired_metaworld
     python benchmarks/paired_study.py --study metaworld_grid16 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_grid16
     python benchmarks/paired_study.py --study metaworld_explore --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
+    python benchmarks/paired_study.py --study metaworld_explore_copy --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -89,6 +90,12 @@ STUDIES = {
     "metaworld_explore": ("baseline", {
         "baseline": {"loss": "baseline", **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
         "coco": {**_METAWORLD, "data": "{data_dir}/metaworld_explore"},
+    }),
+    # the same with the copy logit: the slots start out copying their tokens, so the steps go to
+    # what the action moves (same --out as metaworld_explore: the same tokenizer)
+    "metaworld_explore_copy": ("baseline", {
+        "baseline": {"loss": "baseline", "copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
+        "coco": {"copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")

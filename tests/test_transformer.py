@@ -55,6 +55,34 @@ def test_teacher_forcing_matches_greedy_generation(decoding):
     assert out["hidden"].reshape(2, 3, 3, 3, 128).shape[2:4] == (3, 3)
 
 
+def test_copy_logit_adds_its_gain_to_the_current_token_and_generation_agrees():
+    net = make(False, copy_logit=2.5)
+    torch.nn.init.normal_(net.action_emb.weight, std=0.5)
+    ctx = torch.randint(0, 40, (2, 1, 9))
+    act = actions(2, 3, False)
+    future = torch.randint(0, 40, (2, 3, 9))
+    out = net(ctx, act, future)
+    # by hand: the plain head's logits, plus 2.5 at the token each slot holds
+    plain = net.lm_head(out["hidden"])
+    current = torch.cat([ctx, future[:, :-1]], 1)  # block f holds frame f and predicts f + 1
+    want = plain + 2.5 * F.one_hot(current, 40).double()
+    torch.testing.assert_close(out["logits"], want)
+    # a huge gain makes the greedy model a copier
+    with torch.no_grad():
+        net.copy_gain.fill_(1e4)
+    gen = {c: net.generate(ctx, act, cache=c)["tokens"] for c in ("full", "frame", "none")}
+    assert all(torch.equal(g, ctx[:, :1].expand(2, 3, 9)) for g in gen.values())
+    with torch.no_grad():
+        net.copy_gain.fill_(0.7)
+    gen = {c: net.generate(ctx, act, cache=c)["tokens"] for c in ("full", "frame", "none")}
+    assert torch.equal(gen["full"], gen["frame"]) and torch.equal(gen["full"], gen["none"])
+    assert torch.equal(net(ctx, act, gen["full"])["logits"].argmax(-1), gen["full"])
+    # off by default (old checkpoints have no such parameter), and frame decoding only
+    assert make().copy_gain is None and "copy_gain" not in dict(make().named_parameters())
+    with pytest.raises(ValueError, match="copy_logit"):
+        TransformerConfig(copy_logit=1.0, decoding="token")
+
+
 @pytest.mark.parametrize("decoding", DECODINGS)
 def test_top_k_one_is_greedy(decoding):
     net = make(decoding=decoding)

@@ -81,6 +81,10 @@ class TransformerConfig:
     """``"frame"``: a whole future frame per forward pass (block-causal); ``"token"``: one token per pass."""
     grid_conv: bool = True
     """Frame decoding: a depthwise 3x3 convolution over each frame's token grid inside every MLP."""
+    copy_logit: float = 0.0
+    """Frame decoding: the starting value of a learned bonus on the logit of the token the slot
+    holds now (0: none). Where most of a frame stays but its tokens flicker, a model must
+    otherwise learn to copy before it can learn what the action moves."""
 
     @classmethod
     def tiny(cls, **kw) -> "TransformerConfig":
@@ -106,6 +110,9 @@ class TransformerConfig:
             raise ValueError(f"n_embd {self.n_embd} must be divisible by n_head {self.n_head}")
         if self.decoding not in ("frame", "token"):
             raise ValueError(f"decoding must be 'frame' or 'token', got {self.decoding!r}")
+        if self.copy_logit < 0 or (self.copy_logit > 0 and self.decoding != "frame"):
+            raise ValueError(f"copy_logit={self.copy_logit} needs frame decoding and a value >= 0 "
+                             f"(decoding={self.decoding!r})")
         if self.uses_grid_conv and math.isqrt(self.tokens_per_frame) ** 2 != self.tokens_per_frame:
             raise ValueError(f"grid_conv needs a square token grid, got tokens_per_frame={self.tokens_per_frame}")
 
@@ -244,6 +251,8 @@ class WorldTransformer(nn.Module):
         self.blocks = nn.ModuleList(_Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(d, bias=config.bias)
         self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
+        # created only when asked for: checkpoints without it keep loading strictly
+        self.copy_gain = nn.Parameter(torch.tensor(float(config.copy_logit))) if config.copy_logit > 0 else None
         self.reward_head = nn.Linear(d, 1)
         self.termination_head = nn.Linear(d, 1)
         self.apply(self._init_weights)
@@ -442,18 +451,29 @@ class WorldTransformer(nn.Module):
             has_action = (index >= c - 1)
             h = self._run(self._blocks(frames, index, leave, has_action)).view(b, f, n, -1)[:, c - 1 :]
             hidden, last = h, h.mean(2)  # (B, K, N, D): block f predicts frame f + 1 slot by slot
+            current = frames[:, c - 1 :]  # (B, K, N): the tokens each block's slots hold
         else:
+            current = None
             h = self._run(self.embed_sequence(context, actions, future))
             h = h.view(b, c + k, n + 1, -1)[:, c:]  # (B, K, N+1, D) future frames
             hidden = h[:, :, :n]  # slot j predicts token j
             last = h[:, :, n]  # saw the whole frame
         return TensorDict(
-            logits=self.lm_head(hidden),
+            logits=self.logits(hidden, current),
             hidden=hidden,
             reward=self.reward_head(last),
             termination_logit=self.termination_head(last),
             batch_size=[b, k],
         )
+
+    def logits(self, hidden: torch.Tensor, current: torch.Tensor | None = None) -> torch.Tensor:
+        """``hidden [..., N, D]`` -> ``[..., N, V]``; with ``copy_logit``, slot ``j``'s logit of
+        ``current[..., j]`` (the token it holds now) gains the learned ``copy_gain``."""
+        out = self.lm_head(hidden)
+        if self.copy_gain is None or current is None:
+            return out
+        bonus = self.copy_gain.to(out.dtype).expand(current.shape).unsqueeze(-1)
+        return out.scatter_add(-1, current.unsqueeze(-1), bonus)
 
     # ------------------------------------------------------------ generation
     @staticmethod
@@ -472,11 +492,13 @@ class WorldTransformer(nn.Module):
         probs = (logits / temperature).softmax(-1)
         return torch.multinomial(probs.flatten(0, -2), 1, generator=generator).view(probs.shape[:-1])
 
-    def _next_frame(self, h: torch.Tensor, temperature: float, top_k: int | None, generator):
-        """Frame decoding: the last block's outputs ``h [B, N, D]`` -> the next frame's tokens
-        ``[B, N]`` and the heads on their mean (the cached step and its reference share it)."""
+    def _next_frame(self, h: torch.Tensor, current: torch.Tensor, temperature: float, top_k: int | None, generator):
+        """Frame decoding: the last block's outputs ``h [B, N, D]`` over the frame ``current
+        [B, N]`` -> the next frame's tokens ``[B, N]`` and the heads on their mean (the cached
+        step and its reference share it)."""
         pooled = h.mean(1)
-        return self._pick(self.lm_head(h), temperature, top_k, generator), self.reward_head(pooled), self.termination_head(pooled)
+        return (self._pick(self.logits(h, current), temperature, top_k, generator), self.reward_head(pooled),
+                self.termination_head(pooled))
 
     def new_cache(self, batch: int, device=None, dtype=None) -> KVCache:
         w = self.tok_emb.weight
@@ -526,7 +548,7 @@ class WorldTransformer(nn.Module):
             x = self._blocks(cache.pending[:, None], index[:, None], self.embed_actions(action[:, None]),
                              index.new_ones(b, 1, dtype=torch.bool))
             h = self._run(x, cache)  # (B, N, D): the whole next frame in one pass
-            out = self._next_frame(h, temperature, top_k, generator)
+            out = self._next_frame(h, cache.pending, temperature, top_k, generator)
             cache.pending, cache.pending_index = out[0], index + 1
             return out
         x = self._sof(frame_index, self.embed_actions(action[:, None])[:, 0], b)
@@ -556,7 +578,8 @@ class WorldTransformer(nn.Module):
         b, f, n = tokens.shape
         if self.config.decoding == "frame":
             x, key_valid = self._window_blocks(tokens, actions, frames, context, action)
-            return self._next_frame(self._run(x, key_valid=key_valid)[:, -n:], temperature, top_k, generator)
+            return self._next_frame(self._run(x, key_valid=key_valid)[:, -n:], tokens[:, -1], temperature, top_k,
+                                    generator)
         seq_actions = torch.cat([actions, action[:, None]], 1)
         partial = torch.zeros(b, n, dtype=torch.long, device=tokens.device)
         for j in range(n):

@@ -36,6 +36,8 @@ class TrainConfig:
     """``frame``: a whole future frame per transformer pass (the default); ``token``: one token per pass (iVideoGPT's layout)."""
     grid_conv: bool = True
     """Frame decoding: a 3x3 depthwise convolution over each frame's token grid in every MLP."""
+    copy_logit: float = 0.0
+    """Frame decoding: starting value of a learned bonus on each slot's current-token logit (0: none; see docs/training.md)."""
     data: str = "small"
     """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of a dataset (Mini-SSMB or trajectories)."""
     data_dir: str = "data"

@@ -190,7 +190,8 @@ def build_model(cfg: TrainConfig, data: _Data, ddp: Distributed) -> tuple[CoCoWo
     """The world model of ``cfg`` for ``data``'s algebra, warm-started from ``cfg.init`` when given."""
     wm_cfg = WorldModelConfig.preset(cfg.size, algebra=data.algebra, context_frames=cfg.context_frames,
                                      horizon=max(cfg.horizon, 1), decoding=cfg.decoding,
-                                     grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid)
+                                     grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid,
+                                     copy_logit=cfg.copy_logit)
     model = CoCoWorldModel(wm_cfg, device=ddp.device)
     meta = {}
     if cfg.init:
