@@ -11,6 +11,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_grid16 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_grid16
     python benchmarks/paired_study.py --study metaworld_explore --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
     python benchmarks/paired_study.py --study metaworld_explore_copy --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
+    python benchmarks/paired_study.py --study metaworld_local --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -44,7 +45,7 @@ import torch
 
 from coco_rl.evaluation.stats import format_difference, paired_difference
 from coco_rl.io import differing_options, label_slug
-from coco_rl.models import WorldModelConfig
+from coco_rl.models import TokenizerConfig, WorldModelConfig
 from coco_rl.training import TrainConfig
 from coco_rl.training.trainer import train_tokenizer_only
 
@@ -96,6 +97,14 @@ STUDIES = {
     "metaworld_explore_copy": ("baseline", {
         "baseline": {"loss": "baseline", "copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
         "coco": {"copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
+    }),
+    # the same data on a tokenizer whose encoder normalises per position: a token changes only
+    # where its neighbourhood does (GroupNorm's frame-wide statistics flip a third of the
+    # tokens of unchanged patches); its own tokenizer, so its own --out
+    "metaworld_local": ("baseline", {
+        "baseline": {"loss": "baseline", "tokenizer_norm": "channel", **_METAWORLD,
+                     "data": "{data_dir}/metaworld_explore"},
+        "coco": {"tokenizer_norm": "channel", **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
@@ -168,8 +177,12 @@ def train_shared_tokenizer(args, seed: int, options: dict, tokenizer: Path) -> N
 def check_shared_tokenizer(tokenizer: Path, options: dict) -> None:
     """Stop, naming both, when ``<out>/tokenizer`` is of another architecture than a run's
     (another study's tokenizer under the same ``--out``)."""
-    have = json.loads((tokenizer / "config.json").read_text())["model"]["tokenizer"]
-    want = dataclasses.asdict(WorldModelConfig.preset(options["size"], tokenizer_grid=options.get("tokenizer_grid", 0)).tokenizer)
+    # a tokenizer saved before a field existed was built as its default is
+    have = {**dataclasses.asdict(TokenizerConfig()),
+            **json.loads((tokenizer / "config.json").read_text())["model"]["tokenizer"]}
+    have["levels"] = list(have["levels"])
+    want = dataclasses.asdict(WorldModelConfig.preset(options["size"], tokenizer_grid=options.get("tokenizer_grid", 0),
+                                                      tokenizer_norm=options.get("tokenizer_norm", "group")).tokenizer)
     want["levels"] = list(want["levels"])
     if have != want:
         raise SystemExit(f"{tokenizer} is a tokenizer {have}, the runs of this study need {want}: "

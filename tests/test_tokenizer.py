@@ -67,3 +67,27 @@ def test_tokenizer_learns_minigrid_frames(ssmb_train):
         loss.backward()
         opt.step()
     assert loss.item() < first / 5
+
+
+@pytest.mark.parametrize("res_blocks", [1, 2])
+def test_channel_norm_encoder_is_local(res_blocks):
+    # each residual block's two 3x3 convolutions reach 2 patches further; nothing else mixes
+    # positions under per-position normalisation, so patches farther away keep their latents
+    torch.manual_seed(0)
+    cfg = TokenizerConfig(channels=16, res_blocks=res_blocks, pixel_channels=8, encoder_norm="channel")
+    tok = VideoTokenizer(cfg).double().eval()
+    x = torch.rand(1, 3, 64, 64, dtype=torch.float64)
+    y = x.clone()
+    y[..., :8, :8] = torch.rand(3, 8, 8, dtype=torch.float64)  # patch (0, 0) only
+    with torch.no_grad():
+        dz = (tok.encoder(x) - tok.encoder(y)).abs().amax(1)[0]  # (8, 8)
+    reach = 2 * res_blocks
+    far = torch.ones(8, 8, dtype=torch.bool)
+    far[: reach + 1, : reach + 1] = False
+    assert dz[far].max() == 0 and dz[0, 0] > 0
+    # GroupNorm's statistics span the frame: the same edit moves every latent
+    group = VideoTokenizer(TokenizerConfig(channels=16, res_blocks=res_blocks, pixel_channels=8)).double().eval()
+    with torch.no_grad():
+        assert ((group.encoder(x) - group.encoder(y)).abs().amax(1)[0][far] > 0).all()
+    with pytest.raises(ValueError, match="encoder_norm"):
+        TokenizerConfig(encoder_norm="batch")

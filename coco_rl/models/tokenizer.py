@@ -62,6 +62,10 @@ class TokenizerConfig:
     """Width of the full-resolution refinement of the decoder."""
     levels: tuple[int, ...] = (8, 5, 5, 5)
     """FSQ levels per code channel; the vocabulary is their product."""
+    encoder_norm: str = "group"
+    """Encoder normalisation: ``"group"`` (GroupNorm: statistics over the whole frame, so a move
+    anywhere shifts every token's latent) or ``"channel"`` (LayerNorm over channels at each
+    position: a token depends only on the pixels near its patch)."""
 
     @classmethod
     def tiny(cls) -> "TokenizerConfig":
@@ -79,6 +83,8 @@ class TokenizerConfig:
         self.levels = tuple(int(x) for x in self.levels)
         if any(level < 2 for level in self.levels):
             raise ValueError(f"FSQ levels must be >= 2, got {self.levels}")
+        if self.encoder_norm not in ("group", "channel"):
+            raise ValueError(f"encoder_norm must be 'group' or 'channel', got {self.encoder_norm!r}")
 
     @property
     def tokens_per_frame(self) -> int:
@@ -129,12 +135,27 @@ class FSQ(nn.Module):
         return q / (self.levels // 2).to(q.dtype)
 
 
-class _ResBlock(nn.Module):
+class ChannelNorm(nn.Module):
+    """LayerNorm over the channels of ``[B, C, H, W]`` at each position (no spatial statistics)."""
+
     def __init__(self, c: int):
         super().__init__()
+        self.norm = nn.LayerNorm(c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+def _norm(kind: str, c: int) -> nn.Module:
+    return ChannelNorm(c) if kind == "channel" else nn.GroupNorm(8, c)
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, c: int, norm: str = "group"):
+        super().__init__()
         self.block = nn.Sequential(
-            nn.GroupNorm(8, c), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1),
-            nn.GroupNorm(8, c), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1),
+            _norm(norm, c), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1),
+            _norm(norm, c), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1),
         )
 
     def forward(self, x):
@@ -152,8 +173,8 @@ class VideoTokenizer(nn.Module):
         self.fsq = FSQ(config.levels)
         self.encoder = nn.Sequential(
             nn.Conv2d(3, c, kernel_size=p, stride=p),
-            *[_ResBlock(c) for _ in range(config.res_blocks)],
-            nn.GroupNorm(8, c), nn.SiLU(), nn.Conv2d(c, self.fsq.dim, 1),
+            *[_ResBlock(c, config.encoder_norm) for _ in range(config.res_blocks)],
+            _norm(config.encoder_norm, c), nn.SiLU(), nn.Conv2d(c, self.fsq.dim, 1),
         )
         self.decoder = nn.Sequential(
             nn.Conv2d(self.fsq.dim, c, 1),

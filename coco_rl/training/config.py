@@ -56,6 +56,8 @@ class TrainConfig:
     """Path of a trained tokenizer checkpoint to reuse instead of training one."""
     tokenizer_grid: int = 0
     """Token grid side (0: the size preset's 8x8 = 64 tokens per frame; 16 draws an arm in 4x4-pixel patches, 4x the tokens)."""
+    tokenizer_norm: str = "group"
+    """Tokenizer encoder normalisation: ``group`` (GroupNorm, frame-wide statistics) or ``channel`` (per position: tokens of unchanged patches stay put)."""
     batch: int = 16
     """Clips per world-model step (per process)."""
     tokenizer_batch: int = 64
