@@ -132,8 +132,9 @@ class DrQV2Config:
 
     @classmethod
     def cpu(cls) -> "DrQV2Config":
-        """Smaller heads and batches that update at a few steps per second on 2 CPU cores."""
-        return cls(hidden_dim=256, batch_size=64, updates_per_step=1, seed_frames=2_000, std_frames=20_000)
+        """Smaller heads and batches and a strided encoder: ~9 updates per second on one CPU core."""
+        return cls(hidden_dim=256, batch_size=64, updates_per_step=1, seed_frames=2_000, std_frames=20_000,
+                   conv_stride=2)
 
     @classmethod
     def debug(cls) -> "DrQV2Config":
