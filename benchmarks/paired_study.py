@@ -54,6 +54,8 @@ METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "
 
 # the MetaWorld runs: "{data_dir}" is --data-dir; a longer tokenizer (the arm moves a few pixels a step)
 _METAWORLD = {"data": "{data_dir}/metaworld", "eval_horizon": 4, "tokenizer_steps": 2000}
+_LOCAL = {**_METAWORLD, "data": "{data_dir}/metaworld_explore", "tokenizer_norm": "channel", "tokenizer_kernel": 1,
+          "copy_logit": 6.0}
 # study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
 STUDIES = {
     "equal_compute": ("baseline", {
@@ -98,13 +100,13 @@ STUDIES = {
         "baseline": {"loss": "baseline", "copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
         "coco": {"copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
     }),
-    # the same data on a tokenizer whose encoder normalises per position: a token changes only
-    # where its neighbourhood does (GroupNorm's frame-wide statistics flip a third of the
-    # tokens of unchanged patches); its own tokenizer, so its own --out
+    # the same data on a per-patch tokenizer encoder (per-position norm, 1x1 residual
+    # convolutions): a token changes only where its own patch does (GroupNorm's frame-wide
+    # statistics and 3x3 reach flip a third of the tokens of unchanged patches), plus the copy
+    # logit; its own tokenizer, so its own --out
     "metaworld_local": ("baseline", {
-        "baseline": {"loss": "baseline", "tokenizer_norm": "channel", **_METAWORLD,
-                     "data": "{data_dir}/metaworld_explore"},
-        "coco": {"tokenizer_norm": "channel", **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
+        "baseline": {"loss": "baseline", **_LOCAL},
+        "coco": {**_LOCAL},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
@@ -182,7 +184,8 @@ def check_shared_tokenizer(tokenizer: Path, options: dict) -> None:
             **json.loads((tokenizer / "config.json").read_text())["model"]["tokenizer"]}
     have["levels"] = list(have["levels"])
     want = dataclasses.asdict(WorldModelConfig.preset(options["size"], tokenizer_grid=options.get("tokenizer_grid", 0),
-                                                      tokenizer_norm=options.get("tokenizer_norm", "group")).tokenizer)
+                                                      tokenizer_norm=options.get("tokenizer_norm", "group"),
+                                                      tokenizer_kernel=options.get("tokenizer_kernel", 3)).tokenizer)
     want["levels"] = list(want["levels"])
     if have != want:
         raise SystemExit(f"{tokenizer} is a tokenizer {have}, the runs of this study need {want}: "

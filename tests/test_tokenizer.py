@@ -91,3 +91,17 @@ def test_channel_norm_encoder_is_local(res_blocks):
         assert ((group.encoder(x) - group.encoder(y)).abs().amax(1)[0][far] > 0).all()
     with pytest.raises(ValueError, match="encoder_norm"):
         TokenizerConfig(encoder_norm="batch")
+
+
+def test_per_patch_encoder_keeps_the_tokens_of_unchanged_patches():
+    torch.manual_seed(0)
+    cfg = TokenizerConfig(channels=16, res_blocks=2, pixel_channels=8, encoder_norm="channel", encoder_kernel=1)
+    tok = VideoTokenizer(cfg).double().eval()
+    x = torch.rand(1, 3, 64, 64, dtype=torch.float64)
+    y = x.clone()
+    y[..., 8:16, 16:24] = torch.rand(3, 8, 8, dtype=torch.float64)  # patch (1, 2) only
+    with torch.no_grad():
+        dz = (tok.encoder(x) - tok.encoder(y)).abs().amax(1)[0]  # (8, 8)
+    assert dz[1, 2] > 0 and dz.flatten().gt(0).sum() == 1
+    with pytest.raises(ValueError, match="encoder_kernel"):
+        TokenizerConfig(encoder_kernel=5)

@@ -66,6 +66,10 @@ class TokenizerConfig:
     """Encoder normalisation: ``"group"`` (GroupNorm: statistics over the whole frame, so a move
     anywhere shifts every token's latent) or ``"channel"`` (LayerNorm over channels at each
     position: a token depends only on the pixels near its patch)."""
+    encoder_kernel: int = 3
+    """Kernel of the encoder's residual convolutions: 3 lets a token see 2 patches around per
+    block; 1 makes the encoder a per-patch MLP (with ``encoder_norm="channel"``, a token
+    changes only where its own patch does)."""
 
     @classmethod
     def tiny(cls) -> "TokenizerConfig":
@@ -83,6 +87,8 @@ class TokenizerConfig:
         self.levels = tuple(int(x) for x in self.levels)
         if any(level < 2 for level in self.levels):
             raise ValueError(f"FSQ levels must be >= 2, got {self.levels}")
+        if self.encoder_kernel not in (1, 3):
+            raise ValueError(f"encoder_kernel must be 1 or 3, got {self.encoder_kernel}")
         if self.encoder_norm not in ("group", "channel"):
             raise ValueError(f"encoder_norm must be 'group' or 'channel', got {self.encoder_norm!r}")
 
@@ -151,11 +157,11 @@ def _norm(kind: str, c: int) -> nn.Module:
 
 
 class _ResBlock(nn.Module):
-    def __init__(self, c: int, norm: str = "group"):
+    def __init__(self, c: int, norm: str = "group", kernel: int = 3):
         super().__init__()
         self.block = nn.Sequential(
-            _norm(norm, c), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1),
-            _norm(norm, c), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1),
+            _norm(norm, c), nn.SiLU(), nn.Conv2d(c, c, kernel, padding=kernel // 2),
+            _norm(norm, c), nn.SiLU(), nn.Conv2d(c, c, kernel, padding=kernel // 2),
         )
 
     def forward(self, x):
@@ -173,7 +179,7 @@ class VideoTokenizer(nn.Module):
         self.fsq = FSQ(config.levels)
         self.encoder = nn.Sequential(
             nn.Conv2d(3, c, kernel_size=p, stride=p),
-            *[_ResBlock(c, config.encoder_norm) for _ in range(config.res_blocks)],
+            *[_ResBlock(c, config.encoder_norm, config.encoder_kernel) for _ in range(config.res_blocks)],
             _norm(config.encoder_norm, c), nn.SiLU(), nn.Conv2d(c, self.fsq.dim, 1),
         )
         self.decoder = nn.Sequential(

@@ -82,7 +82,8 @@ class WorldModelConfig:
     @classmethod
     def preset(cls, size: str = "tiny", *, algebra: str = "minigrid", context_frames: int = 1, horizon: int = 10,
                decoding: str = "frame", grid_conv: bool = True, tokenizer_grid: int = 0,
-               copy_logit: float = 0.0, tokenizer_norm: str = "group") -> "WorldModelConfig":
+               copy_logit: float = 0.0, tokenizer_norm: str = "group",
+               tokenizer_kernel: int = 3) -> "WorldModelConfig":
         """``tiny`` (CPU, tests), ``small``, ``medium``, ``ivideogpt`` (12 layers, 768 wide, 12 heads).
 
         ``horizon`` future frames fit after the context: ``max_frames = context + horizon``.
@@ -90,7 +91,8 @@ class WorldModelConfig:
         ``grid_conv``: the frame-decoding MLPs' 3x3 convolution over each frame's token grid;
         ``tokenizer_grid``: the token grid side (0: the preset's 8; 16 is 4x the tokens per frame);
         ``copy_logit``: the starting bonus on the logit of each slot's current token (0: none);
-        ``tokenizer_norm``: the tokenizer encoder's normalisation (``"group"`` or ``"channel"``).
+        ``tokenizer_norm``: the tokenizer encoder's normalisation (``"group"`` or ``"channel"``);
+        ``tokenizer_kernel``: its residual convolutions' kernel (3, or 1: a per-patch encoder).
         """
         if size not in PRESETS:
             raise ValueError(f"unknown size {size!r}; presets are {PRESETS}")
@@ -98,7 +100,7 @@ class WorldModelConfig:
         tok = TokenizerConfig.tiny() if size in ("tiny", "small") else TokenizerConfig()
         if tokenizer_grid:
             tok = dataclasses.replace(tok, grid=tokenizer_grid)
-        tok = dataclasses.replace(tok, encoder_norm=tokenizer_norm)
+        tok = dataclasses.replace(tok, encoder_norm=tokenizer_norm, encoder_kernel=tokenizer_kernel)
         tf = getattr(TransformerConfig, size)(max_frames=max_frames, decoding=decoding, grid_conv=grid_conv,
                                                copy_logit=copy_logit)
         return cls(tokenizer=tok, transformer=tf, algebra=algebra, context_frames=context_frames)

@@ -58,6 +58,8 @@ class TrainConfig:
     """Token grid side (0: the size preset's 8x8 = 64 tokens per frame; 16 draws an arm in 4x4-pixel patches, 4x the tokens)."""
     tokenizer_norm: str = "group"
     """Tokenizer encoder normalisation: ``group`` (GroupNorm, frame-wide statistics) or ``channel`` (per position: tokens of unchanged patches stay put)."""
+    tokenizer_kernel: int = 3
+    """Kernel of the tokenizer encoder's residual convolutions: 3, or 1 (per patch: with ``tokenizer_norm=channel`` a static patch keeps its token)."""
     batch: int = 16
     """Clips per world-model step (per process)."""
     tokenizer_batch: int = 64

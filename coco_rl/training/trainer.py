@@ -191,7 +191,8 @@ def build_model(cfg: TrainConfig, data: _Data, ddp: Distributed) -> tuple[CoCoWo
     wm_cfg = WorldModelConfig.preset(cfg.size, algebra=data.algebra, context_frames=cfg.context_frames,
                                      horizon=max(cfg.horizon, 1), decoding=cfg.decoding,
                                      grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid,
-                                     copy_logit=cfg.copy_logit, tokenizer_norm=cfg.tokenizer_norm)
+                                     copy_logit=cfg.copy_logit, tokenizer_norm=cfg.tokenizer_norm,
+                                     tokenizer_kernel=cfg.tokenizer_kernel)
     model = CoCoWorldModel(wm_cfg, device=ddp.device)
     meta = {}
     if cfg.init:
