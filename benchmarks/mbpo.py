@@ -1,7 +1,7 @@
 """DrQ-v2 against MBPO with the baseline and the CoCo world model on MetaWorld (issue 13), and
 the collectors' environment throughput with 1, 2 and 4 workers.
 
-    python benchmarks/mbpo.py                                   # CPU scale: 2 tasks x 3 seeds x 3 methods
+    python benchmarks/mbpo.py --set demos=5                     # CPU scale: 2 tasks x 3 seeds x 3 methods, 5 demonstrations
     python benchmarks/mbpo.py --report                          # the table and curves of what has run
     python benchmarks/mbpo.py --throughput --workers 1 2 4      # env steps/s per worker count
     python benchmarks/mbpo.py --preset paper --tasks button-press-topdown-wall coffee-push door-lock hammer \\

@@ -12,6 +12,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_explore --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
     python benchmarks/paired_study.py --study metaworld_explore_copy --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
     python benchmarks/paired_study.py --study metaworld_local --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local_factored --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -107,6 +108,11 @@ STUDIES = {
     "metaworld_local": ("baseline", {
         "baseline": {"loss": "baseline", **_LOCAL},
         "coco": {**_LOCAL},
+    }),
+    # the same with a head that predicts each FSQ digit (same --out: the same tokenizer)
+    "metaworld_local_factored": ("baseline", {
+        "baseline": {"loss": "baseline", "factored_head": True, **_LOCAL},
+        "coco": {"factored_head": True, **_LOCAL},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")

@@ -81,6 +81,12 @@ class TransformerConfig:
     """``"frame"``: a whole future frame per forward pass (block-causal); ``"token"``: one token per pass."""
     grid_conv: bool = True
     """Frame decoding: a depthwise 3x3 convolution over each frame's token grid inside every MLP."""
+    factored_head: bool = False
+    """Predict each FSQ digit of a code (``sum(code_levels)`` logits, summed into the joint
+    code's logit) instead of ``vocab_size`` independent codes: codes that share a digit share
+    evidence, and the code distribution is the product of the digits'."""
+    code_levels: tuple[int, ...] = ()
+    """The tokenizer's FSQ levels (synced by ``WorldModelConfig``); needed by ``factored_head``."""
     copy_logit: float = 0.0
     """Frame decoding: the starting value of a learned bonus on the logit of the token the slot
     holds now (0: none). Where most of a frame stays but its tokens flicker, a model must
@@ -110,6 +116,7 @@ class TransformerConfig:
             raise ValueError(f"n_embd {self.n_embd} must be divisible by n_head {self.n_head}")
         if self.decoding not in ("frame", "token"):
             raise ValueError(f"decoding must be 'frame' or 'token', got {self.decoding!r}")
+        self.code_levels = tuple(int(x) for x in self.code_levels)
         if self.copy_logit < 0 or (self.copy_logit > 0 and self.decoding != "frame"):
             raise ValueError(f"copy_logit={self.copy_logit} needs frame decoding and a value >= 0 "
                              f"(decoding={self.decoding!r})")
@@ -250,7 +257,21 @@ class WorldTransformer(nn.Module):
         self.drop = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(_Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(d, bias=config.bias)
-        self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
+        if config.factored_head:
+            # checked here, not in the config: WorldModelConfig syncs code_levels after building it
+            if math.prod(config.code_levels) != config.vocab_size:
+                raise ValueError(f"factored_head needs code_levels whose product is vocab_size={config.vocab_size}, "
+                                 f"got {config.code_levels}")
+            self.lm_head = nn.Linear(d, sum(config.code_levels), bias=False)
+            # digit_map[i-th digit's value row, code] = 1: the joint logit is the sum of its digits'
+            levels = torch.tensor(config.code_levels)
+            basis = torch.cumprod(torch.cat([torch.ones(1, dtype=torch.long), levels[:-1]]), 0)
+            codes = torch.arange(config.vocab_size)
+            rows = [F.one_hot((codes // b) % lv, int(lv)).T for b, lv in zip(basis, levels)]
+            self.register_buffer("digit_map", torch.cat(rows, 0).float(), persistent=False)
+        else:
+            self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
+            self.digit_map = None
         # created only when asked for: checkpoints without it keep loading strictly
         self.copy_gain = nn.Parameter(torch.tensor(float(config.copy_logit))) if config.copy_logit > 0 else None
         self.reward_head = nn.Linear(d, 1)
@@ -467,9 +488,12 @@ class WorldTransformer(nn.Module):
         )
 
     def logits(self, hidden: torch.Tensor, current: torch.Tensor | None = None) -> torch.Tensor:
-        """``hidden [..., N, D]`` -> ``[..., N, V]``; with ``copy_logit``, slot ``j``'s logit of
+        """``hidden [..., N, D]`` -> ``[..., N, V]`` (under ``factored_head`` each code's logit is
+        the sum of its digits'); with ``copy_logit``, slot ``j``'s logit of
         ``current[..., j]`` (the token it holds now) gains the learned ``copy_gain``."""
         out = self.lm_head(hidden)
+        if self.digit_map is not None:
+            out = out @ self.digit_map.to(out.dtype)  # (..., sum(levels)) -> (..., V)
         if self.copy_gain is None or current is None:
             return out
         bonus = self.copy_gain.to(out.dtype).expand(current.shape).unsqueeze(-1)
@@ -555,7 +579,7 @@ class WorldTransformer(nn.Module):
         out = []
         for j in range(n):
             h = self._run(x, cache)[:, -1]
-            tok = self._pick(self.lm_head(h), temperature, top_k, generator)
+            tok = self._pick(self.logits(h), temperature, top_k, generator)
             out.append(tok)
             x = self._token(tok, frame_index, j)
         h = self._run(x, cache)[:, -1]  # the last token: reward and termination read it
@@ -588,7 +612,7 @@ class WorldTransformer(nn.Module):
             length = f * (n + 1) + 1 + j
             h = self._run(x[:, :length], key_valid=None if key_valid is None else key_valid[:, :length])[:, -1]
             partial = partial.clone()
-            partial[:, j] = self._pick(self.lm_head(h), temperature, top_k, generator)
+            partial[:, j] = self._pick(self.logits(h), temperature, top_k, generator)
         x, key_valid = self.embed_window(torch.cat([tokens, partial[:, None]], 1), seq_actions, frames + 1, context)
         h = self._run(x, key_valid=key_valid)[:, -1]
         return partial, self.reward_head(h), self.termination_head(h)

@@ -73,6 +73,7 @@ class WorldModelConfig:
         alg = get_algebra(self.algebra)
         t = self.transformer
         t.vocab_size = self.tokenizer.vocab_size
+        t.code_levels = tuple(self.tokenizer.levels)
         t.tokens_per_frame = self.tokenizer.tokens_per_frame
         t.action_dim = alg.n
         t.discrete = alg.kind == "discrete"
@@ -83,7 +84,7 @@ class WorldModelConfig:
     def preset(cls, size: str = "tiny", *, algebra: str = "minigrid", context_frames: int = 1, horizon: int = 10,
                decoding: str = "frame", grid_conv: bool = True, tokenizer_grid: int = 0,
                copy_logit: float = 0.0, tokenizer_norm: str = "group",
-               tokenizer_kernel: int = 3) -> "WorldModelConfig":
+               tokenizer_kernel: int = 3, factored_head: bool = False) -> "WorldModelConfig":
         """``tiny`` (CPU, tests), ``small``, ``medium``, ``ivideogpt`` (12 layers, 768 wide, 12 heads).
 
         ``horizon`` future frames fit after the context: ``max_frames = context + horizon``.
@@ -92,7 +93,8 @@ class WorldModelConfig:
         ``tokenizer_grid``: the token grid side (0: the preset's 8; 16 is 4x the tokens per frame);
         ``copy_logit``: the starting bonus on the logit of each slot's current token (0: none);
         ``tokenizer_norm``: the tokenizer encoder's normalisation (``"group"`` or ``"channel"``);
-        ``tokenizer_kernel``: its residual convolutions' kernel (3, or 1: a per-patch encoder).
+        ``tokenizer_kernel``: its residual convolutions' kernel (3, or 1: a per-patch encoder);
+        ``factored_head``: the token head predicts each FSQ digit of a code.
         """
         if size not in PRESETS:
             raise ValueError(f"unknown size {size!r}; presets are {PRESETS}")
@@ -102,7 +104,7 @@ class WorldModelConfig:
             tok = dataclasses.replace(tok, grid=tokenizer_grid)
         tok = dataclasses.replace(tok, encoder_norm=tokenizer_norm, encoder_kernel=tokenizer_kernel)
         tf = getattr(TransformerConfig, size)(max_frames=max_frames, decoding=decoding, grid_conv=grid_conv,
-                                               copy_logit=copy_logit)
+                                               copy_logit=copy_logit, factored_head=factored_head)
         return cls(tokenizer=tok, transformer=tf, algebra=algebra, context_frames=context_frames)
 
     def to_dict(self) -> dict[str, Any]:

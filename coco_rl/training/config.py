@@ -36,6 +36,8 @@ class TrainConfig:
     """``frame``: a whole future frame per transformer pass (the default); ``token``: one token per pass (iVideoGPT's layout)."""
     grid_conv: bool = True
     """Frame decoding: a 3x3 depthwise convolution over each frame's token grid in every MLP."""
+    factored_head: bool = False
+    """The token head predicts each FSQ digit of a code (sum(levels) logits) instead of every code (prod(levels))."""
     copy_logit: float = 0.0
     """Frame decoding: starting value of a learned bonus on each slot's current-token logit (0: none; see docs/training.md)."""
     data: str = "small"

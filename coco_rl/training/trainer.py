@@ -192,7 +192,7 @@ def build_model(cfg: TrainConfig, data: _Data, ddp: Distributed) -> tuple[CoCoWo
                                      horizon=max(cfg.horizon, 1), decoding=cfg.decoding,
                                      grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid,
                                      copy_logit=cfg.copy_logit, tokenizer_norm=cfg.tokenizer_norm,
-                                     tokenizer_kernel=cfg.tokenizer_kernel)
+                                     tokenizer_kernel=cfg.tokenizer_kernel, factored_head=cfg.factored_head)
     model = CoCoWorldModel(wm_cfg, device=ddp.device)
     meta = {}
     if cfg.init:
