@@ -37,3 +37,25 @@ def test_ceiling_is_the_tokenizer_oracles_cosine(tmp_path):
                 cosines.append(float(a @ b / (a.norm() * b.norm())))
     assert out["clips"] == 2
     assert abs(out["ARC_ref_ceiling"] - sum(cosines) / len(cosines)) < 1e-4
+
+
+def test_token_stability_script_counts_changed_tokens_by_hand(tmp_path):
+    spec2 = importlib.util.spec_from_file_location("token_stability", ROOT / "benchmarks" / "token_stability.py")
+    stab = importlib.util.module_from_spec(spec2)
+    spec2.loader.exec_module(stab)
+    g = torch.Generator().manual_seed(1)
+    frames = torch.randint(0, 255, (4, 3, 64, 64), dtype=torch.uint8, generator=g)
+    frames[2] = frames[1]  # one transition without any change
+    traj = make_trajectory(frames, torch.zeros(3, 4))
+    root = write_trajectories(tmp_path / "d", {"train": [traj], "test": [traj]}, source="toy")
+    torch.manual_seed(0)
+    model = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1)).eval()
+    save_checkpoint(model, tmp_path / "ck")
+    rows = stab.main(["--checkpoints", str(tmp_path / "ck"), "--data", str(root), "--horizon", "1", "--stride", "1",
+                      "--json", str(tmp_path / "out.json")])
+    with torch.no_grad():
+        z = model.encode(frames[:, None])[:, 0]  # (4, 64)
+    want = float((z[1:] != z[:-1]).float().mean())
+    assert rows[0]["transitions"] == 3 and abs(rows[0]["changed"] - want) < 1e-9
+    # the unchanged transition's 64 patches are the only ones in the lowest bin, and keep their tokens
+    assert abs(rows[0]["bins"]["[0, 1)"]["share"] - 1 / 3) < 1e-6 and rows[0]["bins"]["[0, 1)"]["changed"] == 0.0

@@ -61,7 +61,7 @@ from ..models.world_model import CoCoWorldModel
 from ..viz import save_frame_grid
 from .common import spread_indices
 
-__all__ = ["COLUMNS", "WorldModelRollout", "clip_batch", "evaluate", "save_grid", "tokenizer_ceiling"]
+__all__ = ["COLUMNS", "WorldModelRollout", "clip_batch", "evaluate", "save_grid", "token_stability", "tokenizer_ceiling"]
 
 COLUMNS = ("ARC_ref", "ARC_inv", "DE", "DE_mse", "PSNR", "SSIM")
 
@@ -300,6 +300,53 @@ def tokenizer_ceiling(tokenizer, dataset, horizon: int = 4, max_clips: int = 300
     return {"clips": len(clips), "horizon": horizon, "ARC_ref_ceiling": float(oracle["arc_ref"]),
             "ARC_ref_ceiling_recon": float(oracle_recon["arc_ref"]),
             "PSNR_tokenizer": float(psnr(torch.cat(parts["oracle"]).flatten(0, 1), torch.cat(parts["future"]).flatten(0, 1)).mean())}
+
+
+STABILITY_BINS = ((0, 1), (1, 8), (8, 32), (32, 256))
+"""Bins of a patch's largest per-pixel change ``|s_{t+1} - s_t|`` (grey levels) in :func:`token_stability`."""
+
+
+@torch.no_grad()
+def token_stability(tokenizer, dataset, max_transitions: int = 128, stride: int = 7) -> dict:
+    """How often a token changes from ``s_t`` to ``s_{t+1}``, overall and binned by how much
+    its patch's pixels change (``STABILITY_BINS``, the largest change of any pixel of the
+    patch in grey levels): a tokenizer whose tokens change where no pixel does makes the
+    world model predict noise. Transitions ``0, stride, 2 stride, ...`` of ``dataset``, at
+    most ``max_transitions``; ``tokenizer`` has ``encode`` and ``tokens_per_frame``.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from coco_rl.data.trajectories import make_trajectory, write_trajectories, TrajectoryDataset
+        >>> frames = torch.zeros(3, 3, 64, 64, dtype=torch.uint8)
+        >>> frames[1:, :, :8, :8] = 200  # one patch changes at the first step, none at the second
+        >>> root = write_trajectories(tempfile.mkdtemp() + "/d", {"test": [make_trajectory(frames, torch.zeros(2, 4))]},
+        ...                           source="toy")
+        >>> class PatchMean:  # a token per 8x8 patch: its mean grey level
+        ...     tokens_per_frame = 64
+        ...     def encode(self, x): return x.float().mean(-3).unflatten(-1, (8, 8)).unflatten(-3, (8, 8)).mean((-1, -3)).flatten(-2).long()
+        >>> out = token_stability(PatchMean(), TrajectoryDataset(root, "test"), stride=1)
+        >>> out["transitions"], out["changed"], out["bins"]["[0, 1)"]["changed"], out["bins"]["[32, 256)"]
+        (2, 0.0078125, 0.0, {'share': 0.0078125, 'changed': 1.0})
+    """
+    data = dataset.data
+    idx = torch.arange(0, len(dataset), stride)[:max_transitions]
+    if len(idx) == 0:
+        raise ValueError(f"{dataset.root}: no transition in its {dataset.split} split")
+    p0, p1 = data["pixels"][idx], data["next", "pixels"][idx]
+    z0 = tokenizer.encode(p0[:, None])[:, 0].cpu()
+    z1 = tokenizer.encode(p1[:, None])[:, 0].cpu()
+    n = tokenizer.tokens_per_frame
+    g = int(round(n ** 0.5))
+    side = p0.shape[-1] // g
+    delta = (p1.int() - p0.int()).abs().amax(-3)  # (T, H, W)
+    patch = delta.view(-1, g, side, g, side).amax((2, 4)).flatten(1)  # (T, N)
+    changed = z0 != z1
+    bins = {}
+    for lo, hi in STABILITY_BINS:
+        sel = (patch >= lo) & (patch < hi)
+        bins[f"[{lo}, {hi})"] = {"share": float(sel.float().mean()),
+                                 "changed": float(changed[sel].float().mean()) if sel.any() else float("nan")}
+    return {"transitions": len(idx), "changed": float(changed.float().mean()), "bins": bins}
 
 
 @torch.no_grad()
