@@ -55,8 +55,9 @@ METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "
 
 # the MetaWorld runs: "{data_dir}" is --data-dir; a longer tokenizer (the arm moves a few pixels a step)
 _METAWORLD = {"data": "{data_dir}/metaworld", "eval_horizon": 4, "tokenizer_steps": 2000}
-_LOCAL = {**_METAWORLD, "data": "{data_dir}/metaworld_explore", "tokenizer_norm": "channel", "tokenizer_kernel": 1,
-          "copy_logit": 6.0}
+# the collection with half its steps random (python -m coco_rl.data.metaworld --root <data-dir>/metaworld_explore ...)
+_EXPLORE = {**_METAWORLD, "data": "{data_dir}/metaworld_explore"}
+_LOCAL = {**_EXPLORE, "tokenizer_norm": "channel", "tokenizer_kernel": 1, "copy_logit": 6.0}
 # study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
 STUDIES = {
     "equal_compute": ("baseline", {
@@ -92,14 +93,14 @@ STUDIES = {
     # action repeat 4 so that a step moves the arm past the tokenizer's error
     # (python -m coco_rl.data.metaworld --root <data-dir>/metaworld_explore --action-repeat 4 --explore 0.5)
     "metaworld_explore": ("baseline", {
-        "baseline": {"loss": "baseline", **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
-        "coco": {**_METAWORLD, "data": "{data_dir}/metaworld_explore"},
+        "baseline": {"loss": "baseline", **_EXPLORE},
+        "coco": {**_EXPLORE},
     }),
     # the same with the copy logit: the slots start out copying their tokens, so the steps go to
     # what the action moves (same --out as metaworld_explore: the same tokenizer)
     "metaworld_explore_copy": ("baseline", {
-        "baseline": {"loss": "baseline", "copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
-        "coco": {"copy_logit": 6.0, **_METAWORLD, "data": "{data_dir}/metaworld_explore"},
+        "baseline": {"loss": "baseline", "copy_logit": 6.0, **_EXPLORE},
+        "coco": {"copy_logit": 6.0, **_EXPLORE},
     }),
     # the same data on a per-patch tokenizer encoder (per-position norm, 1x1 residual
     # convolutions): a token changes only where its own patch does (GroupNorm's frame-wide

@@ -132,9 +132,12 @@ class FSQ(nn.Module):
         digits = (q.round().long() + self.levels // 2)  # (..., d) in [0, L)
         return (digits * self.basis).sum(-1)
 
+    def indices_to_digits(self, indices: torch.Tensor) -> torch.Tensor:
+        """Code indices ``(...)`` -> their mixed-radix digits ``(..., d)``, digit ``i`` in ``[0, levels[i])``."""
+        return (indices.unsqueeze(-1) // self.basis) % self.levels
+
     def indices_to_codes(self, indices: torch.Tensor) -> torch.Tensor:
-        digits = (indices.unsqueeze(-1) // self.basis) % self.levels  # (..., d)
-        return (digits - self.levels // 2).float()
+        return (self.indices_to_digits(indices) - self.levels // 2).float()
 
     def normalize(self, q: torch.Tensor) -> torch.Tensor:
         """Integer codes -> roughly [-1, 1], the scale the decoder sees."""

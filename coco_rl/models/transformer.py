@@ -54,6 +54,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tensordict import TensorDict
 
+from .tokenizer import FSQ
+
 __all__ = ["TransformerConfig", "WorldTransformer", "KVCache"]
 
 
@@ -264,10 +266,8 @@ class WorldTransformer(nn.Module):
                                  f"got {config.code_levels}")
             self.lm_head = nn.Linear(d, sum(config.code_levels), bias=False)
             # digit_map[i-th digit's value row, code] = 1: the joint logit is the sum of its digits'
-            levels = torch.tensor(config.code_levels)
-            basis = torch.cumprod(torch.cat([torch.ones(1, dtype=torch.long), levels[:-1]]), 0)
-            codes = torch.arange(config.vocab_size)
-            rows = [F.one_hot((codes // b) % lv, int(lv)).T for b, lv in zip(basis, levels)]
+            digits = FSQ(config.code_levels).indices_to_digits(torch.arange(config.vocab_size))  # (V, d)
+            rows = [F.one_hot(digits[:, i], lv).T for i, lv in enumerate(config.code_levels)]
             self.register_buffer("digit_map", torch.cat(rows, 0).float(), persistent=False)
         else:
             self.lm_head = nn.Linear(d, config.vocab_size, bias=False)

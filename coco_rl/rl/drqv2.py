@@ -83,7 +83,7 @@ class DrQV2Config:
     conv_layers: int = 4
     """Encoder convolutions (the first with stride 2, the others ``conv_stride``)."""
     conv_stride: int = 1
-    """Stride of the encoder's convolutions after the first (DrQ-v2: 1; 2 costs ~1/20 the compute on CPUs)."""
+    """Stride of the encoder's convolutions after the first (DrQ-v2: 1; 2 halves an update's time on CPUs, docs/rl.md)."""
     feature_dim: int = 50
     """Width of the actor's and critics' trunk (linear + LayerNorm + tanh)."""
     hidden_dim: int = 1024

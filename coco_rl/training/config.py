@@ -39,7 +39,7 @@ class TrainConfig:
     factored_head: bool = False
     """The token head predicts each FSQ digit of a code (sum(levels) logits) instead of every code (prod(levels))."""
     copy_logit: float = 0.0
-    """Frame decoding: starting value of a learned bonus on each slot's current-token logit (0: none; see docs/training.md)."""
+    """Frame decoding: starting value of a learned bonus on each slot's current-token logit (0: none; see docs/world_model.md)."""
     data: str = "small"
     """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of a dataset (Mini-SSMB or trajectories)."""
     data_dir: str = "data"
