@@ -6,6 +6,7 @@ t-interval.
     python benchmarks/paired_study.py --study equal_compute --ratio R --seeds 0 1 2 3 4
     python benchmarks/paired_study.py --study cycle --seeds 0 1 2 3 4
     python benchmarks/paired_study.py --study cycle --report           # the tables only
+    python benchmarks/paired_study.py --study equal_compute_eps05 --ratio R --seeds 0 1 2 --out outputs/paired_eps05
     python benchmarks/paired_study.py --study decoding --steps 1000 --seeds 0 1 2
     python benchmarks/paired_study.py --study metaworld --steps 6000 --seeds 0 1 2 --out outputs/paired_metaworld
     python benchmarks/paired_study.py --study metaworld_grid16 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_grid16
@@ -75,6 +76,13 @@ STUDIES = {
         "token decoding": {"loss": "baseline", "decoding": "token"},
         "frame decoding": {"loss": "baseline"},
         "frame decoding, no grid convolution": {"loss": "baseline", "grid_conv": False},
+    }),
+    # issue 12: equal compute on a Mini-SSMB whose policy acts at random half the time
+    # (python -m coco_rl.data.mini_ssmb --root <data-dir>/mini_ssmb_eps05 --epsilon 0.5): ~4.7x
+    # the blocked forward moves of the default data, which its models cannot plan around
+    "equal_compute_eps05": ("baseline", {
+        "baseline": {"loss": "baseline", "steps": "ratio", "data": "{data_dir}/mini_ssmb_eps05"},
+        "coco": {"data": "{data_dir}/mini_ssmb_eps05"},
     }),
     # issue 11, target 4: continuous control on the library's MetaWorld collection
     # (python -m coco_rl.data.metaworld --root <data-dir>/metaworld), delta-form evaluation
