@@ -13,6 +13,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_explore --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
     python benchmarks/paired_study.py --study metaworld_explore_copy --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
     python benchmarks/paired_study.py --study metaworld_local --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local_ctx2 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local_factored --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
@@ -117,6 +118,13 @@ STUDIES = {
     "metaworld_local": ("baseline", {
         "baseline": {"loss": "baseline", **_LOCAL},
         "coco": {**_LOCAL},
+    }),
+    # the same with two context frames: MetaWorld's hand follows its mocap target with a lag of
+    # about one agent step (at action repeat 4 a pulse moves it 9, 18, 7 mm in the three steps
+    # after), so one frame hides the motion already under way; two frames show it
+    "metaworld_local_ctx2": ("baseline", {
+        "baseline": {"loss": "baseline", "context_frames": 2, **_LOCAL},
+        "coco": {"context_frames": 2, **_LOCAL},
     }),
     # the same with a head that predicts each FSQ digit (same --out: the same tokenizer)
     "metaworld_local_factored": ("baseline", {
