@@ -1,0 +1,98 @@
+"""MetaWorld with counterfactual ground truth (issue 11, target 4): the true simulator's own
+delta-form scores, and world models judged in branch form against the simulator's futures
+under the factual, the inverse and the zero actions.
+
+    MUJOCO_GL=egl python benchmarks/metaworld_branches.py --data data/metaworld_explore --max-clips 96 \\
+        --checkpoints baseline=outputs/paired_metaworld_local/metaworld_local/seed0/baseline/checkpoint \\
+                      coco=outputs/paired_metaworld_local/metaworld_local/seed0/coco/checkpoint
+
+The branches (``coco_rl.evaluation.simulator_reference.simulator_branches``: every test
+episode replayed from its recorded seed and actions, the MuJoCo state saved at each clip
+start and restored after each branch) are computed once and cached in
+``<out>/branches_<K>_<clips>.safetensors``; each checkpoint's scores go to
+``<out>/scores.json`` (reused when present) and the table to ``<out>/table.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from coco_rl.data.trajectories import TrajectoryDataset
+from coco_rl.evaluation.simulator_reference import (branch_scores, load_branches, save_branches,
+                                                    simulator_branches, simulator_reference)
+from coco_rl.io import write_json
+from coco_rl.models.checkpoint import load_checkpoint
+
+
+def _fmt(x) -> str:
+    return f"{x:+.3f}" if isinstance(x, float) else str(x)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", required=True, help="a MetaWorld collection (coco_rl.data.metaworld)")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--horizon", type=int, default=4)
+    parser.add_argument("--max-clips", type=int, default=96, help="clips, evenly spread (0: all)")
+    parser.add_argument("--checkpoints", nargs="*", default=[], metavar="LABEL=DIR")
+    parser.add_argument("--out", default="outputs/metaworld_branches")
+    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = TrajectoryDataset(args.data, args.split)
+    cache = out / f"branches_{args.horizon}_{args.max_clips or 'all'}.safetensors"
+    if cache.is_file():
+        branches, check = load_branches(cache)
+        if check.get("root") != str(dataset.root) or check.get("split") != args.split:
+            raise SystemExit(f"{cache} holds the branches of {check.get('root')}/{check.get('split')}, "
+                             f"not {dataset.root}/{args.split}: pass another --out")
+    else:
+        branches, check = simulator_branches(dataset, horizon=args.horizon, max_clips=args.max_clips or None,
+                                             progress=not args.quiet)
+        save_branches(branches, check, cache)
+    sim = simulator_reference(branches)
+    print(f"{len(branches)} clips of {dataset.root}/{args.split}, K={args.horizon}; replay check: max |diff| "
+          f"{check['replay_max_abs_diff']}, {check['replay_frames_differing']} start frames differ")
+    scores_path = out / "scores.json"
+    scores = json.loads(scores_path.read_text()) if scores_path.is_file() else {}
+    scores["simulator"] = {"delta": sim}
+    for spec in args.checkpoints:
+        label, _, path = spec.partition("=")
+        if not path:
+            raise SystemExit(f"--checkpoints takes LABEL=DIR, got {spec!r}")
+        key = f"{label}={path}"
+        if key not in scores:
+            model = load_checkpoint(path).eval()
+            scores[key] = {"branch": branch_scores(model, branches, dataset, progress=not args.quiet)}
+            write_json(scores_path, scores, indent=1)
+    write_json(scores_path, scores, indent=1)
+    lines = ["| predictor | delta ARC_ref | delta ARC_inv | DE | branch ARC (chance 1/3) | ref | inv | zero | "
+             "per step k | tokenizer ceiling |", "|---|---|---|---|---|---|---|---|---|---|",
+             f"| true simulator | {sim['ARC_ref']:.3f} | {sim['ARC_inv']:.3f} | {sim['DE']:.3f} | 1 | 1 | 1 | 1 | | |"]
+    for key, s in scores.items():
+        if key == "simulator":
+            continue
+        b = s["branch"]
+        lines.append(f"| {key.split('=')[0]} (`{key.split('=', 1)[1]}`) | | | | {b['ARC_branch']:.3f} | {b['ARC_ref']:.3f} | "
+                     f"{b['ARC_inv']:.3f} | {b['ARC_zero']:.3f} | {' / '.join(f'{x:.2f}' for x in b['ARC_branch_k'])} | "
+                     f"{b['ceiling_ARC_branch']:.3f} |")
+    table = "\n".join(lines)
+    (out / "table.md").write_text(table + "\n")
+    print(f"simulator per step k: ARC_inv {' / '.join(f'{x:.3f}' for x in sim['ARC_inv_k'])}, "
+          f"DE {' / '.join(f'{x:.3f}' for x in sim['DE_k'])}")
+    print(table)
+    return scores
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,292 @@
+"""The true simulator as the predictor of the delta protocol, on a MetaWorld collection.
+
+Delta-form ARC (``docs/metrics.md``) scores a model by the change it predicts from ``s_t``
+under the factual actions and under their inverses. What the *true* dynamics score on the
+same clips is the reference a model is measured against, and on MetaWorld it is not 1:
+the hand follows its mocap target with a lag of about one agent step (at action repeat 4 a
+one-step pulse moves it over the next three steps), so the change right after ``s_t`` is
+mostly the motion already under way, which no action taken at ``t`` undoes; and the zero
+action does not stop that motion either (the simulator's own drift energy is above 0).
+
+:func:`simulator_reference` replays every test episode of a collection written by
+:func:`coco_rl.data.metaworld.collect_metaworld` from its recorded seed and actions (and
+checks that the replay reproduces the recorded frames), and at the start ``s_t`` of each
+evaluation clip branches the simulator under the inverse actions ``I(a_t..a_{t+K-1})`` and
+under the zero action, restoring the full MuJoCo state after each branch. The clips are
+those of :func:`coco_rl.evaluation.delta.evaluate` with one context frame (non-overlapping
+windows of ``K`` transitions, ``max_clips`` evenly spread), and the scores are computed by
+the same metric functions, overall and per step ``k``.
+
+Examples:
+    >>> from coco_rl.evaluation.simulator_reference import simulator_branches
+    >>> simulator_branches("no/such/collection")   # doctest: +IGNORE_EXCEPTION_DETAIL
+    Traceback (most recent call last):
+    DatasetError: no/such/collection/metadata.json is missing ...
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from ..actions import get_algebra
+from ..data.storage import DatasetError
+from ..data.trajectories import TrajectoryDataset
+from ..frames import to_uint8
+from ..metrics.controllability import arc_branch, arc_delta, drift_energy
+from .common import spread_indices
+
+
+class _Snapshot:
+    """The full MuJoCo state of a MetaWorld env and the counters its ``step`` reads."""
+
+    def __init__(self, env):
+        import mujoco
+
+        mw = env._mw
+        self._mujoco = mujoco
+        # everything the integrator reads: time, qpos, qvel, act, warm start, controls,
+        # applied forces, equality activations, mocap pose, user data
+        self.spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self.state = np.empty(mujoco.mj_stateSize(mw.model, self.spec))
+        mujoco.mj_getState(mw.model, mw.data, self.state, self.spec)
+        self.attrs = {k: getattr(mw, k) for k in ("curr_path_length", "_prev_obs", "_last_stable_obs")
+                      if hasattr(mw, k)}
+        self.attrs = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.attrs.items()}
+        self.steps = env._steps
+
+    def restore(self, env) -> None:
+        mw = env._mw
+        self._mujoco.mj_setState(mw.model, mw.data, self.state, self.spec)
+        self._mujoco.mj_forward(mw.model, mw.data)  # derived quantities (site poses) for the next render
+        for k, v in self.attrs.items():
+            setattr(mw, k, v.copy() if isinstance(v, np.ndarray) else v)
+        env._steps = self.steps
+
+
+def _rollout(env, actions: torch.Tensor) -> torch.Tensor:
+    """Step ``env`` under ``actions [K, A]``: the ``K`` frames ``[K, 3, H, W]`` uint8."""
+    frames = []
+    for a in actions:
+        out = env.step(TensorDict({"action": a.clamp(-1, 1)}, []))
+        frames.append(out["next", "pixels"])
+    return torch.stack(frames)
+
+
+def _advance(env, action: torch.Tensor) -> None:
+    """One recorded step without rendering (the replay between clip starts)."""
+    a = action.clamp(-1, 1).numpy().astype(np.float32)
+    for _ in range(env.action_repeat):
+        env._obs = env._mw.step(a)[0]
+    env._steps += 1
+
+
+def _episodes(dataset: TrajectoryDataset):
+    """``(episode index, task name, episode seed)`` of every episode of the split, in order."""
+    info = dataset.metadata.get("info", {})
+    seeds = info.get("episode_seeds", {}).get(dataset.split)
+    tasks = info.get("tasks")
+    if dataset.source != "metaworld" or not seeds or not tasks:
+        raise DatasetError(f"{dataset.root} is not a MetaWorld collection with recorded episode seeds "
+                           f"(source {dataset.source!r}); write it with coco_rl.data.metaworld.collect_metaworld")
+    seen: dict[int, int] = {}
+    for i in range(dataset.n_episodes):
+        k = int(dataset.episode(i)["task"][0])
+        j = seen.get(k, 0)
+        seen[k] = j + 1
+        yield i, tasks[k], int(seeds[tasks[k]][j])
+
+
+BRANCHES = ("ref", "inv", "zero")
+"""The branches of a clip: the factual actions, their per-step inverses, the zero action."""
+
+
+def simulator_branches(
+    dataset: TrajectoryDataset | str | os.PathLike,
+    *,
+    split: str = "test",
+    horizon: int = 4,
+    max_clips: int | None = None,
+    progress: bool = True,
+) -> tuple[TensorDict, dict]:
+    """The true ``K``-step futures of every clip of a MetaWorld split under each of
+    :data:`BRANCHES`, by replaying its episodes in the simulator.
+
+    Args:
+        dataset: a MetaWorld collection (a :class:`TrajectoryDataset` or its folder).
+        split: the split opened when ``dataset`` is a folder.
+        horizon: ``K``, steps per clip (as ``delta.evaluate``'s ``horizon``).
+        max_clips: keep this many clips, evenly spread (``None``: all).
+
+    Returns:
+        a TensorDict ``[n]`` with ``clip [K]`` (storage indices of the clip's transitions),
+        ``current [3, H, W]`` (``s_t``), ``truth [K, 3, H, W]`` (the recorded future),
+        ``actions [3, K, A]`` and ``branches [3, K, 3, H, W]`` (uint8; ``BRANCHES`` order),
+        and the replay check: ``replay_max_abs_diff`` (the largest pixel difference
+        between a replayed ``s_t`` and the recorded one: 0 when the replay is exact) and
+        ``replay_frames_differing``.
+    """
+    if not isinstance(dataset, TrajectoryDataset):
+        path = Path(dataset)
+        if not (path / "metadata.json").is_file():
+            raise DatasetError(f"{path}/metadata.json is missing: not a trajectory dataset")
+        dataset = TrajectoryDataset(path, split)
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    from ..envs.metaworld import MetaWorldPixelEnv
+
+    info = dataset.metadata["info"]
+    alg = get_algebra("metaworld")
+    clips = dataset.clips(horizon)  # (n, K) storage indices, as delta.evaluate with C = 1
+    if max_clips is not None:
+        clips = clips[spread_indices(len(clips), max_clips)]
+    wanted = {int(c[0]) for c in clips}
+    rows: dict[int, tuple] = {}
+    worst, differing = 0, 0
+    envs: dict[str, MetaWorldPixelEnv] = {}
+    try:
+        for i, task, seed in tqdm(list(_episodes(dataset)), desc="simulator branches", disable=not progress):
+            ep = dataset.episode(i)
+            begin = int(dataset._starts[i])
+            last = max((t for t in range(len(ep)) if begin + t in wanted), default=-1)
+            if last < 0:
+                continue
+            if task not in envs:
+                envs[task] = MetaWorldPixelEnv(task, image_size=int(info["image_size"]),
+                                               max_steps=int(info["max_steps"]), camera=info["camera"],
+                                               action_repeat=int(info.get("action_repeat", 1)))
+            env = envs[task]
+            env.set_seed(seed)
+            env.reset()
+            actions = ep["action"].float()
+            for t in range(last + 1):
+                if begin + t in wanted:
+                    frame = env._frame()  # s_t as replayed: it must be the recorded one
+                    diff = int((frame.int() - ep["pixels"][t].int()).abs().max())
+                    worst, differing = max(worst, diff), differing + (diff > 0)
+                    a = actions[t:t + horizon]
+                    acts = torch.stack([a, alg.inverse_action(a)[0], alg.zero_action(a)])  # (3, K, A)
+                    snap = _Snapshot(env)
+                    futures = []
+                    for branch_actions in acts:
+                        futures.append(_rollout(env, branch_actions))
+                        snap.restore(env)
+                    rows[begin + t] = (frame, ep["next", "pixels"][t:t + horizon], acts, torch.stack(futures))
+                _advance(env, actions[t])
+    finally:
+        for env in envs.values():
+            env.close()
+    picked = [rows[int(c[0])] for c in clips]
+    td = TensorDict({
+        "clip": clips,
+        "current": torch.stack([r[0] for r in picked]),
+        "truth": torch.stack([r[1] for r in picked]),
+        "actions": torch.stack([r[2] for r in picked]),
+        "branches": torch.stack([r[3] for r in picked]),
+    }, batch_size=[len(clips)])
+    return td, {"replay_max_abs_diff": worst, "replay_frames_differing": differing, "horizon": horizon,
+                "root": str(dataset.root), "split": dataset.split}
+
+
+def save_branches(branches: TensorDict, check: dict, path: str | os.PathLike) -> Path:
+    """Write :func:`simulator_branches`' output to one safetensors file (temp file, then renamed)."""
+    from safetensors.torch import save_file
+
+    from ..io import atomic_file
+
+    with atomic_file(path) as tmp:
+        save_file({k: v.contiguous() for k, v in branches.items()}, str(tmp),
+                  metadata={"check": json.dumps(check), "format": "coco_rl.simulator_branches"})
+    return Path(path)
+
+
+def load_branches(path: str | os.PathLike) -> tuple[TensorDict, dict]:
+    """Read a :func:`save_branches` file (no unpickling)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no simulator branches file (write one with save_branches)")
+    try:
+        with safe_open(str(path), "pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:
+        raise DatasetError(f"{path} is not a readable safetensors file: {e}") from None
+    if meta.get("format") != "coco_rl.simulator_branches" or set(tensors) != {"clip", "current", "truth", "actions", "branches"}:
+        raise DatasetError(f"{path} is not a simulator branches file (keys {sorted(tensors)}, metadata {meta})")
+    return TensorDict(tensors, batch_size=[len(tensors["clip"])]), json.loads(meta["check"])
+
+
+def simulator_reference(branches: TensorDict) -> dict:
+    """The true simulator's delta-form scores on the clips of ``branches``: ``ARC_ref``
+    (1 when the replay is exact), ``ARC_inv``, ``DE``, ``DE_mse`` and per step ``k``
+    (``ARC_inv_k``, ``DE_k``)."""
+    cur = branches["current"].float() / 255
+    true = branches["truth"].float() / 255
+    ref, inv, zero = (branches["branches"][:, j].float() / 255 for j in range(3))
+    k_range = range(true.shape[1])
+    arc = arc_delta(cur, true, ref, inv)
+    de = drift_energy(cur, zero, true)
+    per_k = [arc_delta(cur, true[:, k:k + 1], ref[:, k:k + 1], inv[:, k:k + 1]) for k in k_range]
+    return {"ARC_ref": arc["arc_ref"], "ARC_inv": arc["arc_inv"], "DE": de["de"], "DE_mse": de["de_mse"],
+            "ARC_inv_k": [p["arc_inv"] for p in per_k],
+            "DE_k": [drift_energy(cur, zero[:, k:k + 1], true[:, k:k + 1])["de"] for k in k_range],
+            "n_clips": len(branches)}
+
+
+def _context(dataset: TrajectoryDataset, start: torch.Tensor, c: int) -> torch.Tensor:
+    """The ``c`` frames ending in ``s_t`` (storage index ``start [n]``), the episode's first
+    frame repeated before it began: ``[n, c, 3, H, W]`` uint8."""
+    first = dataset._starts[torch.searchsorted(dataset._starts, start.contiguous(), right=True) - 1]  # (n,)
+    idx = torch.maximum(start[:, None] + torch.arange(1 - c, 1), first[:, None])  # (n, c)
+    return dataset.data["pixels"][idx.flatten()].view(*idx.shape, *dataset.data["pixels"].shape[1:])
+
+
+def _branch_form(pred: torch.Tensor, branches: torch.Tensor) -> dict:
+    """``pred``, ``branches`` ``[n, 3, K, 3, H, W]``: branch-form ARC at every step ``k`` and
+    on the whole ``K``-frame clip (the frames stacked along the height)."""
+    inverse = [1, 0, -1]
+    k_scores = [arc_branch(pred[:, :, k], branches[:, :, k], inverse, BRANCHES) for k in range(pred.shape[2])]
+    def stacked(x):  # (n, 3, K, C, H, W) -> (n, 3, C, K * H, W): a clip as one tall frame
+        return x.permute(0, 1, 3, 2, 4, 5).flatten(3, 4)
+
+    clip = arc_branch(stacked(pred), stacked(branches), inverse, BRANCHES)
+    return {"ARC_branch": clip["arc_ref"], **{f"ARC_{b}": clip["arc_per_action"][b] for b in BRANCHES},
+            "ARC_branch_k": [s["arc_ref"] for s in k_scores], "n_excluded": clip["n_excluded_ref"]}
+
+
+@torch.no_grad()
+def branch_scores(model, branches: TensorDict, dataset: TrajectoryDataset, *, batch_size: int = 32,
+                  progress: bool = True) -> dict:
+    """Branch-form ARC of a world model on MetaWorld, judged against the simulator's branches.
+
+    The model rolls out (greedy) from the context ending in each clip's ``s_t`` under each
+    branch's actions; its ``K`` frames under branch ``b`` are **correct** when the true
+    branch nearest to them (MAE over the clip's frames) is ``b`` (``docs/metrics.md``,
+    branch form; ties split, identical true branches left out). ``ARC_branch`` is the mean
+    over clips and the three branches (chance 1/3), ``ARC_ref`` / ``ARC_inv`` /
+    ``ARC_zero`` per branch, ``ARC_branch_k`` on the single frames of step ``k``. The
+    same decisions for the tokenizer's reconstruction of the true branches give
+    ``ceiling_*``: what a model whose tokens were exactly right would score.
+    """
+    c = model.config.context_frames
+    preds, recons = [], []
+    for lo in tqdm(range(0, len(branches), batch_size), desc="branch rollouts", disable=not progress):
+        part = branches[lo:lo + batch_size]
+        ctx = _context(dataset, part["clip"][:, 0], c)
+        n, k = part["clip"].shape
+        acts = part["actions"].flatten(0, 1)  # (n * 3, K, A)
+        out = model.imagine(ctx.repeat_interleave(3, 0), acts)["pixels"]  # (n * 3, K, 3, H, W)
+        preds.append(out.view(n, 3, k, *out.shape[2:]))
+        true = part["branches"].flatten(0, 2)
+        recons.append(to_uint8(model.decode(model.encode(true))).view(part["branches"].shape))
+    pred, recon = torch.cat(preds), torch.cat(recons)
+    ours, ceiling = _branch_form(pred, branches["branches"]), _branch_form(recon, branches["branches"])
+    return {**ours, **{f"ceiling_{k}": v for k, v in ceiling.items() if k != "n_excluded"}, "n_clips": len(branches)}
