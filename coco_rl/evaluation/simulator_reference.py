@@ -63,8 +63,10 @@ class _Snapshot:
 
     def restore(self, env) -> None:
         mw = env._mw
+        # no mj_forward here: the next mj_step recomputes everything derived, and an extra
+        # forward pass perturbs the solver's state enough that a contact-rich replay
+        # (coffee-push) drifts from the recording dozens of steps later
         self._mujoco.mj_setState(mw.model, mw.data, self.state, self.spec)
-        self._mujoco.mj_forward(mw.model, mw.data)  # derived quantities (site poses) for the next render
         for k, v in self.attrs.items():
             setattr(mw, k, v.copy() if isinstance(v, np.ndarray) else v)
         env._steps = self.steps
