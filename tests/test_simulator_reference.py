@@ -110,3 +110,51 @@ def test_branch_scores_of_a_model(collection, branches):
     assert scores["n_clips"] == 3 and len(scores["ARC_branch_k"]) == 2
     for key in ("ARC_branch", "ARC_ref", "ARC_inv", "ARC_zero", "ceiling_ARC_branch"):
         assert 0.0 <= scores[key] <= 1.0, key
+
+
+def _bench(name):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_metaworld_branches_benchmark(tmp_path, collection):
+    from coco_rl.models import save_checkpoint
+
+    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)),
+                           tmp_path / "ckpt")
+    bench = _bench("metaworld_branches")
+    args = ["--data", str(collection.root), "--horizon", "2", "--max-clips", "0", "--out", str(tmp_path / "o"),
+            "--quiet", "--checkpoints", f"m={ckpt}"]
+    scores = bench.main(args)
+    cache = tmp_path / "o" / "branches_2_all.safetensors"
+    assert cache.is_file() and (tmp_path / "o" / "table.md").is_file()
+    assert scores["simulator"]["delta"]["ARC_ref"] == pytest.approx(1.0)
+    assert 0.0 <= scores[f"m={ckpt}"]["branch"]["ARC_branch"] <= 1.0
+    stamp = cache.stat().st_mtime_ns
+    bench.main(args)  # the branches are read back, not recomputed
+    assert cache.stat().st_mtime_ns == stamp
+    with pytest.raises(SystemExit, match="LABEL=DIR"):
+        bench.main(args[:-1] + ["no-label"])
+
+
+def test_lag_fit_recovers_known_weights(tmp_path):
+    """Hand moves built as 2 a_t + 5 a_{t-1} (metres): the fit gives 2,000 and 5,000 mm per unit."""
+    g = torch.Generator().manual_seed(0)
+    trajs = []
+    for _ in range(3):
+        a = torch.rand(12, 4, generator=g) * 2 - 1
+        move = 2 * a[:, :3] + 5 * torch.cat([torch.zeros(1, 3), a[:-1, :3]])
+        pos = torch.cat([torch.zeros(1, 3), move.cumsum(0)])
+        state = torch.zeros(13, 39)
+        state[:, :3] = pos
+        trajs.append(make_trajectory(torch.zeros(13, 3, 8, 8, dtype=torch.uint8), a,
+                                     extra={"state": state[:-1], "next.state": state[1:]}))
+    root = write_trajectories(tmp_path / "lag", {"train": trajs}, source="metaworld")
+    w = _bench("metaworld_lag").fit(str(root))
+    assert w[0] == pytest.approx([2000.0] * 3, abs=1e-3) and w[1] == pytest.approx([5000.0] * 3, abs=1e-3)
+    assert w[2] == pytest.approx([0.0] * 3, abs=1e-3)
