@@ -14,6 +14,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_explore_copy --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_explore
     python benchmarks/paired_study.py --study metaworld_local --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local_ctx2 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50 --steps 12000 --seeds 0 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local_factored --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
@@ -125,6 +126,13 @@ STUDIES = {
     "metaworld_local_ctx2": ("baseline", {
         "baseline": {"loss": "baseline", "context_frames": 2, **_LOCAL},
         "coco": {"context_frames": 2, **_LOCAL},
+    }),
+    # the same on five times the data (python -m coco_rl.data.metaworld --root
+    # <data-dir>/metaworld_explore50 --action-repeat 4 --explore 0.5 --episodes 50: the same
+    # test episodes, 30,000 training transitions instead of 6,000)
+    "metaworld_local50": ("baseline", {
+        "baseline": {"loss": "baseline", **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "coco": {**_LOCAL, "data": "{data_dir}/metaworld_explore50"},
     }),
     # the same with a head that predicts each FSQ digit (same --out: the same tokenizer)
     "metaworld_local_factored": ("baseline", {
