@@ -121,7 +121,10 @@ def report(args) -> dict:
                 elif r["low"] is None:  # one seed: no interval
                     cells.append(f"{r['mean']:.2f} (n=1)")
                 else:
-                    cells.append(f"{r['mean']:.2f} [{r['low']:.2f}, {r['high']:.2f}] (n={r['n']})")
+                    # a success rate lies in [0, 1]: so does the part of its interval worth printing
+                    lo, hi = max(0.0, r["low"]), min(1.0, r["high"])
+                    cells.append(f"{r['mean']:.2f} [{lo:.2f}, {hi:.2f}] (n={r['n']}; per seed "
+                                 f"{' / '.join(f'{v:.1f}' for _, v in sorted(r['per_seed'].items()))})")
             if any(cells):
                 lines.append(f"| {task} | {method} | " + " | ".join(cells) + " |")
     if paired:
