@@ -8,14 +8,16 @@ one-step pulse moves it over the next three steps), so the change right after ``
 mostly the motion already under way, which no action taken at ``t`` undoes; and the zero
 action does not stop that motion either (the simulator's own drift energy is above 0).
 
-:func:`simulator_reference` replays every test episode of a collection written by
+:func:`simulator_branches` replays every test episode of a collection written by
 :func:`coco_rl.data.metaworld.collect_metaworld` from its recorded seed and actions (and
-checks that the replay reproduces the recorded frames), and at the start ``s_t`` of each
-evaluation clip branches the simulator under the inverse actions ``I(a_t..a_{t+K-1})`` and
-under the zero action, restoring the full MuJoCo state after each branch. The clips are
-those of :func:`coco_rl.evaluation.delta.evaluate` with one context frame (non-overlapping
-windows of ``K`` transitions, ``max_clips`` evenly spread), and the scores are computed by
-the same metric functions, overall and per step ``k``.
+checks that the replay reproduces the recorded frames). At the start ``s_t`` of each
+evaluation clip it branches the simulator under the factual actions, their inverses
+``I(a_t..a_{t+K-1})`` and the zero action, restoring the full MuJoCo state after each
+branch. The clips are those of :func:`coco_rl.evaluation.delta.evaluate` with one context
+frame: non-overlapping windows of ``K`` transitions, ``max_clips`` evenly spread.
+:func:`simulator_reference` scores the true dynamics in delta form with the same metric
+functions, overall and per step ``k``. :func:`branch_scores` scores a world model in branch
+form against the three true futures (``docs/metrics.md``).
 
 Examples:
     >>> from coco_rl.evaluation.simulator_reference import simulator_branches
@@ -229,7 +231,21 @@ def load_branches(path: str | os.PathLike) -> tuple[TensorDict, dict]:
 def simulator_reference(branches: TensorDict) -> dict:
     """The true simulator's delta-form scores on the clips of ``branches``: ``ARC_ref``
     (1 when the replay is exact), ``ARC_inv``, ``DE``, ``DE_mse`` and per step ``k``
-    (``ARC_inv_k``, ``DE_k``)."""
+    (``ARC_inv_k``, ``DE_k``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> g = torch.Generator().manual_seed(0)
+        >>> frames = lambda *s: torch.randint(0, 256, s, dtype=torch.uint8, generator=g)
+        >>> truth = frames(2, 3, 3, 8, 8)                          # 2 clips, K = 3
+        >>> branches = torch.stack([truth, frames(2, 3, 3, 8, 8), frames(2, 3, 3, 8, 8)], 1)
+        >>> td = TensorDict({"clip": torch.zeros(2, 3, dtype=torch.long), "current": frames(2, 3, 8, 8),
+        ...                  "truth": truth, "actions": torch.zeros(2, 3, 3, 4), "branches": branches}, [2])
+        >>> ref = simulator_reference(td)
+        >>> round(ref["ARC_ref"], 6), len(ref["ARC_inv_k"]), ref["n_clips"]   # the factual branch is the truth
+        (1.0, 3, 2)
+    """
     cur = branches["current"].float() / 255
     true = branches["truth"].float() / 255
     ref, inv, zero = (branches["branches"][:, j].float() / 255 for j in range(3))
