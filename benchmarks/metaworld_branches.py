@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from coco_rl.data.trajectories import TrajectoryDataset
-from coco_rl.evaluation.simulator_reference import (branch_scores, load_branches, save_branches,
+from coco_rl.evaluation.simulator_reference import (branch_form, branch_scores, load_branches, save_branches,
                                                     simulator_branches, simulator_reference)
 from coco_rl.io import write_json
 from coco_rl.models.checkpoint import load_checkpoint
@@ -61,11 +61,12 @@ def main(argv=None) -> dict:
                                              progress=not args.quiet)
         save_branches(branches, check, cache)
     sim = simulator_reference(branches)
+    own = branch_form(branches["branches"], branches["branches"])  # the simulator's rollouts are the branches
     print(f"{len(branches)} clips of {dataset.root}/{args.split}, K={args.horizon}; replay check: max |diff| "
           f"{check['replay_max_abs_diff']}, {check['replay_frames_differing']} start frames differ")
     scores_path = out / "scores.json"
     scores = json.loads(scores_path.read_text()) if scores_path.is_file() else {}
-    scores["simulator"] = {"delta": sim}
+    scores["simulator"] = {"delta": sim, "branch": own}
     for spec in args.checkpoints:
         label, _, path = spec.partition("=")
         if not path:
@@ -78,7 +79,9 @@ def main(argv=None) -> dict:
     write_json(scores_path, scores, indent=1)
     lines = ["| predictor | delta ARC_ref | delta ARC_inv | DE | branch ARC (chance 1/3) | ref | inv | zero | "
              "per step k | tokenizer ceiling |", "|---|---|---|---|---|---|---|---|---|---|",
-             f"| true simulator | {sim['ARC_ref']:.3f} | {sim['ARC_inv']:.3f} | {sim['DE']:.3f} | 1 | 1 | 1 | 1 | | |"]
+             f"| true simulator | {sim['ARC_ref']:.3f} | {sim['ARC_inv']:.3f} | {sim['DE']:.3f} | {own['ARC_branch']:.3f} | "
+             f"{own['ARC_ref']:.3f} | {own['ARC_inv']:.3f} | {own['ARC_zero']:.3f} | "
+             f"{' / '.join(f'{x:.2f}' for x in own['ARC_branch_k'])} | |"]
     for key, s in scores.items():
         if key == "simulator":
             continue

@@ -16,7 +16,7 @@ from coco_rl.data.storage import DatasetError  # noqa: E402
 from coco_rl.data.trajectories import TrajectoryDataset, make_trajectory, write_trajectories  # noqa: E402
 from coco_rl.envs.metaworld import MetaWorldPixelEnv  # noqa: E402
 from coco_rl.evaluation.simulator_reference import (  # noqa: E402
-    _branch_form, branch_scores, load_branches, save_branches, simulator_branches, simulator_reference)
+    branch_form, branch_scores, load_branches, save_branches, simulator_branches, simulator_reference)
 from coco_rl.models import CoCoWorldModel, WorldModelConfig  # noqa: E402
 
 TASK = "button-press-topdown-wall"
@@ -73,10 +73,10 @@ def test_branches_match_a_fresh_replay(collection, branches):
 def test_branch_form_by_hand():
     g = torch.Generator().manual_seed(0)
     true = torch.randint(0, 256, (4, 3, 2, 3, 8, 8), dtype=torch.uint8, generator=g)
-    perfect = _branch_form(true, true)
+    perfect = branch_form(true, true)
     assert perfect["ARC_branch"] == 1.0 and perfect["ARC_branch_k"] == [1.0, 1.0]
     # a model that predicts the factual future whatever the action: right on the factual branch only
-    blind = _branch_form(true[:, :1].expand(-1, 3, -1, -1, -1, -1), true)
+    blind = branch_form(true[:, :1].expand(-1, 3, -1, -1, -1, -1), true)
     assert (blind["ARC_ref"], blind["ARC_inv"], blind["ARC_zero"]) == (1.0, 0.0, 0.0)
     assert blind["ARC_branch"] == pytest.approx(1 / 3)
 

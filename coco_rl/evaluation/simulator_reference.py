@@ -267,9 +267,10 @@ def _context(dataset: TrajectoryDataset, start: torch.Tensor, c: int) -> torch.T
     return dataset.data["pixels"][idx.flatten()].view(*idx.shape, *dataset.data["pixels"].shape[1:])
 
 
-def _branch_form(pred: torch.Tensor, branches: torch.Tensor) -> dict:
-    """``pred``, ``branches`` ``[n, 3, K, 3, H, W]``: branch-form ARC at every step ``k`` and
-    on the whole ``K``-frame clip (the frames stacked along the height)."""
+def branch_form(pred: torch.Tensor, branches: torch.Tensor) -> dict:
+    """Branch-form ARC of rollouts ``pred`` against the true ``branches``, both
+    ``[n, 3, K, 3, H, W]`` in :data:`BRANCHES` order, at every step ``k`` and on the whole
+    ``K``-frame clip (the frames stacked along the height)."""
     inverse = [1, 0, -1]
     k_scores = [arc_branch(pred[:, :, k], branches[:, :, k], inverse, BRANCHES) for k in range(pred.shape[2])]
     def stacked(x):  # (n, 3, K, C, H, W) -> (n, 3, C, K * H, W): a clip as one tall frame
@@ -306,5 +307,5 @@ def branch_scores(model, branches: TensorDict, dataset: TrajectoryDataset, *, ba
         true = part["branches"].flatten(0, 2)
         recons.append(to_uint8(model.decode(model.encode(true))).view(part["branches"].shape))
     pred, recon = torch.cat(preds), torch.cat(recons)
-    ours, ceiling = _branch_form(pred, branches["branches"]), _branch_form(recon, branches["branches"])
+    ours, ceiling = branch_form(pred, branches["branches"]), branch_form(recon, branches["branches"])
     return {**ours, **{f"ceiling_{k}": v for k, v in ceiling.items() if k != "n_excluded"}, "n_clips": len(branches)}
