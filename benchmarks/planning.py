@@ -46,6 +46,7 @@ MetaWorld rows compare the models with the random policy, unnormalised::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 import traceback
@@ -106,6 +107,7 @@ def cell_dir(args, task: str, label: str, seed: int) -> Path:
 def cell_config(args, checkpoint: str, seed: int, out: Path, task: str = "minigrid") -> PlanConfig:
     fields = dict(checkpoint=checkpoint, task=task, planner=args.planner, samples=args.samples,
                   iterations=args.iterations, elites=args.elites, horizon=args.horizon, episodes=args.episodes,
+                  tie_tolerance=getattr(args, "tie_tolerance", 0.0),
                   seed=seed, data_seed=args.data_seed, strips=args.strips, threads=args.threads, out=str(out),
                   device=args.device, progress=False, action_repeat=getattr(args, "action_repeat", 1))
     if task == "minigrid":
@@ -123,7 +125,9 @@ def run_cell(args, label: str, seed: int, checkpoint: str, task: str = "minigrid
     cfg = cell_config(args, checkpoint, seed, out, task)
     done = out / "results.json"
     if done.exists():
-        old = json.loads(done.read_text())["config"]
+        # an option added since the cell ran reads as its default there
+        defaults = {f.name: f.default for f in dataclasses.fields(PlanConfig)}
+        old = {**defaults, **json.loads(done.read_text())["config"]}
         new = vars(cfg)
         diff = differing_options(old, new, ignore=IGNORED)
         if diff:
@@ -358,6 +362,8 @@ def main(argv=None) -> None:
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument("--iterations", type=int, default=2)
     parser.add_argument("--elites", type=int, default=8)
+    parser.add_argument("--tie-tolerance", type=float, default=0.0,
+                        help="categorical CEM: a random sample among those within this relative cost of the best")
     parser.add_argument("--horizon", type=int, default=4)
     parser.add_argument("--min-distance", type=int, default=3)
     parser.add_argument("--max-distance", type=int, default=8)

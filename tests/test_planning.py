@@ -153,6 +153,25 @@ def test_categorical_cem_matches_exhaustive():
     assert torch.equal(mode(env.start())["action"], exhaustive)
 
 
+def test_categorical_cem_tie_tolerance_draws_among_near_ties():
+    env = PointEnv(discrete=True)
+    planner = CategoricalCEMPlanner(env, goal=render(torch.tensor(GOAL_D)), horizon=2, tie_tolerance=0.01, seed=0)
+    cost = torch.tensor([[2.0, 1.0, 1.005, 1.02, 1.0]])  # within 1% of the best 1.0: samples 1, 2 and 4
+    gen = torch.Generator().manual_seed(0)
+    picks = [int(planner._pick_best(cost, 1, gen)) for _ in range(300)]
+    assert set(picks) == {1, 2, 4} and all(abs(picks.count(i) - 100) < 35 for i in (1, 2, 4))
+    planner.config.tie_tolerance = 0.0
+    assert int(planner._pick_best(cost, 1, gen)) == 1  # the first lowest, as before
+    with pytest.raises(ValueError, match="tie_tolerance must be >= 0"):
+        CategoricalCEMPlanner(env, horizon=2, tie_tolerance=-0.1)
+    # plans still reach the hand-computed optimum where the costs are not near-ties
+    goal = render(torch.tensor(GOAL_D))
+    exhaustive = ExhaustivePlanner(env, goal=goal, horizon=3)(env.start())["action"]
+    tolerant = CategoricalCEMPlanner(env, goal=goal, horizon=3, samples=200, iterations=3, elites=10, seed=0,
+                                     tie_tolerance=1e-6)
+    assert torch.equal(tolerant(env.start())["action"], exhaustive)
+
+
 def test_discrete_planners_refuse_continuous_specs():
     with pytest.raises(TypeError, match="one-hot"):
         ExhaustivePlanner(PointEnv(discrete=False), horizon=2)

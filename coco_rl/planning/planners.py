@@ -135,6 +135,10 @@ class CategoricalCEMConfig:
     """Start from the previous call's probabilities shifted by one step (last repeated)."""
     seed: int | None = None
     """Seed of the planner's own generator (``None``: torch's global generator)."""
+    tie_tolerance: float = 0.0
+    """``execute="best"``: a uniformly random sample among those whose cost is at most
+    ``(1 + tie_tolerance) x`` the best (0: the best itself). A model's rendering errors
+    otherwise decide between plans its cost cannot tell apart, the same way every step."""
 
 
 @dataclass
@@ -471,6 +475,8 @@ class CategoricalCEMPlanner(_DiscretePlanner):
     def _check_spec(self) -> None:
         if not 0.0 <= self.config.smoothing < 1.0:
             raise ValueError(f"smoothing must be in [0, 1), got {self.config.smoothing}")
+        if not self.config.tie_tolerance >= 0.0:
+            raise ValueError(f"tie_tolerance must be >= 0, got {self.config.tie_tolerance}")
         super()._check_spec()
 
     @torch.no_grad()
@@ -492,11 +498,22 @@ class CategoricalCEMPlanner(_DiscretePlanner):
             probs = cfg.smoothing * probs + (1.0 - cfg.smoothing) * freq
         self.plan = probs
         if cfg.execute == "best":
-            seq = _gather(idx, cost.argmin(dim=nb, keepdim=True), nb).squeeze(nb)  # [*batch, H]
+            seq = _gather(idx, self._pick_best(cost, nb, gen), nb).squeeze(nb)  # [*batch, H]
         else:
             seq = probs.argmax(-1)  # the most likely action of every step
         self.best_actions = self._encode(seq)
         return self._encode(seq[..., 0])
+
+    def _pick_best(self, cost: torch.Tensor, dim: int, gen) -> torch.Tensor:
+        """The index (kept ``dim``) of the executed sample: the lowest cost, or with
+        ``tie_tolerance`` a uniform draw among the samples within it of the lowest."""
+        tol = self.config.tie_tolerance
+        if tol <= 0:
+            return cost.argmin(dim=dim, keepdim=True)
+        best = cost.amin(dim=dim, keepdim=True)
+        near = cost <= best + tol * best.abs()
+        draw = torch.rand(cost.shape, generator=gen, device=cost.device).masked_fill(~near, -1.0)
+        return draw.argmax(dim=dim, keepdim=True)
 
 
 class ExhaustivePlanner(_DiscretePlanner):

@@ -59,6 +59,8 @@ class PlanConfig:
     """Refits per decision (CEM, MPPI)."""
     elites: int = 8
     """Candidates the CEM refits to."""
+    tie_tolerance: float = 0.0
+    """Categorical CEM: execute a random sample among those within this relative cost of the best (0: the best)."""
     horizon: int = 4
     """Planning horizon (model steps per candidate)."""
     action_repeat: int = 1
@@ -165,7 +167,7 @@ def _planner(cfg: PlanConfig, env, discrete: bool):
     if discrete:
         if kind == "cem":
             return CategoricalCEMPlanner(env, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
-                                         elites=cfg.elites, seed=cfg.seed)
+                                         elites=cfg.elites, seed=cfg.seed, tie_tolerance=cfg.tie_tolerance)
         if kind == "exhaustive":
             return ExhaustivePlanner(env, horizon=cfg.horizon)
         raise ValueError(f"planner={kind}: MPPI plans continuous actions; MiniGrid's are discrete (cem or exhaustive)")
