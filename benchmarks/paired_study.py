@@ -159,9 +159,7 @@ def run_options(args, options: dict) -> dict:
 
 
 def differing(a: dict, b: dict) -> dict:
-    # a run recorded before an option existed ran as its default does
-    defaults = dataclasses.asdict(TrainConfig())
-    return differing_options({**defaults, **a}, {**defaults, **b}, ignore=LOCATION_KEYS)
+    return differing_options(a, b, ignore=LOCATION_KEYS, defaults=dataclasses.asdict(TrainConfig()))
 
 
 def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) -> dict:

@@ -125,11 +125,8 @@ def run_cell(args, label: str, seed: int, checkpoint: str, task: str = "minigrid
     cfg = cell_config(args, checkpoint, seed, out, task)
     done = out / "results.json"
     if done.exists():
-        # an option added since the cell ran reads as its default there
-        defaults = {f.name: f.default for f in dataclasses.fields(PlanConfig)}
-        old = {**defaults, **json.loads(done.read_text())["config"]}
-        new = vars(cfg)
-        diff = differing_options(old, new, ignore=IGNORED)
+        old = json.loads(done.read_text())["config"]
+        diff = differing_options(old, vars(cfg), ignore=IGNORED, defaults=dataclasses.asdict(PlanConfig()))
         if diff:
             detail = ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
             raise SystemExit(f"{done}: cell {label!r} seed {seed} was run with other options: {detail}; "

@@ -185,14 +185,19 @@ def label_slug(label: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in label).strip("_")
 
 
-def differing_options(a: Mapping[str, Any], b: Mapping[str, Any], ignore=()) -> dict[str, tuple]:
+def differing_options(a: Mapping[str, Any], b: Mapping[str, Any], ignore=(),
+                      defaults: Mapping[str, Any] | None = None) -> dict[str, tuple]:
     """``{key: (a's value, b's value)}`` for every key of either option set, other than
-    ``ignore``, where they disagree (a missing key reads ``None``): why a finished run
-    cannot stand for the one asked for.
+    ``ignore``, where they disagree: why a finished run cannot stand for the one asked for.
+    A missing key reads as its value in ``defaults`` (an option added after a run was
+    recorded ran as its default does), ``None`` where ``defaults`` lacks it too.
 
     Examples:
         >>> differing_options({"steps": 800, "out": "a"}, {"steps": 400, "out": "b", "lr": 1e-3}, ignore=("out",))
         {'lr': (None, 0.001), 'steps': (800, 400)}
+        >>> differing_options({"steps": 800}, {"steps": 800, "lr": 1e-3}, defaults={"lr": 1e-3})
+        {}
     """
-    skip = set(ignore)
+    skip, base = set(ignore), dict(defaults or {})
+    a, b = {**base, **a}, {**base, **b}
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}

@@ -45,6 +45,10 @@ from ..metrics.controllability import arc_branch, arc_delta, drift_energy
 from .common import spread_indices
 
 
+def _copy(v):
+    return v.copy() if isinstance(v, np.ndarray) else v
+
+
 class _Snapshot:
     """The full MuJoCo state of a MetaWorld env and the counters its ``step`` reads."""
 
@@ -58,9 +62,8 @@ class _Snapshot:
         self.spec = mujoco.mjtState.mjSTATE_INTEGRATION
         self.state = np.empty(mujoco.mj_stateSize(mw.model, self.spec))
         mujoco.mj_getState(mw.model, mw.data, self.state, self.spec)
-        self.attrs = {k: getattr(mw, k) for k in ("curr_path_length", "_prev_obs", "_last_stable_obs")
+        self.attrs = {k: _copy(getattr(mw, k)) for k in ("curr_path_length", "_prev_obs", "_last_stable_obs")
                       if hasattr(mw, k)}
-        self.attrs = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.attrs.items()}
         self.steps = env._steps
 
     def restore(self, env) -> None:
@@ -70,7 +73,7 @@ class _Snapshot:
         # (coffee-push) drifts from the recording dozens of steps later
         self._mujoco.mj_setState(mw.model, mw.data, self.state, self.spec)
         for k, v in self.attrs.items():
-            setattr(mw, k, v.copy() if isinstance(v, np.ndarray) else v)
+            setattr(mw, k, _copy(v))
         env._steps = self.steps
 
 
@@ -92,7 +95,7 @@ def _advance(env, action: torch.Tensor) -> None:
 
 
 def _episodes(dataset: TrajectoryDataset):
-    """``(episode index, task name, episode seed)`` of every episode of the split, in order."""
+    """``(episode index, episode, task name, episode seed)`` of every episode of the split, in order."""
     info = dataset.metadata.get("info", {})
     seeds = info.get("episode_seeds", {}).get(dataset.split)
     tasks = info.get("tasks")
@@ -101,10 +104,11 @@ def _episodes(dataset: TrajectoryDataset):
                            f"(source {dataset.source!r}); write it with coco_rl.data.metaworld.collect_metaworld")
     seen: dict[int, int] = {}
     for i in range(dataset.n_episodes):
-        k = int(dataset.episode(i)["task"][0])
+        ep = dataset.episode(i)
+        k = int(ep["task"][0])
         j = seen.get(k, 0)
         seen[k] = j + 1
-        yield i, tasks[k], int(seeds[tasks[k]][j])
+        yield i, ep, tasks[k], int(seeds[tasks[k]][j])
 
 
 BRANCHES = ("ref", "inv", "zero")
@@ -155,8 +159,7 @@ def simulator_branches(
     worst, differing = 0, 0
     envs: dict[str, MetaWorldPixelEnv] = {}
     try:
-        for i, task, seed in tqdm(list(_episodes(dataset)), desc="simulator branches", disable=not progress):
-            ep = dataset.episode(i)
+        for i, ep, task, seed in tqdm(list(_episodes(dataset)), desc="simulator branches", disable=not progress):
             begin = int(dataset._starts[i])
             last = max((t for t in range(len(ep)) if begin + t in wanted), default=-1)
             if last < 0:
