@@ -22,7 +22,7 @@ from coco_rl.data import MiniSSMB
 from coco_rl.envs import MiniGridStateEnv
 from coco_rl.envs.minigrid import GOAL, WALL, CoCoMiniGridEnv, MiniGridState, next_state, render_state
 from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
-from coco_rl.planning import ExhaustivePlanner
+from coco_rl.planning import ExhaustivePlanner, GoalImageCost
 from coco_rl.planning.minigrid_goal import MiniGridGoalConfig, MiniGridGoalTask, pose_distances, shortest_path
 from coco_rl.planning.mpc import PlannerAgent, run_episode, simulator_start
 from coco_rl.planning.recipe import parse_plan_args, run_planning
@@ -162,6 +162,26 @@ def test_exhaustive_planner_on_the_simulator_reaches_a_three_move_goal():
     assert shortest_path(layout, pose(start), pose(goal)) == [FORWARD, FORWARD, RIGHT]
 
 
+def test_blurred_cost_reaches_a_goal_beyond_the_horizon_where_the_sharp_cost_cannot():
+    layout = empty_room()
+    start = MiniGridState(layout, (1, 1), 0)  # the north-west corner, facing east
+    goal = MiniGridState(layout, (5, 5), 1)  # four east, four south, facing south
+    d = pose_distances(layout, pose(start))[pose(goal)]
+    assert d == 9  # forward x4, right, forward x4 (by hand)
+    sim = MiniGridStateEnv()
+    reached = lambda td: pose(sim.states(td)[0]) == pose(goal)
+    results = {}
+    for blur in ((), (16.0,)):
+        planner = ExhaustivePlanner(sim, horizon=2, cost=GoalImageCost(blur=blur))
+        results[blur] = run_episode(sim, sim.start(start), PlannerAgent(planner, simulator_start(sim)), image(goal),
+                                    reached, step_limit=2 * d)
+    # sharp: every pose more than 2 moves away costs the same, so the first sequence (left, left)
+    # wins every tie and the agent turns in place; blurred: the cost falls towards the goal (in
+    # straight-line distance, so the path may zigzag: within the limit, not necessarily shortest)
+    assert not results[()].success and set(results[()].actions) <= {0, 1}
+    assert results[(16.0,)].success and results[(16.0,)].steps <= 2 * d
+
+
 # ----------------------------------------------------------------------- the recipe
 def _check_outputs(out: Path, episodes: int, agent: str):
     result = json.loads((out / "results.json").read_text())
@@ -215,6 +235,10 @@ def test_bad_options_name_the_problem(tmp_path):
         parse_plan_args(["planner=beam"])
     with pytest.raises(ValueError, match="unknown option 'horizn'"):
         parse_plan_args(["horizn=3"])
+    with pytest.raises(ValueError, match="blur=-1.0: the blur sigma must be >= 0"):
+        parse_plan_args(["blur=-1"])
+    with pytest.raises(ValueError, match="tie_tolerance=0.1: only categorical CEM"):
+        parse_plan_args(["planner=exhaustive", "tie_tolerance=0.1"])
     # a MetaWorld model cannot plan MiniGrid
     ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)), tmp_path / "mw")
     cfg = parse_plan_args(["preset=debug", f"checkpoint={ckpt}", f"out={tmp_path / 'o'}", "train_seeds=50"])

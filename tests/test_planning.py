@@ -6,6 +6,8 @@ goal cost of a frame is exactly ``16 * (2 * (dx / 2) ** 2 + (dy / 2) ** 2) = 8 d
 the optimal plans below follow by hand from that closed form.
 """
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -21,6 +23,7 @@ from coco_rl.planning import (
     correlated_noise,
     shift_plan,
 )
+from coco_rl.planning.cost import gaussian_blur
 
 STEP = 0.25
 MOVES = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [0.0, 0.0]])  # +x, -x, +y, -y, noop
@@ -87,6 +90,42 @@ def test_goal_cost_by_hand():
     goals = torch.stack([torch.zeros(3, 1, 2), torch.ones(3, 1, 2)])
     _, total = GoalImageCost()(rollout, goal=goals)
     assert total.flatten().tolist() == [1.5, 7.5]
+
+
+def test_gaussian_blur_matches_a_2d_convolution():
+    # independent form: one 2-D convolution with the outer product of the normalised 1-D taps
+    x = torch.rand(2, 3, 9, 13, generator=torch.Generator().manual_seed(0))
+    for sigma in (0.7, 2.0, 5.0):
+        r = max(1, math.ceil(3 * sigma))
+        taps = torch.exp(-0.5 * (torch.arange(-r, r + 1.0) / sigma) ** 2)
+        taps = taps / taps.sum()
+        want = torch.nn.functional.conv2d(x.reshape(-1, 1, 9, 13), torch.outer(taps, taps)[None, None], padding=r)
+        assert torch.allclose(gaussian_blur(x, sigma), want.reshape(x.shape), atol=1e-6)
+    with pytest.raises(ValueError, match="sigma must be > 0"):
+        gaussian_blur(x, 0.0)
+
+
+def test_blurred_goal_cost_by_hand_and_falls_with_distance():
+    # a 1x3 strip, sigma 1: taps w(d) = exp(-d^2 / 2) for |d| <= 3, Z = their sum; zero padding
+    # keeps only the taps inside the strip, so a dot at column j blurs to w(|i - j|) / Z along
+    # the row, times w(0) / Z = 1 / Z from the one-row column pass
+    z = sum(math.exp(-(d * d) / 2) for d in range(-3, 4))
+    dot = lambda j: torch.zeros(3, 1, 3).index_fill_(2, torch.tensor([j]), 1.0)
+    cost = GoalImageCost(dot(0), blur=(1.0,))
+    for j in (1, 2):
+        blurred = [(math.exp(-(i ** 2) / 2) - math.exp(-((i - j) ** 2) / 2)) / z**2 for i in range(3)]
+        want = 3 * 2 + 3 * sum(b * b for b in blurred)  # the sharp error (two values of 1 per channel) + blurred
+        assert cost.frame_cost(dot(j)).item() == pytest.approx(want, rel=1e-5)
+    assert cost.frame_cost(dot(0)).item() == 0.0
+    # on a wider floor the sharp cost is flat beyond the goal's cell, the blurred one falls with
+    # distance (the dots stay 3 sigma from the edges, where zero padding would take blur mass away)
+    wide = [torch.zeros(3, 1, 100).index_fill_(2, torch.tensor([j]), 1.0) for j in (30, 40, 50, 60)]
+    sharp, blurred = GoalImageCost(wide[-1]), GoalImageCost(wide[-1], blur=(8.0,))
+    assert len({sharp.frame_cost(w).item() for w in wide[:-1]}) == 1
+    costs = [blurred.frame_cost(w).item() for w in wide]
+    assert costs == sorted(costs, reverse=True) and costs[-1] == 0.0
+    with pytest.raises(ValueError, match="blur sigmas must be > 0"):
+        GoalImageCost(blur=(2.0, -1.0))
 
 
 def test_goal_cost_errors_name_the_shapes():

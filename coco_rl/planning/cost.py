@@ -9,6 +9,16 @@ float in ``[0, 1]`` (uint8 frames are divided by 255; float frames are taken as 
 and the cost of a plan is the sum over every predicted frame ``t = 1..T``. Lower is better
 (a planner's score is ``-cost``).
 
+``blur=(sigma, ...)`` adds, for every ``sigma`` (pixels), the same error between the frame and
+the goal both blurred by a Gaussian of that ``sigma`` (zero padding, truncated at ``3 sigma``)::
+
+    cost_t = sum (frame_t - goal) ** 2  +  sum_sigma sum (G_sigma * frame_t - G_sigma * goal) ** 2
+
+VP²'s cost (``blur=()``, the default) carries no distance where the scene is fully observed and
+only a small part moves: every pose of a MiniGrid agent off the goal differs from the goal image
+in the same two tiles, so beyond the planning horizon all plans cost the same. Blurred, the
+agent's blob overlaps the goal's blob more the nearer it is, so the cost falls with distance.
+
 The module is a plain :class:`torch.nn.Module` over TensorDicts, not a TorchRL transform:
 ``cost(rollout)`` reads ``("next", "pixels")`` ``[..., T, 3, H, W]`` from a rollout, writes
 the per-step cost to ``("next", "goal_cost")`` ``[..., T, 1]`` and returns the per-step and
@@ -27,15 +37,25 @@ Examples:
     ([0.0, 3.0], [3.0])
     >>> rollout["next", "goal_cost"].shape
     torch.Size([2, 1])
+    >>> far, near, goal = (torch.zeros(3, 1, 32) for _ in range(3))   # a dot at x = 0, 8 and 16
+    >>> far[:, 0, 0], near[:, 0, 8], goal[:, 0, 16] = 1.0, 1.0, 1.0
+    >>> GoalImageCost(goal)(TensorDict({"next": {"pixels": torch.stack([far, near])}}, [2]))[0].flatten().tolist()
+    [6.0, 6.0]
+    >>> blurred = GoalImageCost(goal, blur=(4.0,))(TensorDict({"next": {"pixels": torch.stack([far, near])}}, [2]))[0]
+    >>> bool(blurred[1] < blurred[0])                                 # the nearer dot costs less
+    True
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torch import nn
 
-__all__ = ["GoalImageCost", "as_unit_float"]
+__all__ = ["GoalImageCost", "as_unit_float", "gaussian_blur"]
 
 
 def as_unit_float(frames: torch.Tensor, name: str = "frames") -> torch.Tensor:
@@ -47,6 +67,32 @@ def as_unit_float(frames: torch.Tensor, name: str = "frames") -> torch.Tensor:
     raise TypeError(f"{name} must be uint8 (0..255) or floating point (0..1), got {frames.dtype} {tuple(frames.shape)}")
 
 
+def _blur_matrix(n: int, sigma: float, dtype: torch.dtype, device) -> torch.Tensor:
+    """``[n, n]``: row ``i`` holds the normalised Gaussian taps centred on ``i`` (zero padding,
+    truncated at ``3 sigma``), so ``M @ x`` blurs ``x`` along its first axis."""
+    radius = max(1, math.ceil(3.0 * sigma))
+    i = torch.arange(n, dtype=dtype, device=device)
+    d = i.view(-1, 1) - i.view(1, -1)
+    taps = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
+    norm = torch.exp(-0.5 * (taps / sigma) ** 2).sum()
+    return torch.where(d.abs() <= radius, torch.exp(-0.5 * (d / sigma) ** 2), torch.zeros((), dtype=dtype)) / norm
+
+
+def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """``images`` ``[..., H, W]`` (float) blurred by a separable Gaussian of ``sigma`` pixels,
+    zero padding, kernel truncated at ``3 sigma``; the same shape back.
+
+    The two 1-D passes are products with ``[H, H]`` and ``[W, W]`` banded matrices: a wide
+    kernel on a 64x64 frame is then two small matrix products instead of a slow convolution.
+    """
+    if not sigma > 0:
+        raise ValueError(f"the blur sigma must be > 0 pixels, got {sigma}")
+    h, w = images.shape[-2:]
+    rows = _blur_matrix(h, sigma, images.dtype, images.device)  # (H, H)
+    cols = _blur_matrix(w, sigma, images.dtype, images.device)  # (W, W)
+    return rows @ images @ cols.T
+
+
 class GoalImageCost(nn.Module):
     """Summed squared RGB error between predicted frames and a goal image.
 
@@ -56,6 +102,8 @@ class GoalImageCost(nn.Module):
             passed per call.
         pixels_key: where a rollout holds its predicted frames.
         out_key: where :meth:`forward` writes the per-step cost (``None``: write nothing).
+        blur: Gaussian sigmas (pixels) whose blurred errors are added to the sharp one
+            (``()``: VP²'s cost).
     """
 
     def __init__(
@@ -64,10 +112,15 @@ class GoalImageCost(nn.Module):
         *,
         pixels_key: NestedKey = ("next", "pixels"),
         out_key: NestedKey | None = ("next", "goal_cost"),
+        blur: Sequence[float] = (),
     ):
         super().__init__()
         self.pixels_key = pixels_key
         self.out_key = out_key
+        self.blur = tuple(float(s) for s in blur)
+        bad = [s for s in self.blur if not s > 0]
+        if bad:
+            raise ValueError(f"blur sigmas must be > 0 pixels, got {list(blur)}")
         self.goal: torch.Tensor | None = None
         if goal is not None:
             self.set_goal(goal)
@@ -105,7 +158,10 @@ class GoalImageCost(nn.Module):
             raise ValueError(
                 f"the goal {tuple(g.shape)} does not broadcast against the frames {tuple(frames.shape)}"
             ) from None
-        return (x - g).square().sum(dim=(-3, -2, -1)).unsqueeze(-1)
+        cost = (x - g).square().sum(dim=(-3, -2, -1))
+        for sigma in self.blur:
+            cost = cost + (gaussian_blur(x, sigma) - gaussian_blur(g, sigma)).square().sum(dim=(-3, -2, -1))
+        return cost.unsqueeze(-1)
 
     def forward(
         self, rollout: TensorDictBase, goal: torch.Tensor | None = None

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 
 from ..io import atomic_file, write_json
 from ..training.config import apply_overrides, preset_config, split_pairs
+from .cost import GoalImageCost
 from .planners import CategoricalCEMPlanner, CEMGoalPlanner, ExhaustivePlanner, MPPIGoalPlanner
 
 __all__ = ["PlanConfig", "PLAN_PRESETS", "parse_plan_args", "run_planning", "format_summary", "summarise",
@@ -63,6 +64,8 @@ class PlanConfig:
     """Categorical CEM: execute a random sample among those within this relative cost of the best (0: the best)."""
     horizon: int = 4
     """Planning horizon (model steps per candidate)."""
+    blur: float = 0.0
+    """Add the error of the frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost (0: VP²'s cost)."""
     action_repeat: int = 1
     """Real steps per planned action (for models trained on data collected with repeated actions)."""
     episodes: int = 20
@@ -123,6 +126,11 @@ def check_config(cfg: PlanConfig) -> None:
     for name in ("samples", "iterations", "elites", "action_repeat", "episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")
+    if not cfg.blur >= 0.0:
+        raise ValueError(f"blur={cfg.blur}: the blur sigma must be >= 0 pixels (0: VP²'s sharp cost)")
+    if cfg.tie_tolerance and not (cfg.task == "minigrid" and cfg.planner in ("auto", "cem")):
+        raise ValueError(f"tie_tolerance={cfg.tie_tolerance}: only categorical CEM (task=minigrid, planner=cem) "
+                         f"breaks ties; task={cfg.task} planner={cfg.planner} would ignore it")
     if cfg.elites > cfg.samples:
         raise ValueError(f"elites={cfg.elites} exceeds samples={cfg.samples}")
     if cfg.planner not in PLANNERS:
@@ -164,18 +172,21 @@ def _metaworld_task(name: str) -> str:
 # --------------------------------------------------------------------------- agents
 def _planner(cfg: PlanConfig, env, discrete: bool):
     kind = "cem" if cfg.planner == "auto" else cfg.planner
+    cost = GoalImageCost(blur=(cfg.blur,) if cfg.blur > 0 else ())
     if discrete:
         if kind == "cem":
-            return CategoricalCEMPlanner(env, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
-                                         elites=cfg.elites, seed=cfg.seed, tie_tolerance=cfg.tie_tolerance)
+            return CategoricalCEMPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples,
+                                         iterations=cfg.iterations, elites=cfg.elites, seed=cfg.seed,
+                                         tie_tolerance=cfg.tie_tolerance)
         if kind == "exhaustive":
-            return ExhaustivePlanner(env, horizon=cfg.horizon)
+            return ExhaustivePlanner(env, cost=cost, horizon=cfg.horizon)
         raise ValueError(f"planner={kind}: MPPI plans continuous actions; MiniGrid's are discrete (cem or exhaustive)")
     if kind == "cem":
-        return CEMGoalPlanner(env, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
+        return CEMGoalPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
                               elites=cfg.elites, seed=cfg.seed)
     if kind == "mppi":
-        return MPPIGoalPlanner(env, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations, seed=cfg.seed)
+        return MPPIGoalPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
+                               seed=cfg.seed)
     raise ValueError(f"planner={kind}: exhaustive search needs discrete actions; this task's are continuous (cem or mppi)")
 
 
