@@ -10,12 +10,14 @@ The branches (``coco_rl.evaluation.simulator_reference.simulator_branches``: eve
 episode replayed from its recorded seed and actions, the MuJoCo state saved at each clip
 start and restored after each branch) are computed once and cached in
 ``<out>/branches_<K>_<clips>.safetensors``; each checkpoint's scores go to
-``<out>/scores.json`` (reused when present) and the table to ``<out>/table.md``.
+``<out>/scores.json`` (reused while the checkpoint's files are unchanged: their SHA-256 is
+stored with the scores) and the table to ``<out>/table.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -31,6 +33,19 @@ from coco_rl.models.checkpoint import load_checkpoint
 
 def _fmt(x) -> str:
     return f"{x:+.3f}" if isinstance(x, float) else str(x)
+
+
+def checkpoint_digest(folder: str | Path) -> str:
+    """SHA-256 over a checkpoint folder's file names and contents: a checkpoint retrained in
+    place gets new scores instead of its old ones."""
+    folder = Path(folder)
+    h = hashlib.sha256()
+    for f in sorted(p for p in folder.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(folder)).encode())
+        with f.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
 
 
 def main(argv=None) -> dict:
@@ -72,9 +87,11 @@ def main(argv=None) -> dict:
         if not path:
             raise SystemExit(f"--checkpoints takes LABEL=DIR, got {spec!r}")
         key = f"{label}={path}"
-        if key not in scores:
+        digest = checkpoint_digest(path) if Path(path).is_dir() else None
+        if key not in scores or scores[key].get("sha256") != digest:
             model = load_checkpoint(path).eval()
-            scores[key] = {"branch": branch_scores(model, branches, dataset, progress=not args.quiet)}
+            scores[key] = {"branch": branch_scores(model, branches, dataset, progress=not args.quiet),
+                           "sha256": digest}
             write_json(scores_path, scores, indent=1)
     write_json(scores_path, scores, indent=1)
     lines = ["| predictor | delta ARC_ref | delta ARC_inv | DE | branch ARC (chance 1/3) | ref | inv | zero | "

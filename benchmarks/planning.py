@@ -64,6 +64,9 @@ SHARED, CACHE, NAIVE = "shared prefixes + cache", "per candidate + cache", "per 
 TORCHRL, TORCHRL_FLOAT = "torchrl CEMPlanner", "torchrl CEM, float 1-hot"
 # options a finished cell must share with the run asking for it (the others only place or show it)
 IGNORED = ("out", "progress", "strips", "threads", "device")
+# options the task never reads: a cell run when their defaults were other values is still the same cell
+UNREAD = {"minigrid": ("max_steps", "expert_steps"),
+          "metaworld": ("min_distance", "max_distance", "step_limit", "data", "train_seeds")}
 # the planners every model is paired with: (label, key of its differences in the summary)
 REFERENCES = (("baseline", "baseline"), (RANDOM, "random"))
 
@@ -126,7 +129,8 @@ def run_cell(args, label: str, seed: int, checkpoint: str, task: str = "minigrid
     done = out / "results.json"
     if done.exists():
         old = json.loads(done.read_text())["config"]
-        diff = differing_options(old, vars(cfg), ignore=IGNORED, defaults=dataclasses.asdict(PlanConfig()))
+        unread = UNREAD["minigrid" if task == "minigrid" else "metaworld"]
+        diff = differing_options(old, vars(cfg), ignore=IGNORED + unread, defaults=dataclasses.asdict(PlanConfig()))
         if diff:
             detail = ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
             raise SystemExit(f"{done}: cell {label!r} seed {seed} was run with other options: {detail}; "

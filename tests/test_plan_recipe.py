@@ -316,6 +316,9 @@ def test_benchmark_paired_root_and_resume_refusal(tmp_path):
     (cell / "results.json").write_text(json.dumps({"config": {**old, "horizon": 5}, "summary": {}}))
     with pytest.raises(SystemExit, match=r"horizon=5 \(now 4\)"):
         bench.run_cell(args, bench.SIMULATOR, 0, "simulator")
+    # an option MiniGrid never reads (MetaWorld's step limit, whose default changed) is not a difference
+    (cell / "results.json").write_text(json.dumps({"config": {**old, "max_steps": 50}, "summary": {"x": 1}}))
+    assert bench.run_cell(args, bench.SIMULATOR, 0, "simulator")["summary"] == {"x": 1}
 
 
 def test_goal_error_and_its_summary_by_hand():

@@ -1,6 +1,7 @@
 """The simulator branches of a MetaWorld collection (needs the ``metaworld`` extra and an
 offscreen OpenGL backend, like tests/test_metaworld.py)."""
 
+import json
 import os
 
 import pytest
@@ -138,6 +139,17 @@ def test_metaworld_branches_benchmark(tmp_path, collection):
     stamp = cache.stat().st_mtime_ns
     bench.main(args)  # the branches are read back, not recomputed
     assert cache.stat().st_mtime_ns == stamp
+    # unchanged checkpoint: its scores are reused; retrained in place: scored again
+    first = scores[f"m={ckpt}"]
+    scores_file = tmp_path / "o" / "scores.json"
+    saved = json.loads(scores_file.read_text())
+    saved[f"m={ckpt}"]["branch"]["ARC_branch"] = -1.0  # a marker only a reuse would return
+    scores_file.write_text(json.dumps(saved))
+    assert bench.main(args)[f"m={ckpt}"]["branch"]["ARC_branch"] == -1.0
+    torch.manual_seed(1)
+    save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)), ckpt)
+    again = bench.main(args)[f"m={ckpt}"]
+    assert again["branch"]["ARC_branch"] != -1.0 and again["sha256"] != first["sha256"]
     with pytest.raises(SystemExit, match="LABEL=DIR"):
         bench.main(args[:-1] + ["no-label"])
 
