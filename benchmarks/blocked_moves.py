@@ -7,8 +7,13 @@ forward move (the agent stays put) is rare in the training stream. For every tes
 model and evaluated action this script imagines one greedy step and scores it against the
 true branch frames of the three evaluated actions: ``right`` is the share of states whose
 prediction is nearest (mean squared error) to the branch of the action taken, ``mse`` its
-mean squared error to that branch (in uint8 units), both split by ``blocked``. It also
-counts the training split's transitions by action and blockage.
+mean squared error to that branch (in uint8 units), both split by ``blocked``, and by what
+blocks the cell ahead (``wall`` or ``obstacle``). ``agent kept`` is the planner's view: the
+share of predictions whose two tiles that can change (the agent's cell and the cell ahead)
+match the true branch (fewer than 5% of their pixels off by more than 64 grey levels). A
+prediction that loses the agent fails it however near it is to a branch; the goal-image
+planner exploits such predictions (an agent gone differs from the goal in one tile, not two).
+It also counts the training split's transitions by action and blockage.
 
     python benchmarks/blocked_moves.py --data data/mini_ssmb_small \\
         --checkpoints outputs/paired_study/equal_compute/seed0/baseline/checkpoint \\
@@ -23,7 +28,10 @@ import torch
 
 from coco_rl.actions import get_algebra
 from coco_rl.data import MiniSSMB
+from coco_rl.envs.minigrid import _DIR_VEC, OBSTACLE, WALL
 from coco_rl.models import load_checkpoint
+
+TILE = 8  # pixels per MiniGrid cell in Mini-SSMB's 64x64 frames
 
 
 def nearest_branch(pred: torch.Tensor, branches: torch.Tensor, action: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -34,21 +42,51 @@ def nearest_branch(pred: torch.Tensor, branches: torch.Tensor, action: int) -> t
     return d.argmin(1) == action, d[:, action]
 
 
+def agent_tiles(pos: torch.Tensor, direction: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cells ``[N, 2]`` (x, y) of the agent and of the cell ahead, clamped to the room."""
+    ahead = pos + torch.tensor(_DIR_VEC)[direction]
+    return pos, ahead.clamp(0, size - 1)
+
+
+def tiles_match(pred: torch.Tensor, true: torch.Tensor, cells: list[torch.Tensor], tol: int = 64,
+                share: float = 0.05) -> torch.Tensor:
+    """``[N]``: whether, in every listed cell ``[N, 2]`` (x, y), fewer than ``share`` of the
+    prediction's pixel values differ from the true frame's by more than ``tol``."""
+    ok = torch.ones(len(pred), dtype=torch.bool)
+    rows = torch.arange(len(pred))
+    for cell in cells:
+        ys = (cell[:, 1, None] * TILE + torch.arange(TILE))  # (N, TILE)
+        xs = (cell[:, 0, None] * TILE + torch.arange(TILE))
+        p = pred[rows[:, None, None], :, ys[:, :, None], xs[:, None, :]].float()  # (N, TILE, TILE, 3)
+        t = true[rows[:, None, None], :, ys[:, :, None], xs[:, None, :]].float()
+        ok &= ((p - t).abs() > tol).float().flatten(1).mean(1) < share
+    return ok
+
+
 @torch.no_grad()
 def measure(checkpoint: str, test: MiniSSMB, batch: int = 200) -> list[dict]:
     model = load_checkpoint(checkpoint).eval()
     alg = model.algebra
     px, blocked = test.data["pixels"][:], test.data["blocked"][:]
     branches = test.data["branches", "pixels"][:][:, list(alg.evaluated)]  # (N, 3, 3, H, W)
+    layout = test.data["state", "layout"][:]
+    here, ahead = agent_tiles(test.data["state", "agent_pos"][:], test.data["state", "agent_dir"][:], layout.shape[-1])
+    what = layout[torch.arange(len(px)), ahead[:, 1], ahead[:, 0]]  # the cell ahead's code
+    groups = (("blocked", blocked), ("free", ~blocked), ("blocked: wall", blocked & (what == WALL)),
+              ("blocked: obstacle", blocked & (what == OBSTACLE)))
     rows = []
     for j, act in enumerate(alg.evaluated):
         onehot = torch.nn.functional.one_hot(torch.full((len(px), 1), act), alg.n).float()
         pred = torch.cat([model.imagine(px[i : i + batch, None], onehot[i : i + batch])["pixels"][:, 0]
                           for i in range(0, len(px), batch)])
         right, mse = nearest_branch(pred, branches, j)
-        for name, mask in (("blocked", blocked), ("free", ~blocked)):
-            rows.append({"checkpoint": checkpoint, "action": alg.names[act], "states": name, "n": int(mask.sum()),
-                         "right": float(right[mask].float().mean()), "mse": float(mse[mask].mean())})
+        kept = tiles_match(pred, branches[:, j], [here, ahead])
+        for name, mask in groups:
+            n = int(mask.sum())
+            rows.append({"checkpoint": checkpoint, "action": alg.names[act], "states": name, "n": n,
+                         "right": float(right[mask].float().mean()) if n else float("nan"),
+                         "mse": float(mse[mask].mean()) if n else float("nan"),
+                         "agent_kept": float(kept[mask].float().mean()) if n else float("nan")})
     return rows
 
 
@@ -64,11 +102,12 @@ def main(argv=None) -> None:
     counts = ", ".join(f"{name} {int(((a == k) & b).sum())} / {int(((a == k) & ~b).sum())}" for k, name in enumerate(names))
     print(f"training transitions by action, blocked / free cell ahead: {counts} "
           f"(blocked states: {float(b.float().mean()):.1%})")
-    print("| checkpoint | action | cell ahead | states | nearest branch right | mse to the true branch |")
-    print("|---|---|---|---|---|---|")
+    print("| checkpoint | action | cell ahead | states | nearest branch right | mse to the true branch | agent kept |")
+    print("|---|---|---|---|---|---|---|")
     for ck in args.checkpoints:
         for r in measure(ck, test):
-            print(f"| {r['checkpoint']} | {r['action']} | {r['states']} | {r['n']} | {r['right']:.3f} | {r['mse']:.1f} |")
+            print(f"| {r['checkpoint']} | {r['action']} | {r['states']} | {r['n']} | {r['right']:.3f} | {r['mse']:.1f} "
+                  f"| {r['agent_kept']:.3f} |")
 
 
 if __name__ == "__main__":

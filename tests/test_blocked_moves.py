@@ -28,7 +28,33 @@ def test_measure_splits_every_action_by_the_blocked_flag(tmp_path, ssmb_test):
     torch.manual_seed(0)
     ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)), tmp_path / "ck")
     rows = bench.measure(str(ckpt), ssmb_test)
-    n_blocked = int(ssmb_test.data["blocked"][:].sum())
-    assert [(r["action"], r["states"]) for r in rows] == [(a, s) for a in ("left", "right", "forward") for s in ("blocked", "free")]
-    assert [r["n"] for r in rows] == [n_blocked, len(ssmb_test) - n_blocked] * 3
-    assert all(0.0 <= r["right"] <= 1.0 and r["mse"] >= 0.0 for r in rows)
+    blocked = ssmb_test.data["blocked"][:]
+    n_blocked = int(blocked.sum())
+    # what blocks the cell ahead, from the states by hand: (x, y) + the direction's step
+    walls = obstacles = 0
+    for pos, d, layout, b in zip(ssmb_test.data["state", "agent_pos"][:], ssmb_test.data["state", "agent_dir"][:],
+                                 ssmb_test.data["state", "layout"][:], blocked):
+        x, y = int(pos[0]) + (1, 0, -1, 0)[int(d)], int(pos[1]) + (0, 1, 0, -1)[int(d)]
+        walls += bool(b) and int(layout[y, x]) == 1
+        obstacles += bool(b) and int(layout[y, x]) == 3
+    assert walls + obstacles == n_blocked
+    groups = ("blocked", "free", "blocked: wall", "blocked: obstacle")
+    assert [(r["action"], r["states"]) for r in rows] == [(a, s) for a in ("left", "right", "forward") for s in groups]
+    assert [r["n"] for r in rows] == [n_blocked, len(ssmb_test) - n_blocked, walls, obstacles] * 3
+    assert all(0.0 <= r["right"] <= 1.0 and r["mse"] >= 0.0 and 0.0 <= r["agent_kept"] <= 1.0 for r in rows if r["n"])
+
+
+def test_tiles_match_by_hand():
+    true = torch.zeros(1, 3, 64, 64, dtype=torch.uint8)
+    true[0, :, 8:16, 8:16] = 200  # the agent in cell (1, 1)
+    cells = [torch.tensor([[1, 1]]), torch.tensor([[2, 1]])]
+    same = true.clone()
+    gone = true.clone()
+    gone[0, :, 8:16, 8:16] = 0  # the agent lost
+    noisy = true.clone()
+    noisy[0, 0, 8, 8:11] = 0  # 3 of the 192 values (8 x 8 x 3) in the cell off: under 5%
+    elsewhere = true.clone()
+    elsewhere[0, :, 40:48, 40:48] = 255  # a change outside the listed cells
+    got = [bool(bench.tiles_match(p, true, cells)) for p in (same, gone, noisy, elsewhere)]
+    assert got == [True, False, True, True]
+    assert bool(bench.tiles_match(gone, true, [torch.tensor([[2, 1]])]))  # only the listed cells count
