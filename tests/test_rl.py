@@ -264,6 +264,11 @@ def test_recipe_debug_end_to_end(tmp_path, algo):
     assert result["agent_updates"] > 0
     if algo == "mbpo":
         assert result["world_model_updates"]["transformer"] > 0 and result["imagined_transitions"] > 0
+    # where the session's time went: the timed parts are disjoint pieces of the loop
+    parts = result["session_seconds_by_part"]
+    want = {"collect", "agent_updates", "evaluate"} | ({"wm_pretrain", "imagine"} if algo == "mbpo" else set())
+    assert want <= set(parts) and all(v >= 0 for v in parts.values())
+    assert sum(v for k, v in parts.items() if k != "demos") <= result["session_seconds"] + 1e-3
     # a second session continues the first: the real buffer and the counters come back
     with pytest.raises(FileExistsError, match="resume=true"):
         main(args + ["total_frames=60"])

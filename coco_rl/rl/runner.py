@@ -33,8 +33,10 @@ states and the collector's random draws are not saved).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import torch
@@ -209,6 +211,16 @@ class _Run:
         self.pending_save = False
         self.demo_success = None
         self.last_metrics: dict[str, torch.Tensor] = {}
+        self.seconds: dict[str, float] = defaultdict(float)  # this session's loop time by part
+
+    @contextlib.contextmanager
+    def timed(self, part: str):
+        """Add the block's wall time to ``seconds[part]`` (where a run's time goes)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[part] += time.perf_counter() - t0
 
     # ------------------------------------------------------------------ checkpoints
     @property
@@ -295,20 +307,25 @@ class _Run:
     def world_model_step(self, before: int, after: int) -> None:
         cfg, m = self.cfg.mbpo, self.learner
         if not self.pretrained:
-            for _ in range(cfg.pretrain_updates):
-                self.last_metrics["wm/psnr"] = m.update_tokenizer()["psnr"]
-                self.last_metrics.update({f"wm/{k}": v for k, v in m.update_transformer().items()})
+            with self.timed("wm_pretrain"):
+                for _ in range(cfg.pretrain_updates):
+                    self.last_metrics["wm/psnr"] = m.update_tokenizer()["psnr"]
+                    self.last_metrics.update({f"wm/{k}": v for k, v in m.update_transformer().items()})
             self.pretrained = True
-            m.imagine(self.agent.policy, self.imagined)
+            with self.timed("imagine"):
+                m.imagine(self.agent.policy, self.imagined)
             return
-        for _ in range(_crossings(before, after, cfg.tokenizer_every)):
-            out = m.update_tokenizer()
-            self.last_metrics["wm/psnr"] = out["psnr"]
-        for _ in range(_crossings(before, after, cfg.transformer_every)):
-            out = m.update_transformer()
-            self.last_metrics.update({f"wm/{k}": v for k, v in out.items()})
-        for _ in range(_crossings(before, after, cfg.rollout_every)):
-            m.imagine(self.agent.policy, self.imagined)
+        with self.timed("wm_tokenizer"):
+            for _ in range(_crossings(before, after, cfg.tokenizer_every)):
+                out = m.update_tokenizer()
+                self.last_metrics["wm/psnr"] = out["psnr"]
+        with self.timed("wm_transformer"):
+            for _ in range(_crossings(before, after, cfg.transformer_every)):
+                out = m.update_transformer()
+                self.last_metrics.update({f"wm/{k}": v for k, v in out.items()})
+        with self.timed("imagine"):
+            for _ in range(_crossings(before, after, cfg.rollout_every)):
+                m.imagine(self.agent.policy, self.imagined)
 
     def agent_batch(self) -> TensorDictBase:
         """Real transitions, or (MBPO, once something is imagined) real and imagined ones."""
@@ -330,8 +347,9 @@ class _Run:
         self.out.mkdir(parents=True, exist_ok=True)
         self.logger = CSVLogger(exp_name="logs", log_dir=str(self.out))
         if cfg.demos and not len(self.real.storage):
-            demos, self.demo_success = collect_demos(self.eval_env, cfg.task, cfg.demos, cfg.seed, cfg.demo_noise,
-                                                     cfg.episode_steps)
+            with self.timed("demos"):
+                demos, self.demo_success = collect_demos(self.eval_env, cfg.task, cfg.demos, cfg.seed, cfg.demo_noise,
+                                                         cfg.episode_steps)
             self.real.add_episodes(demos.to("cpu"))
         if not self.history:
             self.evaluate()  # the untrained policy: the curve's first point
@@ -340,8 +358,10 @@ class _Run:
                    desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress)
         self.session_start, session_frames = time.perf_counter(), 0
         collector = self.collector() if self.frames < self.total_steps * cfg.action_repeat else None
+        waited = time.perf_counter()
         try:
             for batch in collector if collector is not None else ():  # no bool(): RayCollector has no __len__
+                self.seconds["collect"] += time.perf_counter() - waited
                 before = self.frames
                 steps = batch.numel()
                 self.frames += steps * cfg.action_repeat
@@ -351,8 +371,9 @@ class _Run:
                 if self.frames >= seed_frames and self.real.next_episode > 0:
                     if self.learner is not None:
                         self.world_model_step(max(before, seed_frames), self.frames)
-                    for _ in range(steps * cfg.agent.updates_per_step):
-                        self.last_metrics.update(self.agent.update(self.agent_batch()).items())
+                    with self.timed("agent_updates"):
+                        for _ in range(steps * cfg.agent.updates_per_step):
+                            self.last_metrics.update(self.agent.update(self.agent_batch()).items())
                 collector.update_policy_weights_()
                 if _crossings(before, self.frames, cfg.log_every) and self.last_metrics:
                     # the only host syncs of the loop: once per log_every frames
@@ -362,13 +383,16 @@ class _Run:
                     fps = session_frames / max(1e-9, time.perf_counter() - self.session_start)
                     self.logger.log_scalar("train/frames_per_second", fps, step=self.frames)
                 if _crossings(before, self.frames, cfg.eval_every):
-                    row = self.evaluate()
+                    with self.timed("evaluate"):
+                        row = self.evaluate()
                     bar.set_postfix(success=f"{row['success_rate']:.2f}")
                 self.pending_save |= bool(_crossings(before, self.frames, cfg.checkpoint_every))
                 if self.pending_save and self.real.pending == 0:  # between episodes: nothing half-written
-                    self.save()
+                    with self.timed("save"):
+                        self.save()
                     self.pending_save = False
                 bar.update(steps * cfg.action_repeat)
+                waited = time.perf_counter()
         finally:
             if collector is not None:
                 collector.shutdown()
@@ -386,6 +410,7 @@ class _Run:
             "frames": self.frames, "final": self.history[-1], "history": self.history,
             "frames_per_second": session_frames / session_seconds if session_frames else None,
             "session_seconds": session_seconds, "seconds_all_sessions": self.elapsed + session_seconds,
+            "session_seconds_by_part": dict(sorted(self.seconds.items())),
             "resumes": self.resumes, "demo_success_rate": self.demo_success,
             "agent_updates": self.agent.updates,
             "world_model_updates": self.learner.updates if self.learner is not None else None,
