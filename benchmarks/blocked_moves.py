@@ -18,11 +18,15 @@ It also counts the training split's transitions by action and blockage.
     python benchmarks/blocked_moves.py --data data/mini_ssmb_small \\
         --checkpoints outputs/paired_study/equal_compute/seed0/baseline/checkpoint \\
                       outputs/paired_study/equal_compute/seed0/coco/checkpoint
+
+``--failures DIR`` also draws, per checkpoint, the first forward predictions that lose the
+agent (columns: the state, the true next frame, the prediction) as ``DIR/<n>_forward_failures.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 
@@ -30,6 +34,7 @@ from coco_rl.actions import get_algebra
 from coco_rl.data import MiniSSMB
 from coco_rl.envs.minigrid import _DIR_VEC, OBSTACLE, WALL
 from coco_rl.models import load_checkpoint
+from coco_rl.viz import save_frame_grid
 
 TILE = 8  # pixels per MiniGrid cell in Mini-SSMB's 64x64 frames
 
@@ -64,7 +69,8 @@ def tiles_match(pred: torch.Tensor, true: torch.Tensor, cells: list[torch.Tensor
 
 
 @torch.no_grad()
-def measure(checkpoint: str, test: MiniSSMB, batch: int = 200) -> list[dict]:
+def measure(checkpoint: str, test: MiniSSMB, batch: int = 200, failures: str | None = None,
+            max_failures: int = 8) -> list[dict]:
     model = load_checkpoint(checkpoint).eval()
     alg = model.algebra
     px, blocked = test.data["pixels"][:], test.data["blocked"][:]
@@ -81,6 +87,14 @@ def measure(checkpoint: str, test: MiniSSMB, batch: int = 200) -> list[dict]:
                           for i in range(0, len(px), batch)])
         right, mse = nearest_branch(pred, branches, j)
         kept = tiles_match(pred, branches[:, j], [here, ahead])
+        if failures and alg.names[act] == "forward" and not bool(kept.all()):
+            bad = (~kept).nonzero().flatten()[:max_failures]
+            grid = torch.stack([px[bad], branches[bad, j], pred[bad].to(px.dtype)], 1)  # (rows, 3, 3, H, W)
+            labels = [f"state {int(i)}{' (blocked)' if bool(blocked[i]) else ''}" for i in bad]
+            name = Path(failures) / f"{_slug(checkpoint)}_forward_failures.png"
+            save_frame_grid(grid, name, row_labels=labels, col_labels=["state", "true next", "predicted"],
+                            title=f"forward: {int((~kept).sum())} of {len(kept)} predictions lose the agent")
+            print(f"failures: {name}")
         for name, mask in groups:
             n = int(mask.sum())
             rows.append({"checkpoint": checkpoint, "action": alg.names[act], "states": name, "n": n,
@@ -90,10 +104,16 @@ def measure(checkpoint: str, test: MiniSSMB, batch: int = 200) -> list[dict]:
     return rows
 
 
+def _slug(checkpoint: str) -> str:
+    parts = [p for p in Path(checkpoint).parts if p not in ("checkpoint", "outputs")]
+    return "_".join(parts[-3:]) or "model"
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True, help="a Mini-SSMB folder (its train and test splits)")
     parser.add_argument("--checkpoints", nargs="+", required=True)
+    parser.add_argument("--failures", default=None, metavar="DIR", help="draw the forward predictions that lose the agent")
     args = parser.parse_args(argv)
     train, test = MiniSSMB(args.data, "train"), MiniSSMB(args.data, "test")
     a, b = train.data["action"][:], train.data["blocked"][:]
@@ -105,7 +125,7 @@ def main(argv=None) -> None:
     print("| checkpoint | action | cell ahead | states | nearest branch right | mse to the true branch | agent kept |")
     print("|---|---|---|---|---|---|---|")
     for ck in args.checkpoints:
-        for r in measure(ck, test):
+        for r in measure(ck, test, failures=args.failures):
             print(f"| {r['checkpoint']} | {r['action']} | {r['states']} | {r['n']} | {r['right']:.3f} | {r['mse']:.1f} "
                   f"| {r['agent_kept']:.3f} |")
 

@@ -27,7 +27,7 @@ def test_nearest_branch_by_hand():
 def test_measure_splits_every_action_by_the_blocked_flag(tmp_path, ssmb_test):
     torch.manual_seed(0)
     ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)), tmp_path / "ck")
-    rows = bench.measure(str(ckpt), ssmb_test)
+    rows = bench.measure(str(ckpt), ssmb_test, failures=str(tmp_path / "fail"))
     blocked = ssmb_test.data["blocked"][:]
     n_blocked = int(blocked.sum())
     # what blocks the cell ahead, from the states by hand: (x, y) + the direction's step
@@ -42,6 +42,10 @@ def test_measure_splits_every_action_by_the_blocked_flag(tmp_path, ssmb_test):
     assert [(r["action"], r["states"]) for r in rows] == [(a, s) for a in ("left", "right", "forward") for s in groups]
     assert [r["n"] for r in rows] == [n_blocked, len(ssmb_test) - n_blocked, walls, obstacles] * 3
     assert all(0.0 <= r["right"] <= 1.0 and r["mse"] >= 0.0 and 0.0 <= r["agent_kept"] <= 1.0 for r in rows if r["n"])
+    forward = [r for r in rows if r["action"] == "forward" and r["states"] in ("blocked", "free")]
+    # an untrained model cannot draw the agent's next cells: its failures are drawn
+    assert all(r["agent_kept"] < 1.0 for r in forward)
+    assert len(list((tmp_path / "fail").glob("*_forward_failures.png"))) == 1
 
 
 def test_tiles_match_by_hand():
