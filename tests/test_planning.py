@@ -192,6 +192,39 @@ def test_categorical_cem_matches_exhaustive():
     assert torch.equal(mode(env.start())["action"], exhaustive)
 
 
+class WalledPointEnv(PointEnv):
+    """The point env with a wall at x = 0: a +x move from x >= 0 leaves the point where it is."""
+
+    def _step(self, td):
+        out = super()._step(td)
+        blocked = (td["action"].argmax(-1) == 0) & (td["position"][..., 0] >= 0)
+        pos = torch.where(blocked[..., None], td["position"], out["position"])
+        return out.update({"position": pos, "pixels": render(pos)})
+
+
+def test_remember_stays_imagines_a_refuted_move_as_the_noop():
+    from coco_rl.planning.mpc import PlannerAgent, run_episode
+
+    real, model = WalledPointEnv(discrete=True), PointEnv(discrete=True)  # the model misses the wall
+    goal = render(torch.tensor(GOAL_D))
+    start = lambda frames, state: model.start(state["position"].tolist())
+    runs = {}
+    for stays in (None, 4):  # MOVES[4] is the no-op
+        agent = PlannerAgent(ExhaustivePlanner(model, horizon=2), start, remember_stays=stays)
+        runs[stays] = (run_episode(real, real.start(), agent, goal, lambda td: False, step_limit=4), agent)
+    # the model says +x leads to the goal: without the memory the agent walks into the wall every step
+    assert runs[None][0].actions == [0, 0, 0, 0]
+    # with it: +x once (refuted: the real frame stayed), then -y, the best move with +x imagined as a
+    # no-op; from the new frame +x is tried once more and refuted; then it ties with the no-op (the
+    # real outcome), and the exhaustive planner's lexicographic tie-break picks it
+    result, agent = runs[4]
+    assert result.actions == [0, 3, 0, 0]
+    assert result.frames[-1].equal(render(torch.tensor([0.0, -0.25])))
+    assert [sorted(v) for v in agent.stays.values()] == [[0], [0]]  # +x at the start frame, +x below it
+    with pytest.raises(TypeError, match="remember_stays needs a discrete planner"):
+        PlannerAgent(CEMGoalPlanner(PointEnv(discrete=False), horizon=2), start, remember_stays=0)
+
+
 def test_categorical_cem_tie_tolerance_draws_among_near_ties():
     env = PointEnv(discrete=True)
     planner = CategoricalCEMPlanner(env, goal=render(torch.tensor(GOAL_D)), horizon=2, tie_tolerance=0.01, seed=0)

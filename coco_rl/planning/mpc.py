@@ -87,21 +87,52 @@ class PlannerAgent:
         planner: a planner of :mod:`coco_rl.planning` over a model env.
         start: builds the planner's start state from the real frames so far and the real
             env's TensorDict (:func:`world_model_start`, :func:`simulator_start`).
+        remember_stays: the no-op action's index, to remember within an episode every
+            (frame, discrete action) whose execution left the real frame unchanged and to
+            imagine that action as the no-op when planning from that frame again (``None``:
+            off). In a deterministic, fully observed env this is what the real env showed; it
+            stops a planner from choosing, step after step, a move the model gets wrong
+            (walking into a wall that the model lets the agent through, or erases it at).
     """
 
-    def __init__(self, planner, start: StartFn):
+    def __init__(self, planner, start: StartFn, remember_stays: int | None = None):
+        if remember_stays is not None and not hasattr(planner, "first_step_as"):
+            raise TypeError(f"remember_stays needs a discrete planner (categorical CEM, exhaustive), got "
+                            f"{type(planner).__name__}")
         self.planner = planner
         self.start = start
+        self.remember_stays = remember_stays
+        self.stays: dict[bytes, set[int]] = {}
+        """``frame bytes -> actions`` seen to leave that real frame unchanged (this episode)."""
+        self._last: tuple[torch.Tensor, int] | None = None
 
     def begin(self, goal: torch.Tensor) -> None:
         """A new episode towards the goal image ``[3, H, W]``."""
         self.planner.reset()
         self.planner.set_goal(goal)
+        self.stays, self._last = {}, None
 
     def act(self, frames: list[torch.Tensor], state: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         """The action and the start state it was planned from."""
         start = self.start(frames, state)
-        return self.planner(start.clone()).get("action"), start
+        if self.remember_stays is not None:
+            self._remember(frames[-1])
+        action = self.planner(start.clone()).get("action")
+        if self.remember_stays is not None:
+            self._last = (frames[-1], int(action.argmax()) if action.ndim else int(action))
+        return action, start
+
+    def _remember(self, frame: torch.Tensor) -> None:
+        """Record the previous decision if it left the frame unchanged; set the planner's
+        first-step map for planning from ``frame``."""
+        key = frame.cpu().numpy().tobytes()
+        if self._last is not None and torch.equal(self._last[0], frame):
+            self.stays.setdefault(key, set()).add(self._last[1])
+        n = self.planner._n_actions()
+        first = torch.arange(n)
+        for a in self.stays.get(key, ()):
+            first[a] = self.remember_stays
+        self.planner.first_step_as = None if not self.stays.get(key) else first
 
     def imagined(self, start: TensorDictBase) -> torch.Tensor | None:
         """The frames the model predicts for the latest plan from ``start``."""

@@ -433,8 +433,20 @@ class MPPIGoalPlanner(_ContinuousPlanner):
 
 # ------------------------------------------------------------------ discrete planners
 class _DiscretePlanner(_GoalPlanner):
+    first_step_as: torch.Tensor | None = None
+    """``[A]`` action indices (``None``: as they are): the action each first action is
+    imagined as, the executed action being the original one. :class:`~coco_rl.planning.mpc.PlannerAgent`
+    sets it to imagine a move the real env refuted from this observation as the no-op."""
+
     def _check_spec(self) -> None:
         self._n_actions()
+
+    def _imagined(self, idx: torch.Tensor) -> torch.Tensor:
+        """Index sequences ``[..., H]`` as imagined: the first step through ``first_step_as``."""
+        if self.first_step_as is None:
+            return idx
+        first = self.first_step_as.to(idx.device)[idx[..., :1]]
+        return torch.cat([first, idx[..., 1:]], -1)
 
     def _n_actions(self) -> int:
         spec = self.action_spec
@@ -491,7 +503,7 @@ class CategoricalCEMPlanner(_DiscretePlanner):
             flat = probs.reshape(-1, n)  # [B*H, A] -> draws [B*H, S]
             idx = torch.multinomial(flat, cfg.samples, replacement=True, generator=gen)
             idx = idx.reshape(*batch, cfg.horizon, cfg.samples).movedim(-1, nb)  # [*batch, S, H]
-            cost = self.rollout_cost(tensordict, self._encode(idx))
+            cost = self.rollout_cost(tensordict, self._encode(self._imagined(idx)))
             top = cost.topk(cfg.elites, dim=nb, largest=False).indices
             elites = _gather(idx, top, nb)  # [*batch, elites, H]
             freq = torch.nn.functional.one_hot(elites, n).to(probs.dtype).mean(dim=nb)
@@ -544,7 +556,7 @@ class ExhaustivePlanner(_DiscretePlanner):
         costs = []
         for part in seqs.split(chunk):
             idx = part.expand(*batch, *part.shape)
-            costs.append(self.rollout_cost(tensordict, self._encode(idx)))
+            costs.append(self.rollout_cost(tensordict, self._encode(self._imagined(idx))))
         costs = torch.cat(costs, dim=nb)
         best = costs.argmin(dim=nb)  # first minimum: lexicographic tie-break
         self.sequences, self.costs = seqs, costs

@@ -66,6 +66,8 @@ class PlanConfig:
     """Planning horizon (model steps per candidate)."""
     blur: float = 0.0
     """Add the error of the frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost (0: VP²'s cost)."""
+    remember_stays: bool = False
+    """MiniGrid: imagine a move the real env showed to leave this exact frame unchanged as the no-op (per episode)."""
     action_repeat: int = 1
     """Real steps per planned action (for models trained on data collected with repeated actions)."""
     episodes: int = 20
@@ -131,6 +133,8 @@ def check_config(cfg: PlanConfig) -> None:
     if cfg.tie_tolerance and not (cfg.task == "minigrid" and cfg.planner in ("auto", "cem")):
         raise ValueError(f"tie_tolerance={cfg.tie_tolerance}: only categorical CEM (task=minigrid, planner=cem) "
                          f"breaks ties; task={cfg.task} planner={cfg.planner} would ignore it")
+    if cfg.remember_stays and cfg.task != "minigrid":
+        raise ValueError(f"remember_stays=true: needs a discrete no-op action (task=minigrid), not task={cfg.task}")
     if cfg.elites > cfg.samples:
         raise ValueError(f"elites={cfg.elites} exceeds samples={cfg.samples}")
     if cfg.planner not in PLANNERS:
@@ -208,7 +212,10 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
         env = MiniGridStateEnv(device=cfg.device)
         planner = _planner(cfg, env, discrete=True)
         kind = type(planner).__name__
-        return PlannerAgent(planner, simulator_start(env)), {
+        from ..actions import get_algebra
+
+        stays = get_algebra("minigrid").zero if cfg.remember_stays else None
+        return PlannerAgent(planner, simulator_start(env), remember_stays=stays), {
             "agent": "simulator", "planner": kind, "budget": _budget(cfg, planner), "label": f"{kind} / true simulator"}
     from ..envs.world_model_env import CoCoWorldModelEnv
 
@@ -224,7 +231,8 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
                          f"task={cfg.task} needs a MetaWorld model (4-D continuous actions)")
     planner = _planner(cfg, env, discrete=minigrid)
     kind = type(planner).__name__
-    return PlannerAgent(planner, world_model_start(env, mcfg.context_frames)), {
+    stays = alg.zero if cfg.remember_stays else None
+    return PlannerAgent(planner, world_model_start(env, mcfg.context_frames), remember_stays=stays), {
         "agent": "world_model", "planner": kind, "budget": _budget(cfg, planner), "checkpoint": str(cfg.checkpoint),
         "context_frames": mcfg.context_frames, "label": f"{kind} / {cfg.checkpoint}"}
 
