@@ -111,7 +111,7 @@ def cell_config(args, checkpoint: str, seed: int, out: Path, task: str = "minigr
     fields = dict(checkpoint=checkpoint, task=task, planner=args.planner, samples=args.samples,
                   iterations=args.iterations, elites=args.elites, horizon=args.horizon, episodes=args.episodes,
                   tie_tolerance=getattr(args, "tie_tolerance", 0.0), blur=getattr(args, "blur", 0.0),
-                  remember_stays=getattr(args, "remember_stays", False),
+                  remember_stays=getattr(args, "remember_stays", False), moves_only=getattr(args, "moves_only", False),
                   seed=seed, data_seed=args.data_seed, strips=args.strips, threads=args.threads, out=str(out),
                   device=args.device, progress=False, action_repeat=getattr(args, "action_repeat", 1))
     if task == "minigrid":
@@ -368,6 +368,7 @@ def main(argv=None) -> None:
                         help="categorical CEM: a random sample among those within this relative cost of the best")
     parser.add_argument("--blur", type=float, default=0.0,
                         help="add the error of frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost")
+    parser.add_argument("--moves-only", action="store_true", help="MiniGrid, categorical CEM: never sample the no-op")
     parser.add_argument("--remember-stays", action="store_true",
                         help="MiniGrid: imagine a move the real env refuted from this frame as the no-op")
     parser.add_argument("--horizon", type=int, default=4)

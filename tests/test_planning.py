@@ -225,6 +225,20 @@ def test_remember_stays_imagines_a_refuted_move_as_the_noop():
         PlannerAgent(CEMGoalPlanner(PointEnv(discrete=False), horizon=2), start, remember_stays=0)
 
 
+def test_categorical_cem_exclude_never_samples_an_action():
+    env = PointEnv(discrete=True)
+    goal = render(torch.tensor(GOAL_D))
+    planner = CategoricalCEMPlanner(env, goal=goal, horizon=3, samples=64, iterations=2, elites=8, exclude=(0,), seed=0)
+    action = planner(env.start())["action"]
+    # +x (0) is the best first move (see the exhaustive test); left out, every sample avoids it
+    assert env.seen and all(int(a.argmax(-1).eq(0).sum()) == 0 for a in env.seen)
+    assert action.argmax().item() != 0 and planner.plan[..., 0].max().item() == 0.0
+    with pytest.raises(ValueError, match=r"exclude=\(5,\)"):
+        CategoricalCEMPlanner(env, horizon=2, exclude=(5,))
+    with pytest.raises(ValueError, match="leaving at least one"):
+        CategoricalCEMPlanner(env, horizon=2, exclude=(0, 1, 2, 3, 4))
+
+
 def test_categorical_cem_tie_tolerance_draws_among_near_ties():
     env = PointEnv(discrete=True)
     planner = CategoricalCEMPlanner(env, goal=render(torch.tensor(GOAL_D)), horizon=2, tie_tolerance=0.01, seed=0)

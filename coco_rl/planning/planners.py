@@ -139,6 +139,10 @@ class CategoricalCEMConfig:
     """``execute="best"``: a uniformly random sample among those whose cost is at most
     ``(1 + tie_tolerance) x`` the best (0: the best itself). A model's rendering errors
     otherwise decide between plans its cost cannot tell apart, the same way every step."""
+    exclude: tuple[int, ...] = ()
+    """Action indices never sampled (e.g. a no-op that no shortest path uses: a model that
+    copies the frame exactly under it, as CoCo's zero term trains, makes staying look safest
+    whenever the cost cannot tell the moves apart)."""
 
 
 @dataclass
@@ -490,13 +494,19 @@ class CategoricalCEMPlanner(_DiscretePlanner):
         if not self.config.tie_tolerance >= 0.0:
             raise ValueError(f"tie_tolerance must be >= 0, got {self.config.tie_tolerance}")
         super()._check_spec()
+        n = self._n_actions()
+        self.config.exclude = tuple(int(a) for a in self.config.exclude)
+        if any(not 0 <= a < n for a in self.config.exclude) or len(set(self.config.exclude)) >= n:
+            raise ValueError(f"exclude={self.config.exclude}: action indices in [0, {n}), leaving at least one")
 
     @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         cfg, batch = self.config, tensordict.batch_size
         nb, n = len(batch), self._n_actions()
         gen = self._generator(cfg.seed)
-        fresh = torch.full((*batch, cfg.horizon, n), 1.0 / n, device=self.env.device)
+        allowed = torch.ones(n, device=self.env.device)
+        allowed[list(cfg.exclude)] = 0.0
+        fresh = (allowed / allowed.sum()).expand(*batch, cfg.horizon, n).clone()
         probs = self._warm(fresh, cfg.warm_start)
         self.init_plan = probs.clone()
         for _ in range(cfg.iterations):

@@ -66,6 +66,8 @@ class PlanConfig:
     """Planning horizon (model steps per candidate)."""
     blur: float = 0.0
     """Add the error of the frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost (0: VP²'s cost)."""
+    moves_only: bool = False
+    """MiniGrid, categorical CEM: never sample the no-op (no shortest path uses it)."""
     remember_stays: bool = False
     """MiniGrid: imagine a move the real env showed to leave this exact frame unchanged as the no-op (per episode)."""
     action_repeat: int = 1
@@ -133,6 +135,9 @@ def check_config(cfg: PlanConfig) -> None:
     if cfg.tie_tolerance and not (cfg.task == "minigrid" and cfg.planner in ("auto", "cem")):
         raise ValueError(f"tie_tolerance={cfg.tie_tolerance}: only categorical CEM (task=minigrid, planner=cem) "
                          f"breaks ties; task={cfg.task} planner={cfg.planner} would ignore it")
+    if cfg.moves_only and not (cfg.task == "minigrid" and cfg.planner in ("auto", "cem")):
+        raise ValueError(f"moves_only=true: only categorical CEM on task=minigrid leaves out the no-op "
+                         f"(task={cfg.task}, planner={cfg.planner})")
     if cfg.remember_stays and cfg.task != "minigrid":
         raise ValueError(f"remember_stays=true: needs a discrete no-op action (task=minigrid), not task={cfg.task}")
     if cfg.elites > cfg.samples:
@@ -179,9 +184,12 @@ def _planner(cfg: PlanConfig, env, discrete: bool):
     cost = GoalImageCost(blur=(cfg.blur,) if cfg.blur > 0 else ())
     if discrete:
         if kind == "cem":
+            from ..actions import get_algebra
+
+            exclude = (get_algebra("minigrid").zero,) if cfg.moves_only else ()
             return CategoricalCEMPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples,
                                          iterations=cfg.iterations, elites=cfg.elites, seed=cfg.seed,
-                                         tie_tolerance=cfg.tie_tolerance)
+                                         tie_tolerance=cfg.tie_tolerance, exclude=exclude)
         if kind == "exhaustive":
             return ExhaustivePlanner(env, cost=cost, horizon=cfg.horizon)
         raise ValueError(f"planner={kind}: MPPI plans continuous actions; MiniGrid's are discrete (cem or exhaustive)")
