@@ -91,8 +91,8 @@ class PlannerAgent:
             (frame, discrete action) whose execution left the real frame unchanged and to
             imagine that action as the no-op when planning from that frame again (``None``:
             off). In a deterministic, fully observed env this is what the real env showed; it
-            stops a planner from choosing, step after step, a move the model gets wrong
-            (walking into a wall that the model lets the agent through, or erases it at).
+            stops a planner from choosing, step after step, a move the model gets wrong (a
+            move into a wall that the model shows passing through it, or erasing the agent).
     """
 
     def __init__(self, planner, start: StartFn, remember_stays: int | None = None):

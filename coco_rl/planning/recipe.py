@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..actions import get_algebra
 from ..io import atomic_file, write_json
 from ..training.config import apply_overrides, preset_config, split_pairs
 from .cost import GoalImageCost
@@ -184,8 +185,6 @@ def _planner(cfg: PlanConfig, env, discrete: bool):
     cost = GoalImageCost(blur=(cfg.blur,) if cfg.blur > 0 else ())
     if discrete:
         if kind == "cem":
-            from ..actions import get_algebra
-
             exclude = (get_algebra("minigrid").zero,) if cfg.moves_only else ()
             return CategoricalCEMPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples,
                                          iterations=cfg.iterations, elites=cfg.elites, seed=cfg.seed,
@@ -220,8 +219,6 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
         env = MiniGridStateEnv(device=cfg.device)
         planner = _planner(cfg, env, discrete=True)
         kind = type(planner).__name__
-        from ..actions import get_algebra
-
         stays = get_algebra("minigrid").zero if cfg.remember_stays else None
         return PlannerAgent(planner, simulator_start(env), remember_stays=stays), {
             "agent": "simulator", "planner": kind, "budget": _budget(cfg, planner), "label": f"{kind} / true simulator"}
