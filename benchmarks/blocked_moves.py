@@ -32,7 +32,8 @@ import torch
 
 from coco_rl.actions import get_algebra
 from coco_rl.data import MiniSSMB
-from coco_rl.envs.minigrid import _DIR_VEC, OBSTACLE, WALL
+from coco_rl.envs.minigrid import OBSTACLE, WALL
+from coco_rl.envs.minigrid_state import cells_ahead
 from coco_rl.models import load_checkpoint
 from coco_rl.viz import save_frame_grid
 
@@ -45,12 +46,6 @@ def nearest_branch(pred: torch.Tensor, branches: torch.Tensor, action: int) -> t
     first of the nearest) and its mean squared error to that branch, both ``[N]``."""
     d = (pred.float()[:, None] - branches.float()).pow(2).flatten(2).mean(2)  # (N, A)
     return d.argmin(1) == action, d[:, action]
-
-
-def agent_tiles(pos: torch.Tensor, direction: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cells ``[N, 2]`` (x, y) of the agent and of the cell ahead, clamped to the room."""
-    ahead = pos + torch.tensor(_DIR_VEC)[direction]
-    return pos, ahead.clamp(0, size - 1)
 
 
 def tiles_match(pred: torch.Tensor, true: torch.Tensor, cells: list[torch.Tensor], tol: int = 64,
@@ -75,9 +70,9 @@ def measure(checkpoint: str, test: MiniSSMB, batch: int = 200, failures: str | N
     alg = model.algebra
     px, blocked = test.data["pixels"][:], test.data["blocked"][:]
     branches = test.data["branches", "pixels"][:][:, list(alg.evaluated)]  # (N, 3, 3, H, W)
-    layout = test.data["state", "layout"][:]
-    here, ahead = agent_tiles(test.data["state", "agent_pos"][:], test.data["state", "agent_dir"][:], layout.shape[-1])
-    what = layout[torch.arange(len(px)), ahead[:, 1], ahead[:, 0]]  # the cell ahead's code
+    layout, here = test.data["state", "layout"][:], test.data["state", "agent_pos"][:]
+    ahead, what = cells_ahead(layout, here, test.data["state", "agent_dir"][:])  # the cell ahead and its code
+    ahead = ahead.clamp(0, layout.shape[-1] - 1)
     groups = (("blocked", blocked), ("free", ~blocked), ("blocked: wall", blocked & (what == WALL)),
               ("blocked: obstacle", blocked & (what == OBSTACLE)))
     rows = []

@@ -56,7 +56,7 @@ from torchrl.envs import EnvBase
 from ..actions import MINIGRID
 from .minigrid import OBSTACLE, WALL, CoCoMiniGridEnv, MiniGridState, _build_sprites
 
-__all__ = ["MiniGridStateEnv", "render_batch", "STATE_KEYS"]
+__all__ = ["MiniGridStateEnv", "render_batch", "cells_ahead", "STATE_KEYS"]
 
 STATE_KEYS = ("layout", "agent_pos", "agent_dir")
 """The keys that determine a row's state (``pixels`` follows from them)."""
@@ -64,6 +64,25 @@ STATE_KEYS = ("layout", "agent_pos", "agent_dir")
 # MiniGrid directions: 0 east (+x), 1 south (+y), 2 west, 3 north (as in coco_rl.envs.minigrid)
 _DIR_VEC = torch.tensor([[1, 0], [0, 1], [-1, 0], [0, -1]])
 _SPRITE_CACHE: dict[tuple[int, str], torch.Tensor] = {}
+
+
+def cells_ahead(layout: torch.Tensor, pos: torch.Tensor, direction: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cell each agent faces and what is there, for a batch of rows.
+
+    ``layout [N, S, S]`` (``layout[y, x]``), ``pos [N, 2]`` (x, y), ``direction [N]`` ->
+    ``ahead [N, 2]`` (x, y) and its cell code ``[N]`` (read at the position clamped to the
+    room: every room has an outer wall, so that only matters for malformed rooms).
+
+    Examples:
+        >>> layout = torch.zeros(1, 4, 4, dtype=torch.uint8); layout[0, 1, 2] = 1   # a wall at (x=2, y=1)
+        >>> ahead, cell = cells_ahead(layout, torch.tensor([[1, 1]]), torch.tensor([0]))   # facing east
+        >>> ahead.tolist(), cell.tolist()
+        ([[2, 1]], [1])
+    """
+    size = layout.shape[-1]
+    ahead = pos + _DIR_VEC.to(pos.device)[direction]
+    rows = torch.arange(len(pos), device=pos.device)
+    return ahead, layout[rows, ahead[:, 1].clamp(0, size - 1), ahead[:, 0].clamp(0, size - 1)]
 
 
 def _sprites(tile: int, device: torch.device) -> torch.Tensor:
@@ -198,9 +217,7 @@ class MiniGridStateEnv(EnvBase):
         d = flat.get("agent_dir").to(self.device).reshape(-1)
         # next_state, vectorised: 0 left, 1 right turn; 2 forward unless a wall or ball is ahead; 3 noop
         new_d = torch.where(a == 0, (d - 1) % 4, torch.where(a == 1, (d + 1) % 4, d))
-        ahead = pos + _DIR_VEC.to(pos.device)[d]
-        rows = torch.arange(len(a), device=self.device)
-        cell = layout[rows, ahead[:, 1].clamp(0, self.size - 1), ahead[:, 0].clamp(0, self.size - 1)]
+        ahead, cell = cells_ahead(layout, pos, d)
         free = (cell != WALL) & (cell != OBSTACLE)
         new_pos = torch.where(((a == 2) & free)[:, None], ahead, pos)
         out = self._state_td(layout.clone(), new_pos, new_d[:, None])
