@@ -48,6 +48,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -67,9 +68,11 @@ def as_unit_float(frames: torch.Tensor, name: str = "frames") -> torch.Tensor:
     raise TypeError(f"{name} must be uint8 (0..255) or floating point (0..1), got {frames.dtype} {tuple(frames.shape)}")
 
 
-def _blur_matrix(n: int, sigma: float, dtype: torch.dtype, device) -> torch.Tensor:
+@functools.lru_cache(maxsize=32)
+def _blur_matrix(n: int, sigma: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """``[n, n]``: row ``i`` holds the normalised Gaussian taps centred on ``i`` (zero padding,
-    truncated at ``3 sigma``), so ``M @ x`` blurs ``x`` along its first axis."""
+    truncated at ``3 sigma``), so ``M @ x`` blurs ``x`` along its first axis. Cached: a planner
+    blurs every imagined step with the same few matrices (callers never write to them)."""
     radius = max(1, math.ceil(3.0 * sigma))
     i = torch.arange(n, dtype=dtype, device=device)
     d = i.view(-1, 1) - i.view(1, -1)
@@ -88,8 +91,8 @@ def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
     if not sigma > 0:
         raise ValueError(f"the blur sigma must be > 0 pixels, got {sigma}")
     h, w = images.shape[-2:]
-    rows = _blur_matrix(h, sigma, images.dtype, images.device)  # (H, H)
-    cols = _blur_matrix(w, sigma, images.dtype, images.device)  # (W, W)
+    rows = _blur_matrix(h, float(sigma), images.dtype, images.device)  # (H, H)
+    cols = _blur_matrix(w, float(sigma), images.dtype, images.device)  # (W, W)
     return rows @ images @ cols.T
 
 
@@ -158,9 +161,10 @@ class GoalImageCost(nn.Module):
             raise ValueError(
                 f"the goal {tuple(g.shape)} does not broadcast against the frames {tuple(frames.shape)}"
             ) from None
-        cost = (x - g).square().sum(dim=(-3, -2, -1))
-        for sigma in self.blur:
-            cost = cost + (gaussian_blur(x, sigma) - gaussian_blur(g, sigma)).square().sum(dim=(-3, -2, -1))
+        diff = x - g
+        cost = diff.square().sum(dim=(-3, -2, -1))
+        for sigma in self.blur:  # the blur is linear: blurring the difference blurs frame and goal alike
+            cost = cost + gaussian_blur(diff, sigma).square().sum(dim=(-3, -2, -1))
         return cost.unsqueeze(-1)
 
     def forward(

@@ -128,11 +128,12 @@ class PlannerAgent:
         key = frame.cpu().numpy().tobytes()
         if self._last is not None and torch.equal(self._last[0], frame):
             self.stays.setdefault(key, set()).add(self._last[1])
-        n = self.planner._n_actions()
-        first = torch.arange(n)
-        for a in self.stays.get(key, ()):
-            first[a] = self.remember_stays
-        self.planner.first_step_as = None if not self.stays.get(key) else first
+        stays = self.stays.get(key)
+        first = None
+        if stays:
+            first = torch.arange(self.planner._n_actions())
+            first[sorted(stays)] = self.remember_stays
+        self.planner.first_step_as = first
 
     def imagined(self, start: TensorDictBase) -> torch.Tensor | None:
         """The frames the model predicts for the latest plan from ``start``."""

@@ -133,10 +133,11 @@ def check_config(cfg: PlanConfig) -> None:
             raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")
     if not cfg.blur >= 0.0:
         raise ValueError(f"blur={cfg.blur}: the blur sigma must be >= 0 pixels (0: VP²'s sharp cost)")
-    if cfg.tie_tolerance and not (cfg.task == "minigrid" and cfg.planner in ("auto", "cem")):
+    categorical_cem = cfg.task == "minigrid" and cfg.planner in ("auto", "cem")
+    if cfg.tie_tolerance and not categorical_cem:
         raise ValueError(f"tie_tolerance={cfg.tie_tolerance}: only categorical CEM (task=minigrid, planner=cem) "
                          f"breaks ties; task={cfg.task} planner={cfg.planner} would ignore it")
-    if cfg.moves_only and not (cfg.task == "minigrid" and cfg.planner in ("auto", "cem")):
+    if cfg.moves_only and not categorical_cem:
         raise ValueError(f"moves_only=true: only categorical CEM on task=minigrid leaves out the no-op "
                          f"(task={cfg.task}, planner={cfg.planner})")
     if cfg.remember_stays and cfg.task != "minigrid":
