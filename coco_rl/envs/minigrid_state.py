@@ -18,8 +18,9 @@ key                shape / dtype         meaning
 =================  ====================  ===============================================
 
 Actions are one-hot over ``(left, right, forward, noop)`` (:data:`coco_rl.actions.MINIGRID`).
-Pure state: the GOAL tile is a floor tile here (MiniGrid ends its episodes there; this env
-never terminates), reward is 0. ``reset`` with the state keys in the TensorDict starts
+Pure state: by default the GOAL tile is a floor tile here and the env never terminates;
+with ``terminate_on_goal=True`` a step onto it sets ``terminated`` (MiniGrid's own rule: its
+episodes end there). Reward is 0. ``reset`` with the state keys in the TensorDict starts
 from that state (:meth:`MiniGridStateEnv.start` builds it from
 :class:`~coco_rl.envs.minigrid.MiniGridState` objects); without them it draws rooms from
 :class:`~coco_rl.envs.minigrid.CoCoMiniGridEnv` (seeded by ``set_seed``).
@@ -54,7 +55,7 @@ from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
 from ..actions import MINIGRID
-from .minigrid import OBSTACLE, WALL, CoCoMiniGridEnv, MiniGridState, _build_sprites
+from .minigrid import GOAL, OBSTACLE, WALL, CoCoMiniGridEnv, MiniGridState, _build_sprites
 
 __all__ = ["MiniGridStateEnv", "render_batch", "cells_ahead", "STATE_KEYS"]
 
@@ -122,6 +123,8 @@ class MiniGridStateEnv(EnvBase):
         tile: pixels per cell.
         max_walls, max_obstacles: the room generator's parameters for resets without a
             state (as :class:`~coco_rl.envs.minigrid.CoCoMiniGridEnv`).
+        terminate_on_goal: a step that moves the agent onto the GOAL tile sets ``terminated``
+            and ``done``, as MiniGrid ends its episodes there (``False``: the tile is floor).
         device: where the tensors live.
     """
 
@@ -129,13 +132,15 @@ class MiniGridStateEnv(EnvBase):
         # batch-unlocked: any leading batch shape, like TorchRL's model-based envs
         return super().__new__(cls, *args, _batch_locked=False, **kwargs)
 
-    def __init__(self, *, size: int = 8, tile: int = 8, max_walls: int = 2, max_obstacles: int = 3, device=None):
+    def __init__(self, *, size: int = 8, tile: int = 8, max_walls: int = 2, max_obstacles: int = 3,
+                 terminate_on_goal: bool = False, device=None):
         if size < 5:
             raise ValueError(f"size must be at least 5 (walls plus a 3x3 interior), got {size}")
         if tile < 1:
             raise ValueError(f"tile must be positive, got {tile}")
         super().__init__(device=device, batch_size=torch.Size([]))
         self.size, self.tile = int(size), int(tile)
+        self.terminate_on_goal = bool(terminate_on_goal)
         self._rooms = CoCoMiniGridEnv(size=size, max_walls=max_walls, max_obstacles=max_obstacles, tile=tile)
         self._next_seed: int | None = None
         dev, side = self.device, self.size * self.tile
@@ -221,6 +226,11 @@ class MiniGridStateEnv(EnvBase):
         free = (cell != WALL) & (cell != OBSTACLE)
         new_pos = torch.where(((a == 2) & free)[:, None], ahead, pos)
         out = self._state_td(layout.clone(), new_pos, new_d[:, None])
+        if self.terminate_on_goal:
+            rows = torch.arange(len(a), device=self.device)
+            on_goal = (layout[rows, new_pos[:, 1], new_pos[:, 0]] == GOAL) & (a == 2) & free
+            out.set("terminated", on_goal[:, None])
+            out.set("done", on_goal[:, None].clone())
         out.set("reward", torch.zeros((len(a), 1), device=self.device))
         return out.reshape(batch) if len(batch) else out.squeeze(0)
 

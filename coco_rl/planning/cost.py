@@ -128,6 +128,19 @@ class GoalImageCost(nn.Module):
         if goal is not None:
             self.set_goal(goal)
 
+    def max_frame_cost(self, frame: torch.Tensor) -> float:
+        """An upper bound on :meth:`frame_cost` for frames shaped like ``frame`` ``[..., 3, H, W]``:
+        ``3 * H * W * (1 + len(blur))``. Every value of a frame, a goal and their blurs (a
+        normalised Gaussian with zero padding) lies in ``[0, 1]``, so each squared difference
+        is at most 1.
+
+        Examples:
+            >>> GoalImageCost(blur=(2.0,)).max_frame_cost(torch.zeros(5, 3, 4, 4))
+            96.0
+        """
+        c, h, w = frame.shape[-3:]
+        return float(c * h * w * (1 + len(self.blur)))
+
     def set_goal(self, goal: torch.Tensor) -> None:
         """Store ``goal`` (``[..., 3, H, W]``, uint8 or float) as float in ``[0, 1]``."""
         self.goal = self._check_goal(goal)

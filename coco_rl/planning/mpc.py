@@ -188,6 +188,8 @@ class EpisodeResult:
     """The frames the model imagined for the first decision's plan ``[H, 3, H, W]`` (``None``: no model)."""
     actions: list = field(default_factory=list)
     """Every decision's action: an index for one-hot actions, a list of floats otherwise."""
+    ended: bool = False
+    """The real env ended the episode (``done``) before the goal was reached."""
 
 
 def run_episode(
@@ -200,8 +202,9 @@ def run_episode(
     action_repeat: int = 1,
 ) -> EpisodeResult:
     """Closed-loop MPC in the real ``env`` from its state ``start`` (batch ``()``) until
-    ``reached(td)`` is true or ``step_limit`` real steps were taken; each decision's action
-    is executed ``action_repeat`` times (one decision per ``action_repeat`` steps)."""
+    ``reached(td)`` is true, the env reports ``done`` (a failure, unless that step reached the
+    goal) or ``step_limit`` real steps were taken; each decision's action is executed
+    ``action_repeat`` times (one decision per ``action_repeat`` steps)."""
     if step_limit < 1 or action_repeat < 1:
         raise ValueError(f"step_limit and action_repeat must be >= 1, got {step_limit}, {action_repeat}")
     agent.begin(goal)
@@ -210,8 +213,8 @@ def run_episode(
     seconds: list[float] = []
     actions: list = []
     plan_frames = None
-    steps, success = 0, False
-    while steps < step_limit and not success:
+    steps, success, ended = 0, False, False
+    while steps < step_limit and not success and not ended:
         t0 = time.perf_counter()
         action, planned_from = agent.act(frames, td)
         seconds.append(time.perf_counter() - t0)
@@ -225,7 +228,8 @@ def run_episode(
             frames.append(td.get("pixels").cpu())
             steps += 1
             success = bool(reached(td))
-            if success or steps >= step_limit:
+            ended = not success and bool(td.get("done", torch.zeros(1, dtype=torch.bool)).any())
+            if success or ended or steps >= step_limit:
                 break
-    return EpisodeResult(success, steps, seconds, torch.stack(frames), plan_frames, actions)
+    return EpisodeResult(success, steps, seconds, torch.stack(frames), plan_frames, actions, ended)
 

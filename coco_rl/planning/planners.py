@@ -17,8 +17,12 @@ Candidates share one context: the start TensorDict ``[*batch]`` is expanded to
 ``[*batch, S]`` without copying (stride-0 views, ``unsqueeze(-1).expand``), each step sets
 the candidates' actions, calls ``env.step`` and ``step_mdp``; only the running cost
 ``[*batch, S]`` is kept, not the rollout's frames. The env must have ``batch_size=()``
-and accept TensorDicts of any leading batch shape (``CoCoWorldModelEnv`` does). The whole
-horizon is scored even past a ``done`` flag (VP²'s cost covers every predicted frame).
+and accept TensorDicts of any leading batch shape (``CoCoWorldModelEnv`` does). By default
+the whole horizon is scored even past a ``done`` flag (VP²'s cost covers every predicted
+frame); ``on_done="fail"`` reads ``done`` as "the episode ended before the goal": from the
+step that reports it on, a candidate pays :meth:`GoalImageCost.max_frame_cost` per step, more
+than any frame can cost, so every plan that stays in its episode ranks first. A world model
+env's ``done`` is its termination head's; use it where the goal is not a terminal state.
 
 The goal image is the planner's (``goal=`` / :meth:`set_goal`), or per call the
 TensorDict's ``goal_key`` entry (``[*batch, 3, H, W]``), which wins when present.
@@ -232,8 +236,12 @@ class _GoalPlanner(MPCPlannerBase):
         pixels_key: NestedKey = "pixels",
         goal_key: NestedKey = "goal_pixels",
         action_key: NestedKey = "action",
+        on_done: Literal["ignore", "fail"] = "ignore",
         **options,
     ):
+        if on_done not in ("ignore", "fail"):
+            raise ValueError(f"on_done must be 'ignore' (score every frame) or 'fail' (an ended episode "
+                             f"missed the goal), got {on_done!r}")
         if tuple(env.batch_size) != ():
             raise ValueError(
                 f"the planners need an env with batch_size=() that accepts any leading batch shape, "
@@ -246,6 +254,7 @@ class _GoalPlanner(MPCPlannerBase):
         self.pixels_key = pixels_key
         self.goal_key = goal_key
         self.action_key = action_key
+        self.on_done = on_done
         self.plan: torch.Tensor | None = None
         """The latest call's plan (warm start source), ``[*batch, H, *action]``."""
         self.init_plan: torch.Tensor | None = None
@@ -293,11 +302,16 @@ class _GoalPlanner(MPCPlannerBase):
             goal = goal.unsqueeze(-4)
         # the candidates share the start state: stride-0 views, no copy per candidate
         state = tensordict.exclude("next", self.goal_key).unsqueeze(nb).expand(*batch, s)
-        total = None
+        total, ended = None, None
         for t in range(h):
             state.set(self.action_key, actions.select(nb + 1, t))
             out = self.env.step(state)
-            c = self.cost.frame_cost(out.get(("next", self.pixels_key)), goal)[..., 0]
+            frame = out.get(("next", self.pixels_key))
+            c = self.cost.frame_cost(frame, goal)[..., 0]
+            if self.on_done == "fail":
+                done = out.get(("next", "done"))[..., 0]  # (*batch, S)
+                ended = done if ended is None else ended | done
+                c = torch.where(ended, c.new_tensor(self.cost.max_frame_cost(frame)), c)
             total = c if total is None else total + c
             if t + 1 < h:
                 state = step_mdp(out, exclude_action=True)

@@ -71,6 +71,8 @@ class PlanConfig:
     """MiniGrid, categorical CEM: never sample the no-op (no shortest path uses it)."""
     remember_stays: bool = False
     """MiniGrid: imagine a move the real env showed to leave this exact frame unchanged as the no-op (per episode)."""
+    on_done: str = "ignore"
+    """``ignore`` (VP²: score every imagined frame) or ``fail``: a plan whose env says its episode ended (a model's termination head; on MiniGrid also the real env and the simulator, which then end episodes on the GOAL tile as MiniGrid does) missed the goal."""
     action_repeat: int = 1
     """Real steps per planned action (for models trained on data collected with repeated actions)."""
     episodes: int = 20
@@ -131,6 +133,8 @@ def check_config(cfg: PlanConfig) -> None:
     for name in ("samples", "iterations", "elites", "action_repeat", "episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")
+    if cfg.on_done not in ("ignore", "fail"):
+        raise ValueError(f"on_done={cfg.on_done!r}: 'ignore' (score every frame) or 'fail' (an ended episode missed the goal)")
     if not cfg.blur >= 0.0:
         raise ValueError(f"blur={cfg.blur}: the blur sigma must be >= 0 pixels (0: VP²'s sharp cost)")
     categorical_cem = cfg.task == "minigrid" and cfg.planner in ("auto", "cem")
@@ -189,16 +193,16 @@ def _planner(cfg: PlanConfig, env, discrete: bool):
             exclude = (get_algebra("minigrid").zero,) if cfg.moves_only else ()
             return CategoricalCEMPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples,
                                          iterations=cfg.iterations, elites=cfg.elites, seed=cfg.seed,
-                                         tie_tolerance=cfg.tie_tolerance, exclude=exclude)
+                                         tie_tolerance=cfg.tie_tolerance, exclude=exclude, on_done=cfg.on_done)
         if kind == "exhaustive":
-            return ExhaustivePlanner(env, cost=cost, horizon=cfg.horizon)
+            return ExhaustivePlanner(env, cost=cost, horizon=cfg.horizon, on_done=cfg.on_done)
         raise ValueError(f"planner={kind}: MPPI plans continuous actions; MiniGrid's are discrete (cem or exhaustive)")
     if kind == "cem":
         return CEMGoalPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
-                              elites=cfg.elites, seed=cfg.seed)
+                              elites=cfg.elites, seed=cfg.seed, on_done=cfg.on_done)
     if kind == "mppi":
         return MPPIGoalPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples, iterations=cfg.iterations,
-                               seed=cfg.seed)
+                               seed=cfg.seed, on_done=cfg.on_done)
     raise ValueError(f"planner={kind}: exhaustive search needs discrete actions; this task's are continuous (cem or mppi)")
 
 
@@ -217,7 +221,7 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
     if cfg.checkpoint == "simulator":
         from ..envs.minigrid_state import MiniGridStateEnv
 
-        env = MiniGridStateEnv(device=cfg.device)
+        env = MiniGridStateEnv(terminate_on_goal=cfg.on_done == "fail", device=cfg.device)
         planner = _planner(cfg, env, discrete=True)
         kind = type(planner).__name__
         stays = get_algebra("minigrid").zero if cfg.remember_stays else None
@@ -350,7 +354,8 @@ def run_planning(cfg: PlanConfig) -> dict:
         task = MiniGridGoalTask(MiniGridGoalConfig(
             episodes=cfg.episodes, seed=cfg.seed, min_distance=cfg.min_distance, max_distance=cfg.max_distance,
             step_limit=cfg.step_limit, data=cfg.data, data_seed=cfg.data_seed, train_seeds=cfg.train_seeds))
-        real = MiniGridStateEnv(device=cfg.device)
+        # where plans treat an ended episode as failed, the real episodes end where MiniGrid's do
+        real = MiniGridStateEnv(terminate_on_goal=cfg.on_done == "fail", device=cfg.device)
         real_spec = real.action_spec
         describe = (f"task minigrid: {cfg.episodes} held-out rooms (Mini-SSMB test seeds), goals "
                     f"{cfg.min_distance}-{cfg.max_distance} moves away, step limit "
@@ -380,7 +385,7 @@ def run_planning(cfg: PlanConfig) -> dict:
             else:
                 start, reached = task.start(ep), task.reached
             r = run_episode(real, start, agent, ep.goal_image, reached, ep.step_limit, cfg.action_repeat)
-            rec = {**ep.to_json(), "success": r.success, "steps": r.steps,
+            rec = {**ep.to_json(), "success": r.success, "steps": r.steps, "ended": r.ended,
                    # a graded reading where success is rare: how much of the pixel gap to the goal is left
                    "goal_error_start": goal_error(r.frames[0], ep.goal_image),
                    "goal_error_final": goal_error(r.frames[-1], ep.goal_image),
