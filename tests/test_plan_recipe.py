@@ -182,6 +182,51 @@ def test_blurred_cost_reaches_a_goal_beyond_the_horizon_where_the_sharp_cost_can
     assert results[(16.0,)].success and results[(16.0,)].steps <= 2 * d
 
 
+def test_terminate_on_goal_ends_the_episode_only_on_a_step_onto_the_goal_tile():
+    layout = empty_room()
+    layout[1, 3] = GOAL  # (x=3, y=1)
+    facing = MiniGridState(layout, (2, 1), 0)  # west of the goal, facing it
+    on_it = MiniGridState(layout, (3, 1), 1)  # on the goal, facing south
+    for terminate in (False, True):
+        env = MiniGridStateEnv(terminate_on_goal=terminate)
+        check_env_specs(env, seed=0)
+        td = env.start([facing] * 4 + [on_it] * 4)
+        td["action"] = torch.nn.functional.one_hot(torch.tensor([0, 1, 2, 3] * 2), 4)
+        out = env.step(td)["next"]
+        # by hand: only `forward` from the west cell moves onto the tile; turning or waiting on it does not
+        want = [False, False, terminate, False] + [False] * 4
+        assert out["terminated"].flatten().tolist() == want and out["done"].flatten().tolist() == want
+        assert tuple(out["agent_pos"][2].tolist()) == (3, 1)  # the move itself is MiniGrid's either way
+
+
+def test_on_done_fail_keeps_plans_off_the_terminal_tile_and_the_episode_stops_there():
+    layout = empty_room()
+    layout[1, 3] = GOAL
+    start = MiniGridState(layout, (2, 1), 0)  # facing the GOAL tile
+    # a goal image that the frame on the GOAL tile matches best: VP²'s cost walks onto the tile
+    bait = image(MiniGridState(layout, (3, 1), 0))
+    sim = MiniGridStateEnv(terminate_on_goal=True)
+    picks = {}
+    for on_done in ("ignore", "fail"):
+        planner = ExhaustivePlanner(sim, goal=bait, horizon=2, on_done=on_done)
+        picks[on_done] = int(planner(sim.start(start))["action"].argmax())
+        if on_done == "fail":
+            # every sequence through the tile pays 3 * 64 * 64 per step from the step onto it
+            bound = GoalImageCost().max_frame_cost(bait)
+            assert bound == 3 * 64 * 64
+            seqs = list(itertools.product(range(4), repeat=2))  # the planner's order (its test above)
+            # by hand: onto the tile are forward first, or noop then forward (a turn faces a wall or floor)
+            through = torch.tensor([seq[0] == FORWARD or seq == (NOOP, FORWARD) for seq in seqs])
+            assert bool((planner.costs[through] >= bound).all()) and bool((planner.costs[~through] < bound).all())
+    assert picks == {"ignore": FORWARD, "fail": picks["fail"]} and picks["fail"] != FORWARD
+    with pytest.raises(ValueError, match="on_done must be"):
+        ExhaustivePlanner(sim, horizon=2, on_done="stop")
+    # the real env ends the episode on the tile: a failure, stopped at once
+    agent = PlannerAgent(ExhaustivePlanner(sim, horizon=1), simulator_start(sim))
+    result = run_episode(sim, sim.start(start), agent, bait, lambda td: False, step_limit=5)
+    assert result.ended and not result.success and result.steps == 1 and result.actions == [FORWARD]
+
+
 # ----------------------------------------------------------------------- the recipe
 def _check_outputs(out: Path, episodes: int, agent: str):
     result = json.loads((out / "results.json").read_text())
