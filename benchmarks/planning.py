@@ -112,7 +112,7 @@ def cell_config(args, checkpoint: str, seed: int, out: Path, task: str = "minigr
                   iterations=args.iterations, elites=args.elites, horizon=args.horizon, episodes=args.episodes,
                   tie_tolerance=getattr(args, "tie_tolerance", 0.0), blur=getattr(args, "blur", 0.0),
                   remember_stays=getattr(args, "remember_stays", False), moves_only=getattr(args, "moves_only", False),
-                  on_done=getattr(args, "on_done", "ignore"),
+                  on_done=getattr(args, "on_done", "ignore"), avoid_stays=getattr(args, "avoid_stays", False),
                   seed=seed, data_seed=args.data_seed, strips=args.strips, threads=args.threads, out=str(out),
                   device=args.device, progress=False, action_repeat=getattr(args, "action_repeat", 1))
     if task == "minigrid":
@@ -372,6 +372,8 @@ def main(argv=None) -> None:
     parser.add_argument("--moves-only", action="store_true", help="MiniGrid, categorical CEM: never sample the no-op")
     parser.add_argument("--remember-stays", action="store_true",
                         help="MiniGrid: imagine a move the real env refuted from this frame as the no-op")
+    parser.add_argument("--avoid-stays", action="store_true",
+                        help="MiniGrid: never repeat, from a frame, an action the real env showed to leave it unchanged")
     parser.add_argument("--on-done", choices=["ignore", "fail"], default="ignore",
                         help="fail: a plan whose env ends its episode (a model's termination head; MiniGrid's GOAL tile "
                              "in the simulator and the real env) missed the goal")

@@ -225,6 +225,38 @@ def test_remember_stays_imagines_a_refuted_move_as_the_noop():
         PlannerAgent(CEMGoalPlanner(PointEnv(discrete=False), horizon=2), start, remember_stays=0)
 
 
+def test_avoid_stays_never_repeats_a_stay_from_the_same_frame():
+    from coco_rl.planning.mpc import PlannerAgent, run_episode
+
+    real, model = WalledPointEnv(discrete=True), PointEnv(discrete=True)  # the model misses the wall
+    goal = render(torch.tensor(GOAL_D))
+    start = lambda frames, state: model.start(state["position"].tolist())
+    agent = PlannerAgent(ExhaustivePlanner(model, horizon=2), start, avoid_stays=True)
+    result = run_episode(real, real.start(), agent, goal, lambda td: False, step_limit=5)
+    # by hand (frame cost 8 dx² + 4 dy² to the goal (0.5, -0.25)): +x from (0, 0), refuted by the
+    # wall; then the best plan not starting with +x: -y, +x (2.0 + 0.5); from (0, -0.25) +x again,
+    # refuted; then noop, +x (2.0 + 0.5) beats -y, +x and +y, +x (2.25 + 0.75); the noop stays too,
+    # so with +x and noop barred the tie of +y, +x and -y, +x goes to +y (lexicographic)
+    assert result.actions == [0, 3, 0, 4, 2]
+    assert [sorted(v) for v in agent.stays.values()] == [[0], [0, 4]]
+    with pytest.raises(TypeError, match="avoid_stays needs a discrete planner"):
+        PlannerAgent(CEMGoalPlanner(PointEnv(discrete=False), horizon=2), start, avoid_stays=True)
+
+
+def test_categorical_cem_first_step_exclude_bars_only_the_first_step():
+    env = PointEnv(discrete=True)
+    planner = CategoricalCEMPlanner(env, goal=render(torch.tensor(GOAL_D)), horizon=3, samples=64, iterations=2,
+                                    elites=8, seed=0)
+    planner.first_step_exclude = (0,)
+    action = planner(env.start())["action"]
+    first = [a[..., 0, :] if a.ndim == 3 else a for a in env.seen[::3]]  # every rollout's first step
+    assert all(int(f.argmax(-1).eq(0).sum()) == 0 for f in first)
+    assert planner.plan[0, 0].item() == 0.0 and action.argmax().item() != 0
+    assert planner.plan[1:, 0].max().item() > 0.0  # later steps still take +x
+    planner.first_step_exclude = (0, 1, 2, 3, 4)  # nothing left: nothing is excluded
+    planner(env.start())
+
+
 def test_categorical_cem_exclude_never_samples_an_action():
     env = PointEnv(discrete=True)
     goal = render(torch.tensor(GOAL_D))

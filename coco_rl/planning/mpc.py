@@ -93,15 +93,22 @@ class PlannerAgent:
             off). In a deterministic, fully observed env this is what the real env showed; it
             stops a planner from choosing, step after step, a move the model gets wrong (a
             move into a wall that the model shows passing through it, or erasing the agent).
+        avoid_stays: never take, as the first action from a frame, an action the real env
+            showed to leave that exact frame unchanged this episode (the no-op included). In a
+            deterministic env it would stay again, and a goal-reaching episode has no use for
+            staying: it ends at the goal. Stops the loops in which a model's error makes one
+            move into a wall look best decision after decision.
     """
 
-    def __init__(self, planner, start: StartFn, remember_stays: int | None = None):
-        if remember_stays is not None and not hasattr(planner, "first_step_as"):
-            raise TypeError(f"remember_stays needs a discrete planner (categorical CEM, exhaustive), got "
-                            f"{type(planner).__name__}")
+    def __init__(self, planner, start: StartFn, remember_stays: int | None = None, avoid_stays: bool = False):
+        for name, on in (("remember_stays", remember_stays is not None), ("avoid_stays", avoid_stays)):
+            if on and not hasattr(planner, "first_step_as"):
+                raise TypeError(f"{name} needs a discrete planner (categorical CEM, exhaustive), got "
+                                f"{type(planner).__name__}")
         self.planner = planner
         self.start = start
         self.remember_stays = remember_stays
+        self.avoid_stays = bool(avoid_stays)
         self.stays: dict[bytes, set[int]] = {}
         """``frame bytes -> actions`` seen to leave that real frame unchanged (this episode)."""
         self._last: tuple[torch.Tensor, int] | None = None
@@ -115,10 +122,11 @@ class PlannerAgent:
     def act(self, frames: list[torch.Tensor], state: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         """The action and the start state it was planned from."""
         start = self.start(frames, state)
-        if self.remember_stays is not None:
+        memory = self.remember_stays is not None or self.avoid_stays
+        if memory:
             self._remember(frames[-1])
         action = self.planner(start.clone()).get("action")
-        if self.remember_stays is not None:
+        if memory:
             self._last = (frames[-1], int(action.argmax()) if action.ndim else int(action))
         return action, start
 
@@ -130,10 +138,11 @@ class PlannerAgent:
             self.stays.setdefault(key, set()).add(self._last[1])
         stays = self.stays.get(key)
         first = None
-        if stays:
+        if stays and self.remember_stays is not None:
             first = torch.arange(self.planner._n_actions())
             first[sorted(stays)] = self.remember_stays
         self.planner.first_step_as = first
+        self.planner.first_step_exclude = tuple(sorted(stays)) if stays and self.avoid_stays else ()
 
     def imagined(self, start: TensorDictBase) -> torch.Tensor | None:
         """The frames the model predicts for the latest plan from ``start``."""

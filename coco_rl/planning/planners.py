@@ -455,6 +455,10 @@ class _DiscretePlanner(_GoalPlanner):
     """``[A]`` action indices (``None``: as they are): the action each first action is
     imagined as, the executed action being the original one. :class:`~coco_rl.planning.mpc.PlannerAgent`
     sets it to imagine a move the real env refuted from this observation as the no-op."""
+    first_step_exclude: tuple[int, ...] = ()
+    """Action indices the first step never takes (the later steps may):
+    :class:`~coco_rl.planning.mpc.PlannerAgent` (``avoid_stays``) sets it to the actions the
+    real env showed to leave this observation unchanged."""
 
     def _check_spec(self) -> None:
         self._n_actions()
@@ -522,6 +526,11 @@ class CategoricalCEMPlanner(_DiscretePlanner):
         allowed[list(cfg.exclude)] = 0.0
         fresh = (allowed / allowed.sum()).expand(*batch, cfg.horizon, n).clone()
         probs = self._warm(fresh, cfg.warm_start)
+        if self.first_step_exclude:
+            first = probs[..., 0, :].clone()
+            first[..., list(self.first_step_exclude)] = 0.0
+            if bool((first.sum(-1) > 0).all()):  # else nothing would be left: exclude nothing
+                probs[..., 0, :] = first / first.sum(-1, keepdim=True)
         self.init_plan = probs.clone()
         for _ in range(cfg.iterations):
             flat = probs.reshape(-1, n)  # [B*H, A] -> draws [B*H, S]
@@ -582,6 +591,10 @@ class ExhaustivePlanner(_DiscretePlanner):
             idx = part.expand(*batch, *part.shape)
             costs.append(self.rollout_cost(tensordict, self._encode(self._imagined(idx))))
         costs = torch.cat(costs, dim=nb)
+        if self.first_step_exclude:
+            barred = torch.isin(seqs[:, 0], torch.tensor(self.first_step_exclude, device=seqs.device))
+            if not bool(barred.all()):  # else nothing would be left: exclude nothing
+                costs = costs.masked_fill(barred, float("inf"))
         best = costs.argmin(dim=nb)  # first minimum: lexicographic tie-break
         self.sequences, self.costs = seqs, costs
         self.plan = seqs[best]

@@ -71,6 +71,8 @@ class PlanConfig:
     """MiniGrid, categorical CEM: never sample the no-op (no shortest path uses it)."""
     remember_stays: bool = False
     """MiniGrid: imagine a move the real env showed to leave this exact frame unchanged as the no-op (per episode)."""
+    avoid_stays: bool = False
+    """MiniGrid: never take again, from a frame, an action the real env showed to leave that frame unchanged (per episode)."""
     on_done: str = "ignore"
     """``ignore`` (VP²: score every imagined frame) or ``fail``: a plan whose env says its episode ended (a model's termination head; on MiniGrid also the real env and the simulator, which then end episodes on the GOAL tile as MiniGrid does) missed the goal."""
     action_repeat: int = 1
@@ -146,6 +148,8 @@ def check_config(cfg: PlanConfig) -> None:
                          f"(task={cfg.task}, planner={cfg.planner})")
     if cfg.remember_stays and cfg.task != "minigrid":
         raise ValueError(f"remember_stays=true: needs a discrete no-op action (task=minigrid), not task={cfg.task}")
+    if cfg.avoid_stays and cfg.task != "minigrid":
+        raise ValueError(f"avoid_stays=true: needs discrete actions and exact frames (task=minigrid), not task={cfg.task}")
     if cfg.elites > cfg.samples:
         raise ValueError(f"elites={cfg.elites} exceeds samples={cfg.samples}")
     if cfg.planner not in PLANNERS:
@@ -225,7 +229,7 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
         planner = _planner(cfg, env, discrete=True)
         kind = type(planner).__name__
         stays = get_algebra("minigrid").zero if cfg.remember_stays else None
-        return PlannerAgent(planner, simulator_start(env), remember_stays=stays), {
+        return PlannerAgent(planner, simulator_start(env), remember_stays=stays, avoid_stays=cfg.avoid_stays), {
             "agent": "simulator", "planner": kind, "budget": _budget(cfg, planner), "label": f"{kind} / true simulator"}
     from ..envs.world_model_env import CoCoWorldModelEnv
 
@@ -242,7 +246,8 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
     planner = _planner(cfg, env, discrete=minigrid)
     kind = type(planner).__name__
     stays = alg.zero if cfg.remember_stays else None
-    return PlannerAgent(planner, world_model_start(env, mcfg.context_frames), remember_stays=stays), {
+    return PlannerAgent(planner, world_model_start(env, mcfg.context_frames), remember_stays=stays,
+                        avoid_stays=cfg.avoid_stays), {
         "agent": "world_model", "planner": kind, "budget": _budget(cfg, planner), "checkpoint": str(cfg.checkpoint),
         "context_frames": mcfg.context_frames, "label": f"{kind} / {cfg.checkpoint}"}
 
