@@ -282,3 +282,26 @@ def test_converted_and_generated_datasets_record_their_algebra(tmp_path):
     mini = make_mini_ssmb(tmp_path / "mini", 8, 4, progress=False)
     assert json.loads((mini / "metadata.json").read_text())["algebra"] == "minigrid"
     assert open_dataset(mini).algebra_name == "minigrid"
+
+
+def test_tokenizer_frames_hold_the_agent_on_the_goal_tile(ssmb_train):
+    import numpy as np
+
+    from coco_rl.envs.minigrid import GOAL, MiniGridState, next_state, render_state
+    from coco_rl.training.trainer import tokenizer_frames
+
+    data = ssmb_train.data
+    frames = tokenizer_frames(data)
+    ends = data["next", "done"][:].flatten()
+    assert len(frames) == len(data) + int(ends.sum())  # every state, and every episode's last frame
+    terminated = data["next", "terminated"][:].flatten().nonzero().flatten()
+    assert len(terminated) > 0
+    # the simulator's own frame after each goal-reaching step (rendered from the recorded state)
+    for i in terminated.tolist():
+        layout = data["state", "layout"][i].numpy()
+        s = MiniGridState(layout, tuple(data["state", "agent_pos"][i].tolist()), int(data["state", "agent_dir"][i]))
+        after = next_state(s, int(data["action"][i].argmax()))
+        assert layout[after.agent_pos[1], after.agent_pos[0]] == GOAL  # on the tile
+        want = torch.from_numpy(np.ascontiguousarray(render_state(after).transpose(2, 0, 1)))
+        assert bool((frames == want).flatten(1).all(1).any()), f"state {i}: the agent-on-goal frame is missing"
+        assert not bool((data["pixels"][:] == want).flatten(1).all(1).any())  # and no state's pixels hold it

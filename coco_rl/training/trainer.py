@@ -159,11 +159,35 @@ def step_seed(seed: int, rank: int, step: int) -> int:
 
 
 # ------------------------------------------------------------------ phase 1: tokenizer
+def tokenizer_frames(data) -> torch.Tensor:
+    """Every distinct frame of a transition split ``[N]``: each state's ``pixels`` and the
+    ``("next", "pixels")`` of the transitions that end an episode (``("next", "done")``),
+    ``[N + episodes, 3, H, W]``. Only those final frames are nobody's ``pixels``; on Mini-SSMB
+    they are the only frames with the agent on the GOAL tile (stepping onto it ends the
+    episode), which the world model must still predict.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> px = torch.arange(3, dtype=torch.uint8).view(3, 1, 1, 1).expand(3, 3, 2, 2)
+        >>> td = TensorDict({"pixels": px, "next": {"pixels": px + 1,
+        ...                  "done": torch.tensor([[False], [True], [True]])}}, batch_size=[3])
+        >>> tokenizer_frames(td)[:, 0, 0, 0].tolist()   # states 0, 1, 2 and the ends 2, 3
+        [0, 1, 2, 2, 3]
+    """
+    frames = data["pixels"].contiguous()
+    done = data.get(("next", "done"), None)
+    last = data.get(("next", "pixels"), None)
+    if done is None or last is None:
+        return frames
+    ends = done.reshape(len(done), -1).any(-1).nonzero().flatten()
+    return torch.cat([frames, last[ends].contiguous()]) if len(ends) else frames
+
+
 def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, ddp: Distributed, logger) -> dict:
     tok = model.tokenizer.train()
     loss_fn = TokenizerLoss(tok)
     opt = torch.optim.AdamW(tok.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
-    frames = train.data["pixels"].contiguous()  # uint8 in memory: random access is cheap
+    frames = tokenizer_frames(train.data)  # uint8 in memory: random access is cheap
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + ddp.rank)
     start = time.perf_counter()
     bar = tqdm(range(cfg.tokenizer_steps), desc="tokenizer", disable=not (cfg.progress and ddp.main))
