@@ -197,6 +197,21 @@ def test_imagined_buffer_data_contract():
     assert batch["pixels_stack"].shape == (4, 9, 64, 64)
 
 
+def test_clip_horizon_shortens_the_clips_not_the_rollouts():
+    real = make_storage(200)
+    EpisodeWriter(real).add_episodes(toy_episode(8, batch=3, size=64))
+    cfg = MBPOConfig(**{**MBPOConfig.debug().to_dict(), "horizon": 5, "clip_horizon": 2})
+    learner = WorldModelLearner(real, cfg, frame_stack=3, seed=0)
+    assert learner.model.config.transformer.max_frames == cfg.context_frames + 2  # the window: 1 + 2 frames
+    assert learner.clips.sample()["pixels"].shape[1] == cfg.context_frames - 1 + 2  # clips of 2 transitions
+    learner.update_transformer()
+    agent = DrQV2Agent(SPEC, (3, 64, 64), DrQV2Config.debug(), seed=0)
+    imagined = EpisodeWriter(make_storage(200), keys=IMAGINED_KEYS)
+    assert learner.imagine(agent.policy, imagined) == cfg.rollouts * (3 - 1 + 5)  # still 5 imagined steps
+    with pytest.raises(ValueError, match="clip_horizon must be >= 0"):
+        MBPOConfig(clip_horizon=-1)
+
+
 # ---------------------------------------------------------------- configuration errors
 def test_config_errors_name_the_value():
     with pytest.raises(ValueError, match="algo='ppo': choose drqv2 or mbpo"):

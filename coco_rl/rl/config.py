@@ -134,7 +134,7 @@ class RLConfig:
         if self.episode_steps < need:
             raise ValueError(f"episode_steps={self.episode_steps} is shorter than frame_stack - 1 + n_step = {need}")
         if self.algo == "mbpo":
-            need = max(self.mbpo.context_frames - 1 + self.mbpo.horizon, self.agent.frame_stack, self.mbpo.context_frames)
+            need = max(self.mbpo.context_frames - 1 + self.mbpo.train_horizon, self.agent.frame_stack, self.mbpo.context_frames)
             if self.episode_steps < need:
                 raise ValueError(f"episode_steps={self.episode_steps} is shorter than the world model's clips ({need})")
             if self.mbpo.horizon < self.agent.n_step:

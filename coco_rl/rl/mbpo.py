@@ -103,6 +103,10 @@ class MBPOConfig:
     """Real frames the world model conditions on."""
     horizon: int = 10
     """Imagined steps per rollout; the world model trains on clips of ``context_frames + horizon`` frames."""
+    clip_horizon: int = 0
+    """Future frames per training clip and in the world model's window (0: ``horizon``). Shorter
+    clips make each transformer update cheaper (attention over fewer frames); imagination still
+    runs ``horizon`` steps, the window dropping its oldest frame once full."""
     pretrain_updates: int = 1_000
     """World-model updates (tokenizer and transformer each) once the seed frames are in."""
     rollout_every: int = 200
@@ -149,6 +153,8 @@ class MBPOConfig:
                      "wm_batch", "tokenizer_batch", "imagined_capacity"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.clip_horizon < 0:
+            raise ValueError(f"clip_horizon must be >= 0 (0: horizon), got {self.clip_horizon}")
         if not 0.0 <= self.imagined_fraction < 1.0:
             raise ValueError(f"imagined_fraction must be in [0, 1), got {self.imagined_fraction}")
         if self.pretrain_updates < 0 or self.temperature < 0 or self.top_k < 0:
@@ -169,6 +175,11 @@ class MBPOConfig:
         """Seconds: every code path."""
         return cls(horizon=3, pretrain_updates=2, rollout_every=10, rollouts=2, transformer_every=4, tokenizer_every=8,
                    wm_batch=2, tokenizer_batch=4, imagined_capacity=1_000, top_k=10)
+
+    @property
+    def train_horizon(self) -> int:
+        """Future frames per training clip: ``clip_horizon``, or ``horizon`` when it is 0."""
+        return self.clip_horizon or self.horizon
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -202,7 +213,7 @@ class WorldModelLearner:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.frame_stack = int(frame_stack)
         wm_cfg = WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
-                                         horizon=cfg.horizon)
+                                         horizon=cfg.train_horizon)
         if wm_cfg.tokenizer.image_size != image_size:
             raise ValueError(f"the {cfg.wm_size} world model's tokenizer takes {wm_cfg.tokenizer.image_size}px frames, "
                              f"the env renders {image_size}px: set image_size={wm_cfg.tokenizer.image_size}")
@@ -216,12 +227,12 @@ class WorldModelLearner:
                 raise ValueError(f"wm_init={cfg.wm_init}: its world-model config {init.config} differs from this run's "
                                  f"{self.model.config} (wm_size, context_frames, horizon and the metaworld actions must match)")
             self.model.load_state_dict(init.state_dict())
-        self.loss = make_loss(cfg.world_model, self.model, cfg.horizon, **cfg.loss_options())
+        self.loss = make_loss(cfg.world_model, self.model, cfg.train_horizon, **cfg.loss_options())
         self.tokenizer_loss = TokenizerLoss(self.model.tokenizer)
         self.transformer_optim = torch.optim.AdamW(decay_param_groups(self.model.transformer, cfg.weight_decay),
                                                    lr=cfg.wm_lr, betas=(0.9, 0.95))
         self.tokenizer_optim = torch.optim.AdamW(self.model.tokenizer.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
-        self.clips = slice_buffer(storage, cfg.wm_batch, cfg.context_frames - 1 + cfg.horizon)
+        self.clips = slice_buffer(storage, cfg.wm_batch, cfg.context_frames - 1 + cfg.train_horizon)
         self.frame_samples = frame_buffer(storage, cfg.tokenizer_batch)
         self.start_len = max(self.frame_stack, cfg.context_frames)
         self.starts = slice_buffer(storage, cfg.rollouts, self.start_len)

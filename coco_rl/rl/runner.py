@@ -252,6 +252,8 @@ class _Run:
         path = self.state_path
         state = read_json(path / "state.json", what="RL train state")
         saved, now = _flat(state["config"]), _flat(self.cfg.to_dict())
+        # an option added since the state was written ran at its default there
+        saved = {**{k: v for k, v in _flat(type(self.cfg)().to_dict()).items() if k not in saved}, **saved}
         diff = sorted(k for k in set(saved) | set(now) if k not in _RESUMABLE and saved.get(k) != now.get(k))
         if diff:
             there = ", ".join(f"{k}={saved.get(k)!r} there, {now.get(k)!r} here" for k in diff)
