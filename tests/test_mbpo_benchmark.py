@@ -38,3 +38,13 @@ def test_report_by_hand(tmp_path, capsys):
     assert paired[("mbpo-baseline", "drqv2", 10_000)]["mean"] == pytest.approx(0.3)
     assert paired[("mbpo-baseline", "drqv2", 20_000)]["mean"] == pytest.approx((0.1 + 0.0 + 0.8) / 3)
     assert (tmp_path / "curves.png").is_file()
+
+
+def test_update_cost_benchmark_runs_and_names_its_settings(capsys):
+    spec = importlib.util.spec_from_file_location("mbpo_cost", ROOT / "benchmarks" / "mbpo_update_cost.py")
+    cost = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cost)
+    cost.main(["--clip-horizons", "0", "2", "--repeats", "1", "--updates", "1"])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in lines[2:]}
+    assert rows == {"0 (= horizon 10)": "11", "2": "3"}  # clip frames: context 1 + clip transitions
