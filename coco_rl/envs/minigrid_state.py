@@ -223,12 +223,11 @@ class MiniGridStateEnv(EnvBase):
         # next_state, vectorised: 0 left, 1 right turn; 2 forward unless a wall or ball is ahead; 3 noop
         new_d = torch.where(a == 0, (d - 1) % 4, torch.where(a == 1, (d + 1) % 4, d))
         ahead, cell = cells_ahead(layout, pos, d)
-        free = (cell != WALL) & (cell != OBSTACLE)
-        new_pos = torch.where(((a == 2) & free)[:, None], ahead, pos)
+        moved = (a == 2) & (cell != WALL) & (cell != OBSTACLE)
+        new_pos = torch.where(moved[:, None], ahead, pos)
         out = self._state_td(layout.clone(), new_pos, new_d[:, None])
         if self.terminate_on_goal:
-            rows = torch.arange(len(a), device=self.device)
-            on_goal = (layout[rows, new_pos[:, 1], new_pos[:, 0]] == GOAL) & (a == 2) & free
+            on_goal = moved & (cell == GOAL)  # MiniGrid ends an episode on the step onto the tile
             out.set("terminated", on_goal[:, None])
             out.set("done", on_goal[:, None].clone())
         out.set("reward", torch.zeros((len(a), 1), device=self.device))

@@ -160,9 +160,9 @@ def step_seed(seed: int, rank: int, step: int) -> int:
 
 # ------------------------------------------------------------------ phase 1: tokenizer
 def tokenizer_frames(data) -> torch.Tensor:
-    """Every distinct frame of a transition split ``[N]``: each state's ``pixels`` and the
-    ``("next", "pixels")`` of the transitions that end an episode (``("next", "done")``),
-    ``[N + episodes, 3, H, W]``. Only those final frames are nobody's ``pixels``; on Mini-SSMB
+    """The frames of a transition split ``[N]`` a tokenizer trains on: each state's ``pixels``
+    and the ``("next", "pixels")`` of the transitions that end an episode (``("next", "done")``),
+    ``[N + episodes, 3, H, W]``. Only those final frames are no state's ``pixels``; on Mini-SSMB
     they are the only frames with the agent on the GOAL tile (stepping onto it ends the
     episode), which the world model must still predict.
 
