@@ -12,6 +12,15 @@ start and restored after each branch) are computed once and cached in
 ``<out>/branches_<K>_<clips>.safetensors``; each checkpoint's scores go to
 ``<out>/scores.json`` (reused while the checkpoint's files are unchanged: their SHA-256 is
 stored with the scores) and the table to ``<out>/table.md``.
+
+An MBPO run directory (``recipes/mbpo_metaworld.py``'s ``out``, e.g. a cell of
+``benchmarks/mbpo.py``) is taken as a checkpoint too: its latest saved world model is
+exported to ``<run>/world_model`` first. Such a model knows one task: pass ``--tasks``
+(and a collection recorded with the run's action repeat, e.g. ``data/metaworld_r2n01``)::
+
+    MUJOCO_GL=egl python benchmarks/metaworld_branches.py --data data/metaworld_r2n01 --horizon 3 \
+        --tasks button-press-topdown-wall --max-clips 0 --out outputs/metaworld_branches_mbpo \
+        --checkpoints baseline=outputs/bench_mbpo_clip3/button-press-topdown-wall/mbpo-baseline/seed0
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ from coco_rl.evaluation.simulator_reference import (branch_form, branch_scores, 
                                                     simulator_branches, simulator_reference)
 from coco_rl.io import write_json
 from coco_rl.models.checkpoint import load_checkpoint
+from coco_rl.rl.runner import export_world_model
 
 
 def _fmt(x) -> str:
@@ -54,7 +64,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--split", default="test")
     parser.add_argument("--horizon", type=int, default=4)
     parser.add_argument("--max-clips", type=int, default=96, help="clips, evenly spread (0: all)")
-    parser.add_argument("--checkpoints", nargs="*", default=[], metavar="LABEL=DIR")
+    parser.add_argument("--checkpoints", nargs="*", default=[], metavar="LABEL=DIR",
+                        help="checkpoint folders or MBPO run directories")
+    parser.add_argument("--tasks", nargs="+", default=None, help="only these tasks' clips (default: all)")
     parser.add_argument("--out", default="outputs/metaworld_branches")
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--quiet", action="store_true")
@@ -65,7 +77,8 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     dataset = TrajectoryDataset(args.data, args.split)
-    cache = out / f"branches_{args.horizon}_{args.max_clips or 'all'}.safetensors"
+    tag = "" if args.tasks is None else "_" + "+".join(args.tasks)
+    cache = out / f"branches_{args.horizon}_{args.max_clips or 'all'}{tag}.safetensors"
     if cache.is_file():
         branches, check = load_branches(cache)
         if check.get("root") != str(dataset.root) or check.get("split") != args.split:
@@ -73,7 +86,7 @@ def main(argv=None) -> dict:
                              f"not {dataset.root}/{args.split}: pass another --out")
     else:
         branches, check = simulator_branches(dataset, horizon=args.horizon, max_clips=args.max_clips or None,
-                                             progress=not args.quiet)
+                                             tasks=args.tasks, progress=not args.quiet)
         save_branches(branches, check, cache)
     sim = simulator_reference(branches)
     own = branch_form(branches["branches"], branches["branches"])  # the simulator's rollouts are the branches
@@ -86,6 +99,8 @@ def main(argv=None) -> dict:
         label, _, path = spec.partition("=")
         if not path:
             raise SystemExit(f"--checkpoints takes LABEL=DIR, got {spec!r}")
+        if (Path(path) / "state" / "state.json").is_file():  # an MBPO run: its latest world model
+            path = str(export_world_model(path))
         key = f"{label}={path}"
         digest = checkpoint_digest(path) if Path(path).is_dir() else None
         if key not in scores or scores[key].get("sha256") != digest:

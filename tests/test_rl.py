@@ -293,8 +293,34 @@ def test_recipe_debug_end_to_end(tmp_path, algo):
     state = json.loads((out / "state" / "state.json").read_text())
     assert json.loads((out / "state" / "real" / "buffer.json").read_text())["n"] == 30  # 60 frames / repeat 2
     assert state["frames"] == 60
+    _check_world_model_export(out, algo, tmp_path)
     with pytest.raises(ValueError, match=r"agent.hidden_dim=32 there, 64 here"):
         main(args + ["total_frames=80", "resume=true", "hidden_dim=64"])
+
+
+def _check_world_model_export(out, algo, tmp_path):
+    """The run's ``world_model/`` checkpoint holds the weights of its saved state (read
+    straight from the safetensors file), as does an export of that state elsewhere."""
+    from safetensors.torch import load_file
+
+    from coco_rl.models import load_checkpoint
+    from coco_rl.rl.runner import export_world_model
+
+    if algo != "mbpo":
+        assert not (out / "world_model").exists()
+        with pytest.raises(ValueError, match="only MBPO runs have a world model"):
+            export_world_model(out)
+        return
+    saved = load_file(str(out / "state" / "world_model.safetensors"))
+    for folder in (out / "world_model", export_world_model(out, tmp_path / "exported")):
+        model = load_checkpoint(folder)
+        assert model.config.transformer.max_frames == 1 + MBPOConfig.debug().train_horizon
+        state = model.state_dict()
+        assert set(state) == {k[len("model."):] for k in saved if k.startswith("model.")}
+        for key, value in state.items():
+            assert torch.equal(value, saved[f"model.{key}"]), key
+        meta = json.loads((folder / "config.json").read_text())["training"]
+        assert meta["source"] == "mbpo" and meta["frames"] == 60 and meta["task"] == "reach"
 
 
 def test_world_model_init_from_a_checkpoint(tmp_path):

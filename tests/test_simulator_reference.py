@@ -71,6 +71,23 @@ def test_branches_match_a_fresh_replay(collection, branches):
         env.close()
 
 
+def test_branches_of_one_task(tmp_path):
+    """Two tasks of 6 test steps each, in task order: reach's clips of K = 2 are storage
+    steps 6..11, with the branches the unfiltered run gives them."""
+    root = collect_metaworld(tmp_path / "two", tasks=[TASK, "reach"], episodes_per_task=1, test_episodes_per_task=1,
+                             max_steps=6, image_size=64, noise=0.3, explore=0.5, seed=0, action_repeat=2,
+                             progress=False)
+    td, check = simulator_branches(root, horizon=2, tasks=["reach"], progress=False)
+    assert td["clip"].tolist() == [[6, 7], [8, 9], [10, 11]] and check["tasks"] == ["reach"]
+    assert check["replay_max_abs_diff"] == 0
+    every = simulator_branches(root, horizon=2, progress=False)[0]  # both tasks: 6 clips
+    assert every["clip"].tolist()[3:] == td["clip"].tolist()
+    for key in ("current", "truth", "actions", "branches"):
+        assert torch.equal(every[key][3:], td[key]), key
+    with pytest.raises(ValueError, match=r"tasks \['hammer'\] are not in"):
+        simulator_branches(root, horizon=2, tasks=["hammer"], progress=False)
+
+
 def test_branch_form_by_hand():
     g = torch.Generator().manual_seed(0)
     true = torch.randint(0, 256, (4, 3, 2, 3, 8, 8), dtype=torch.uint8, generator=g)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +122,7 @@ def simulator_branches(
     split: str = "test",
     horizon: int = 4,
     max_clips: int | None = None,
+    tasks: Sequence[str] | None = None,
     progress: bool = True,
 ) -> tuple[TensorDict, dict]:
     """The true ``K``-step futures of every clip of a MetaWorld split under each of
@@ -131,6 +133,8 @@ def simulator_branches(
         split: the split opened when ``dataset`` is a folder.
         horizon: ``K``, steps per clip (as ``delta.evaluate``'s ``horizon``).
         max_clips: keep this many clips, evenly spread (``None``: all).
+        tasks: only the clips of these tasks (``None``: every task of the collection), e.g.
+            to judge a world model trained on one task (an MBPO run's).
 
     Returns:
         a TensorDict ``[n]`` with ``clip [K]`` (storage indices of the clip's transitions),
@@ -152,6 +156,15 @@ def simulator_branches(
     info = dataset.metadata["info"]
     alg = get_algebra("metaworld")
     clips = dataset.clips(horizon)  # (n, K) storage indices, as delta.evaluate with C = 1
+    if tasks is not None:
+        names = list(info.get("tasks", []))
+        unknown = [t for t in tasks if t not in names]
+        if unknown:
+            raise ValueError(f"tasks {unknown} are not in {dataset.root}; its tasks are {names}")
+        wanted_ids = torch.tensor([names.index(t) for t in tasks])
+        clips = clips[torch.isin(dataset.data["task"][clips[:, 0]], wanted_ids)]
+        if not len(clips):
+            raise ValueError(f"{dataset.root}/{dataset.split} has no {horizon}-step clips of tasks {list(tasks)}")
     if max_clips is not None:
         clips = clips[spread_indices(len(clips), max_clips)]
     wanted = {int(c[0]) for c in clips}
@@ -198,7 +211,7 @@ def simulator_branches(
         "branches": torch.stack([r[3] for r in picked]),
     }, batch_size=[len(clips)])
     return td, {"replay_max_abs_diff": worst, "replay_frames_differing": differing, "horizon": horizon,
-                "root": str(dataset.root), "split": dataset.split}
+                "root": str(dataset.root), "split": dataset.split, "tasks": list(tasks) if tasks is not None else None}
 
 
 def save_branches(branches: TensorDict, check: dict, path: str | os.PathLike) -> Path:

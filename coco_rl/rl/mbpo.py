@@ -63,7 +63,7 @@ from ..training.optim import decay_param_groups
 from .env import PIXELS, STACK, HistoryStack
 from .replay import EpisodeWriter, frame_buffer, slice_buffer
 
-__all__ = ["MBPOConfig", "WorldModelLearner", "IMAGINED_KEYS", "symlog", "symexp"]
+__all__ = ["MBPOConfig", "WorldModelLearner", "world_model_config", "IMAGINED_KEYS", "symlog", "symexp"]
 
 WORLD_MODELS = ("baseline", "coco")
 IMAGINED_KEYS = (PIXELS, "action", ("next", PIXELS), ("next", "reward"), ("next", "done"), ("next", "terminated"),
@@ -192,6 +192,20 @@ class MBPOConfig:
                 "cf_fraction": self.cf_fraction}
 
 
+def world_model_config(cfg: MBPOConfig) -> WorldModelConfig:
+    """The world model an MBPO run with ``cfg`` trains: ``wm_size``, MetaWorld actions, a
+    window of ``context_frames + train_horizon`` frames.
+
+    Examples:
+        >>> from coco_rl.rl.mbpo import MBPOConfig, world_model_config
+        >>> c = world_model_config(MBPOConfig.cpu())
+        >>> c.context_frames, c.transformer.max_frames  # 1 real frame + clip_horizon 3
+        (1, 4)
+    """
+    return WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
+                                   horizon=cfg.train_horizon)
+
+
 def _scalars(td: TensorDictBase) -> dict[str, torch.Tensor]:
     return {k: v.detach() for k, v in td.items() if torch.is_tensor(v) and v.numel() == 1}
 
@@ -213,8 +227,7 @@ class WorldModelLearner:
         self.config = cfg = config if config is not None else MBPOConfig()
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.frame_stack = int(frame_stack)
-        wm_cfg = WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
-                                         horizon=cfg.train_horizon)
+        wm_cfg = world_model_config(cfg)
         if wm_cfg.tokenizer.image_size != image_size:
             raise ValueError(f"the {cfg.wm_size} world model's tokenizer takes {wm_cfg.tokenizer.image_size}px frames, "
                              f"the env renders {image_size}px: set image_size={wm_cfg.tokenizer.image_size}")

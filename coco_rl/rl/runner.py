@@ -24,7 +24,9 @@ Multi-process and Ray collection are the same ``Collector`` with ``num_collector
 
 Outputs under ``out``: ``metrics.json`` (the evaluation history, the final evaluation,
 the throughput), ``logs/`` (TorchRL ``CSVLogger`` scalars), ``success.png`` (the success
-curve) and ``state/`` (the resumable state: agent, optimisers, world model, both replay
+curve), for MBPO ``world_model/`` (the trained world model as a checkpoint folder:
+``CoCoWorldModelEnv(out / "world_model")``, :func:`export_world_model` for a run's latest
+state) and ``state/`` (the resumable state: agent, optimisers, world model, both replay
 storages, counters; safetensors, JSON and memmaps, never a pickle; written atomically).
 A resumed run continues from the saved state with freshly reset environments: it matches
 the uninterrupted run in every saved quantity but not bit for bit (the envs' simulator
@@ -48,14 +50,19 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm.auto import tqdm
 
 from ..io import atomic_directory, read_json, write_json
+from ..models import CoCoWorldModel, save_checkpoint
 from ..training.state import load_optimizer, load_tensors, rng_state, save_optimizer, save_tensors, set_rng_state
 from .config import RLConfig
 from .drqv2 import DrQV2Agent
 from .env import STACK, make_metaworld_env, metaworld_env_fn
-from .mbpo import IMAGINED_KEYS, WorldModelLearner
+from .mbpo import IMAGINED_KEYS, MBPOConfig, WorldModelLearner, world_model_config
 from .replay import EpisodeWriter, load_storage, make_storage, save_storage, transition_buffer
 
-__all__ = ["run", "evaluate", "collect_demos", "check_task", "format_history", "save_success_curve"]
+__all__ = ["run", "evaluate", "collect_demos", "check_task", "format_history", "save_success_curve",
+           "export_world_model", "WORLD_MODEL_DIR"]
+
+WORLD_MODEL_DIR = "world_model"
+"""The folder of an MBPO run's ``out`` that holds its world model as a checkpoint."""
 
 AGENT_KEYS = (STACK, "action", ("next", STACK), ("next", "reward"), ("next", "done"), ("next", "terminated"),
               "steps_to_next_obs")
@@ -168,6 +175,41 @@ def _flat(d: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def export_world_model(run_dir: str | Path, path: str | Path | None = None, *, device=None) -> Path:
+    """Write the world model of an MBPO run's latest saved state (``<run_dir>/state``, also
+    of a run still going or interrupted) as a checkpoint folder, ``<run_dir>/world_model``
+    unless ``path`` is given; returns the folder. Reads safetensors and JSON only.
+
+    Examples:
+        >>> import tempfile
+        >>> from coco_rl.rl.runner import export_world_model
+        >>> export_world_model(tempfile.mkdtemp())
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: ... has no saved RL state (state/state.json): not a run directory
+    """
+    run_dir = Path(run_dir)
+    state_file = run_dir / "state" / "state.json"
+    if not state_file.is_file():
+        raise FileNotFoundError(f"{run_dir} has no saved RL state (state/state.json): not a run directory")
+    state = read_json(state_file, what="RL train state")
+    config = state.get("config", {})
+    if config.get("algo") != "mbpo":
+        raise ValueError(f"{run_dir} is a {config.get('algo')!r} run; only MBPO runs have a world model")
+    # an option added since the state was written ran at its default there
+    mbpo = MBPOConfig(**{k: v for k, v in config["mbpo"].items() if k in MBPOConfig.__dataclass_fields__})
+    model = CoCoWorldModel(world_model_config(mbpo), device=device)
+    tensors = load_tensors(run_dir / "state" / "world_model.safetensors", device or "cpu")
+    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    return save_checkpoint(model, Path(path) if path is not None else run_dir / WORLD_MODEL_DIR,
+                           training=_world_model_meta(config, state["frames"]))
+
+
+def _world_model_meta(config: dict, frames: int) -> dict:
+    return {"source": "mbpo", "task": config["task"], "objective": config["mbpo"]["world_model"],
+            "frames": frames, "seed": config["seed"], "action_repeat": config["action_repeat"]}
 
 
 def _crossings(before: int, after: int, every: int) -> int:
@@ -419,6 +461,9 @@ class _Run:
             "imagined_transitions": len(self.imagined.storage) if self.imagined is not None else None,
             "config": cfg.to_dict(),
         }
+        if self.learner is not None:
+            save_checkpoint(self.learner.model, self.out / WORLD_MODEL_DIR,
+                            training=_world_model_meta(cfg.to_dict(), self.frames))
         write_json(self.out / "metrics.json", result, default=float)
         title = f"{cfg.task}: {cfg.algo}" + (f" ({cfg.mbpo.world_model} world model)" if cfg.algo == "mbpo" else "")
         save_success_curve(self.history, self.out / "success.png", title)
