@@ -12,7 +12,9 @@ this tokenizer cannot score above ``ARC_ref ceiling``. ``--grid-side``, ``--chan
 
 Trains like the recipe's tokenizer phase (AdamW, warm-up + cosine, MSE + 0.1 L1 + the
 worst-tile term; ``--tile-weight 0`` for the plain pixel loss) on the
-training frames and reports, on held-out test frames, PSNR and SSIM of the
+training frames (:func:`~coco_rl.training.trainer.tokenizer_frames`: every state and each
+episode's final frame, as the recipe) and reports, on held-out test frames (the same
+selection), PSNR and SSIM of the
 reconstruction, the codes used and their perplexity, and the wall time. Writes
 ``--grid`` with test frames and their reconstructions.
 """
@@ -36,11 +38,11 @@ from coco_rl.frames import to_uint8
 from coco_rl.metrics.video import psnr, ssim
 from coco_rl.models import TokenizerConfig, VideoTokenizer
 from coco_rl.objectives import TokenizerLoss
-from coco_rl.training.trainer import _lr
+from coco_rl.training.trainer import _lr, tokenizer_frames
 from coco_rl.viz import save_frame_grid
 
 
-def main() -> None:
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", default=None, help="an existing Mini-SSMB (default: generate 6000/1000 states)")
     parser.add_argument("--size", choices=["tiny", "default"], default="tiny")
@@ -58,7 +60,7 @@ def main() -> None:
     parser.add_argument("--levels", type=int, nargs="+", default=None, help="FSQ levels (vocabulary: their product)")
     parser.add_argument("--horizon", type=int, default=4, help="trajectories: steps of the delta-form ceiling")
     parser.add_argument("--json", default="", help="also write the figures here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     root = args.root or make_mini_ssmb(tempfile.mkdtemp() + "/d", 6000, 1000, progress=False)
     train, test = open_dataset(root, "train"), open_dataset(root, "test", fallback="train")
     torch.manual_seed(args.seed)
@@ -69,7 +71,7 @@ def main() -> None:
     tok = VideoTokenizer(config)
     loss_fn = TokenizerLoss(tok, tile_weight=args.tile_weight)
     opt = torch.optim.AdamW(tok.parameters(), lr=args.lr, weight_decay=0.0)
-    frames = train.data["pixels"].contiguous()
+    frames = tokenizer_frames(train.data)
     start = time.perf_counter()
     for step in tqdm(range(args.steps), desc="tokenizer"):
         for g in opt.param_groups:
@@ -81,14 +83,14 @@ def main() -> None:
         opt.step()
     seconds = time.perf_counter() - start
     tok.eval()
-    truth = test.data["pixels"][:]
+    truth = tokenizer_frames(test.data)
     with torch.no_grad():
         tokens = torch.cat([tok.encode(truth[i : i + 256]) for i in range(0, len(truth), 256)])
         recon = torch.cat([to_uint8(tok.decode(tokens[i : i + 256])) for i in range(0, len(tokens), 256)])
     usage = tok.codebook_usage(tokens)
     params = sum(p.numel() for p in tok.parameters())
     figures = {"root": str(root), "config": dataclasses.asdict(config), "steps": args.steps, "seconds": seconds,
-               "threads": torch.get_num_threads(), "params": params, "PSNR": float(psnr(recon, truth).mean()),
+               "threads": torch.get_num_threads(), "params": params, "held_out_frames": len(truth), "PSNR": float(psnr(recon, truth).mean()),
                "SSIM": float(ssim(recon, truth).mean()), "codes_used": int(usage["codes_used"])}
     print(f"tokenizer {args.size} ({params / 1e6:.2f} M parameters), {args.steps} steps of {args.batch} frames in {seconds:.0f}s "
           f"({torch.get_num_threads()} threads)")
@@ -100,7 +102,7 @@ def main() -> None:
     if isinstance(test, MiniSSMB):
         state = test.data["state"][:]
         at = state["agent_pos"][:, 1] * tok.config.grid + state["agent_pos"][:, 0]
-        agent = tokens[torch.arange(len(tokens)), at]
+        agent = tokens[torch.arange(len(at)), at]  # the states' frames come first
         per_dir = [torch.unique(agent[state["agent_dir"] == d]).tolist()[:6] for d in range(4)]
         print(f"agent-tile codes by direction (E, S, W, N): {per_dir}")
     else:
@@ -113,6 +115,7 @@ def main() -> None:
     pick = torch.arange(0, 8) * (len(truth) // 8)
     save_frame_grid(torch.stack([truth[pick], recon[pick]], 0), args.grid, row_labels=["truth", "recon"])
     print(f"grid -> {args.grid}")
+    return figures
 
 
 if __name__ == "__main__":

@@ -105,3 +105,20 @@ def test_per_patch_encoder_keeps_the_tokens_of_unchanged_patches():
     assert dz[1, 2] > 0 and dz.flatten().gt(0).sum() == 1
     with pytest.raises(ValueError, match="encoder_kernel"):
         TokenizerConfig(encoder_kernel=5)
+
+
+def test_tokenizer_quality_benchmark_counts_the_final_frames(tmp_path, ssmb_root, ssmb_test):
+    """The benchmark trains and scores on every state's frame plus each episode's last
+    next frame (the agent on the GOAL tile), as the recipe's tokenizer does."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "tokenizer_quality", Path(__file__).parents[1] / "benchmarks" / "tokenizer_quality.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    figures = bench.main(["--root", str(ssmb_root), "--steps", "2", "--batch", "4",
+                          "--grid", str(tmp_path / "grid.png"), "--json", str(tmp_path / "f.json")])
+    ends = int(ssmb_test.data["next", "done"].sum())
+    assert ends > 0 and figures["held_out_frames"] == len(ssmb_test) + ends
+    assert (tmp_path / "grid.png").is_file() and (tmp_path / "f.json").is_file()
