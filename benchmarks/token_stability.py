@@ -57,6 +57,12 @@ def main(argv=None) -> list[dict]:
     args = parser.parse_args(argv)
     rows = [measure(ck, args.data, args.horizon, args.max_clips, args.transitions, args.stride) for ck in args.checkpoints]
     print(table(rows))
+    for r in rows:
+        if "fsq_steps" in r:
+            f = r["fsq_steps"]
+            print(f"{r['checkpoint']}: of the changed tokens, {f['one_level_one_digit']:.1%} move one FSQ level in one "
+                  f"digit, {f['at_most_one_level_per_digit']:.1%} at most one level in every digit; "
+                  f"{f['digits_changed']:.2f} digits change on average")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)

@@ -59,3 +59,19 @@ def test_token_stability_script_counts_changed_tokens_by_hand(tmp_path):
     assert rows[0]["transitions"] == 3 and abs(rows[0]["changed"] - want) < 1e-9
     # the unchanged transition's 64 patches are the only ones in the lowest bin, and keep their tokens
     assert abs(rows[0]["bins"]["[0, 1)"]["share"] - 1 / 3) < 1e-6 and rows[0]["bins"]["[0, 1)"]["changed"] == 0.0
+    # FSQ digit steps of the changed tokens, from the mixed-radix digits worked out by hand
+    levels = list(model.config.tokenizer.levels)
+
+    def digits(code):
+        out = []
+        for lv in levels:  # the first digit varies fastest
+            out.append(code % lv)
+            code //= lv
+        return out
+
+    steps = [[abs(a - b) for a, b in zip(digits(int(u)), digits(int(v)))]
+             for u, v in zip(z[:-1].flatten(), z[1:].flatten()) if u != v]
+    got = rows[0]["fsq_steps"]
+    assert abs(got["one_level_one_digit"] - sum(sum(x) == 1 for x in steps) / len(steps)) < 1e-6
+    assert abs(got["at_most_one_level_per_digit"] - sum(max(x) <= 1 for x in steps) / len(steps)) < 1e-6
+    assert abs(got["digits_changed"] - sum(sum(d > 0 for d in x) for x in steps) / len(steps)) < 1e-6

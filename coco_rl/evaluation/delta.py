@@ -311,7 +311,10 @@ def token_stability(tokenizer, dataset, max_transitions: int = 128, stride: int 
     """How often a token changes from ``s_t`` to ``s_{t+1}``, overall and binned by how much
     its patch's pixels change (``STABILITY_BINS``, the largest change of any pixel of the
     patch in grey levels): a tokenizer whose tokens change where no pixel does makes the
-    world model predict noise. Transitions ``0, stride, 2 stride, ...`` of ``dataset``, at
+    world model predict noise. For an FSQ tokenizer (one with ``fsq``), ``fsq_steps`` says
+    how far the changed tokens move in digit space: the share that moves one level in one
+    digit, the share that moves at most one level in every digit, and the mean number of
+    digits that change. Transitions ``0, stride, 2 stride, ...`` of ``dataset``, at
     most ``max_transitions``; ``tokenizer`` has ``encode`` and ``tokens_per_frame``.
 
     Examples:
@@ -346,7 +349,16 @@ def token_stability(tokenizer, dataset, max_transitions: int = 128, stride: int 
         sel = (patch >= lo) & (patch < hi)
         bins[f"[{lo}, {hi})"] = {"share": float(sel.float().mean()),
                                  "changed": float(changed[sel].float().mean()) if sel.any() else float("nan")}
-    return {"transitions": len(idx), "changed": float(changed.float().mean()), "bins": bins}
+    out = {"transitions": len(idx), "changed": float(changed.float().mean()), "bins": bins}
+    fsq = getattr(tokenizer, "fsq", None)
+    if fsq is not None and bool(changed.any()):
+        # how far a changed token moves in FSQ digit space: a step of one level in one digit
+        # is a near miss that a joint cross-entropy scores like any other wrong code
+        step = (fsq.indices_to_digits(z1[changed]) - fsq.indices_to_digits(z0[changed])).abs()  # (n, d)
+        out["fsq_steps"] = {"one_level_one_digit": float((step.sum(-1) == 1).float().mean()),
+                            "at_most_one_level_per_digit": float((step.amax(-1) <= 1).float().mean()),
+                            "digits_changed": float((step > 0).sum(-1).float().mean())}
+    return out
 
 
 @torch.no_grad()
