@@ -29,13 +29,11 @@ from torchrl.data import Bounded
 
 from coco_rl.rl import DrQV2Agent, DrQV2Config, MBPOConfig, WorldModelLearner
 from coco_rl.rl.mbpo import IMAGINED_KEYS
-from coco_rl.rl.replay import EpisodeWriter, make_storage
+from coco_rl.rl.replay import EpisodeWriter, make_storage, toy_episode
 
 
 def random_episodes(episodes: int, steps: int, size: int = 64, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
-    from coco_rl.rl.replay import toy_episode
-
     td = toy_episode(steps, batch=episodes, size=size)
     td["pixels"] = torch.randint(0, 256, td["pixels"].shape, generator=g, dtype=torch.uint8)
     td["next", "pixels"] = torch.randint(0, 256, td["next", "pixels"].shape, generator=g, dtype=torch.uint8)

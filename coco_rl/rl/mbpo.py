@@ -102,7 +102,8 @@ class MBPOConfig:
     context_frames: int = 1
     """Real frames the world model conditions on."""
     horizon: int = 10
-    """Imagined steps per rollout; the world model trains on clips of ``context_frames + horizon`` frames."""
+    """Imagined steps per rollout; the world model trains on clips of ``context_frames + horizon`` frames
+    (``context_frames + clip_horizon`` when that is set)."""
     clip_horizon: int = 0
     """Future frames per training clip and in the world model's window (0: ``horizon``). Shorter
     clips make each transformer update cheaper (attention over fewer frames); imagination still
@@ -204,6 +205,12 @@ def world_model_config(cfg: MBPOConfig) -> WorldModelConfig:
     """
     return WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
                                    horizon=cfg.train_horizon)
+
+
+def model_weights(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The world model's own weights in a :meth:`WorldModelLearner.state_dict` (its ``model.``
+    entries, the prefix dropped): what ``CoCoWorldModel.load_state_dict`` takes."""
+    return {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
 
 
 def _scalars(td: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -336,7 +343,7 @@ class WorldModelLearner:
         return out
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        self.model.load_state_dict({k[len("model."):]: v for k, v in state.items() if k.startswith("model.")})
+        self.model.load_state_dict(model_weights(state))
         if "reward_range" in state:
             self.reward_range = state["reward_range"].to(self.device)
 

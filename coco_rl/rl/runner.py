@@ -55,7 +55,7 @@ from ..training.state import load_optimizer, load_tensors, rng_state, save_optim
 from .config import RLConfig
 from .drqv2 import DrQV2Agent
 from .env import STACK, make_metaworld_env, metaworld_env_fn
-from .mbpo import IMAGINED_KEYS, MBPOConfig, WorldModelLearner, world_model_config
+from .mbpo import IMAGINED_KEYS, MBPOConfig, WorldModelLearner, model_weights, world_model_config
 from .replay import EpisodeWriter, load_storage, make_storage, save_storage, transition_buffer
 
 __all__ = ["run", "evaluate", "collect_demos", "check_task", "format_history", "save_success_curve",
@@ -198,11 +198,11 @@ def export_world_model(run_dir: str | Path, path: str | Path | None = None, *, d
     config = state.get("config", {})
     if config.get("algo") != "mbpo":
         raise ValueError(f"{run_dir} is a {config.get('algo')!r} run; only MBPO runs have a world model")
-    # an option added since the state was written ran at its default there
+    # options added since the state was written take their defaults (as they ran there);
+    # options since removed are dropped
     mbpo = MBPOConfig(**{k: v for k, v in config["mbpo"].items() if k in MBPOConfig.__dataclass_fields__})
     model = CoCoWorldModel(world_model_config(mbpo), device=device)
-    tensors = load_tensors(run_dir / "state" / "world_model.safetensors", device or "cpu")
-    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    model.load_state_dict(model_weights(load_tensors(run_dir / "state" / "world_model.safetensors", device or "cpu")))
     return save_checkpoint(model, Path(path) if path is not None else run_dir / WORLD_MODEL_DIR,
                            training=_world_model_meta(config, state["frames"]))
 
