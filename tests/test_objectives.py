@@ -445,3 +445,46 @@ def test_cycle_gate_keeps_only_sequences_whose_rollout_is_right(monkeypatch):
         CoCoLoss(m, cycle_gate=1.5)
     with pytest.raises(ValueError, match="needs cycle_context='rollout'"):
         CoCoLoss(m, cycle_gate=0.5, cycle_context="true")
+
+
+def test_decoded_pixel_loss_matches_a_hand_mixed_code_and_trains_only_the_transformer(monkeypatch):
+    m = model(algebra="metaworld")
+    batch = clip(torch.rand(2, 3, 4) * 2 - 1, continuous=True)
+    loss = PredictionLoss(m, horizon=2, lambda_pix=50.0)
+    fut = m.encode(torch.cat([batch["pixels"], batch["next", "pixels"][:, -1:]], 1))[:, 1:3]  # (2, 2, 64)
+    # logits that put 0.25 on code 0 and 0.75 on code 999 in every slot: the expected code is
+    # the mix of their FSQ values, levels (8, 5, 5, 5): code 0 = (-4, -2, -2, -2), 999 = (3, 2, 2, 2)
+    logits = torch.full((2, 2, 64, 1000), -1e4)
+    logits[..., 0], logits[..., 999] = math.log(0.25), math.log(0.75)
+    logits.requires_grad_(True)
+    mixed = torch.tensor([0.25 * -4 + 0.75 * 3, 0.25 * -2 + 0.75 * 2, 0.25 * -2 + 0.75 * 2, 0.25 * -2 + 0.75 * 2])
+    target = m.tokenizer.decode_latents(m.tokenizer.fsq.indices_to_codes(fut))
+    assert torch.allclose(target.clamp(0, 1), m.decode(fut))
+    want = F.mse_loss(m.tokenizer.decode_latents(mixed.expand(2, 2, 64, 4)), target)
+    got = loss._pixel_error(logits, fut)
+    torch.testing.assert_close(got, want)
+    got.backward()
+    assert logits.grad.abs().sum() > 0
+    # all mass on the target codes: the decoded frames are the target's
+    exact = F.one_hot(fut, 1000).float() * 1e4
+    assert loss._pixel_error(exact, fut) == 0
+    # in the loss: loss_pix = lambda_pix * pix_mse, on the reference branch; the tokenizer gets no gradient
+    out = loss(batch)
+    torch.testing.assert_close(out["loss_pix"], 50.0 * out["pix_mse"])
+    sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+    assert all(p.grad is None for p in m.tokenizer.parameters())
+    assert m.transformer.lm_head.weight.grad.abs().sum() > 0
+    assert "loss_pix" not in PredictionLoss(model(algebra="metaworld"), horizon=2)(batch).keys()
+    with pytest.raises(ValueError, match="lambda_pix"):
+        CoCoLoss(m, horizon=2, lambda_pix=-1.0)
+
+
+def test_decode_latents_frozen_keeps_the_tokenizer_out_of_the_graph():
+    m = model(algebra="metaworld")
+    q = torch.randn(1, 64, 4, requires_grad=True)
+    m.tokenizer.decode_latents(q).sum().backward()
+    assert q.grad.abs().sum() > 0 and all(p.grad is None for p in m.tokenizer.parameters())
+    m.tokenizer.decode_latents(q, frozen=False).sum().backward()
+    assert all(p.grad is not None for p in m.tokenizer.decoder.parameters())
+    with pytest.raises(ValueError, match="latents must be"):
+        m.tokenizer.decode_latents(torch.zeros(1, 63, 4))

@@ -223,6 +223,38 @@ class VideoTokenizer(nn.Module):
         x = self.decoder(x)
         return self.refine(x) + 0.5  # (B, 3, H, W), centred on mid-grey
 
+    def decode_latents(self, q: torch.Tensor, *, frozen: bool = True) -> torch.Tensor:
+        """Codes on the FSQ scale ``[..., h*w, d]`` (each digit in ``[-(L//2), (L-1)//2]``, any
+        real value, e.g. a code's expectation under the transformer's softmax) -> frames
+        ``[..., 3, H, W]``, differentiable in ``q``. ``frozen``: no gradient reaches the
+        tokenizer's own weights (a loss through the decoder trains only what produced ``q``).
+
+        Examples:
+            >>> import torch
+            >>> from coco_rl.models.tokenizer import TokenizerConfig, VideoTokenizer
+            >>> tok = VideoTokenizer(TokenizerConfig.tiny())
+            >>> tokens = torch.randint(0, tok.vocab_size, (2, 64))
+            >>> q = tok.fsq.indices_to_codes(tokens)                       # (2, 64, 4)
+            >>> torch.allclose(tok.decode_latents(q).clamp(0, 1), tok.decode(tokens))
+            True
+        """
+        g, d = self.config.grid, self.fsq.dim
+        if q.ndim < 2 or tuple(q.shape[-2:]) != (g * g, d):
+            raise ValueError(f"latents must be [..., {g * g}, {d}], got shape {tuple(q.shape)}")
+        lead = q.shape[:-2]
+        x = q.reshape(-1, g, g, d).to(self._dtype)
+        if not frozen:
+            out = self._decode_codes(x)
+        else:
+            # the weights enter as constants, so the tokenizer's .grad stays untouched (its own
+            # optimiser, e.g. MBPO's, must not step on another loss's gradients)
+            x = rearrange(self.fsq.normalize(x), "b h w d -> b d h w")
+            for part in (self.decoder, self.refine):
+                weights = {n: p.detach() for n, p in part.named_parameters()}
+                x = torch.func.functional_call(part, (weights, dict(part.named_buffers())), (x,))
+            out = x + 0.5
+        return out.reshape(*lead, *out.shape[-3:])
+
     def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Training pass on ``[B, 3, H, W]``: ``(reconstruction, tokens [B, h*w])``."""
         self._check(pixels)

@@ -22,6 +22,11 @@ with ``C`` context frames the window is: context ``Z_{<=t}`` (the first ``C`` fr
   actions) is teacher-forced beside the original and
   ``L_mir = SmoothL1(flip_w(H_fut), H~_fut)`` on the hidden states reshaped to the
   ``h x w`` grid. ``L_ASC2 = L_CE + lambda_mir L_mir``.
+* decoded pixels (any objective, ``lambda_pix > 0``): the reference branch's expected FSQ
+  code per slot, ``E_softmax[q]``, decoded by the (frozen) tokenizer and compared in MSE
+  with the decoded target ``D(Z_{t+1..t+K})``. Cross-entropy scores a code one FSQ level
+  from the target like any other wrong code; this term scores it by how far its frame is,
+  so near misses pull the distribution toward the target's neighbourhood.
 * ``CoCoLoss``: both, with every teacher-forced branch (reference, zero, inverse,
   mirrored) in one batched forward pass.
 
@@ -90,6 +95,7 @@ class CoCoLoss(LossModule):
             model's own greedy reference rollout, its endpoint re-tokenized. ``"true"``: the
             true frames, so the cycle term supervises the inverse actions with real
             transitions even while the model's own rollout is wrong.
+        lambda_pix: weight of the decoded-pixel term on the reference branch (0: off).
         cycle_gate: ``g > 0`` keeps a sequence's cycle term only where the greedy reference
             rollout it starts from already predicts the true future with token accuracy
             ``>= g`` (``"rollout"`` context only): the inverse of a *correct* predicted move
@@ -164,8 +170,11 @@ class CoCoLoss(LossModule):
         cycle_context: str = "rollout",
         cf_warmup: int = 0,
         cycle_gate: float = 0.0,
+        lambda_pix: float = 0.0,
     ):
         super().__init__()
+        if lambda_pix < 0:
+            raise ValueError(f"lambda_pix must be >= 0, got {lambda_pix}")
         if not 0.0 <= cycle_gate <= 1.0:
             raise ValueError(f"cycle_gate must be in [0, 1], got {cycle_gate}")
         if cycle_gate > 0 and cycle_context != "rollout":
@@ -193,6 +202,7 @@ class CoCoLoss(LossModule):
         self.cycle_context = cycle_context
         self.cf_warmup = cf_warmup
         self.cycle_gate = cycle_gate
+        self.lambda_pix = lambda_pix
         self.cf_weight = self.set_step(0)
 
     def set_step(self, step: int) -> float:
@@ -309,12 +319,26 @@ class CoCoLoss(LossModule):
         target = frames[idx, c - 1 : c - 1 + K].flip(1)  # Z_{t+K-1}, ..., Z_t
         return (inv_ctx, inv_act[idx], target), gated
 
+    def _pixel_error(self, logits: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+        """MSE between the decoded expected codes of ``logits [B, K, N, V]`` and the decoded
+        target tokens ``fut [B, K, N]`` (frames on the [0, 1] scale); gradients reach the logits only."""
+        tok = self.world_model.tokenizer
+        table = tok.fsq.indices_to_codes(torch.arange(logits.shape[-1], device=logits.device))  # (V, d)
+        q = logits.float().softmax(-1) @ table  # (B, K, N, d), on the FSQ scale
+        with torch.no_grad():  # unclamped like the prediction: the target's own codes score 0
+            target = tok.decode_latents(tok.fsq.indices_to_codes(fut))  # (B, K, 3, H, W)
+        return F.mse_loss(tok.decode_latents(q).float(), target.float())
+
     def _losses(self, td, parts, branches, fut, current, valid, gated, b, K) -> TensorDict:
         k = self.tensor_keys
         ref = parts["ref"]
         ce_ref = _ce(ref["logits"], fut)
         out = {"loss_ref": self.lambda_ref * ce_ref.mean(), "ce_ref": ce_ref.mean().detach()}
         out["token_acc_ref"] = (ref["logits"].argmax(-1) == fut).float().mean().detach()
+        if self.lambda_pix > 0:
+            mse = self._pixel_error(ref["logits"], fut)
+            out["loss_pix"] = self.lambda_pix * mse
+            out["pix_mse"] = mse.detach()
         c = self.world_model.config.context_frames
         reward = self._get(td, k.reward, None)
         if reward is not None and self.lambda_reward > 0:
@@ -360,9 +384,10 @@ class PredictionLoss(CoCoLoss):
     """The baseline: teacher-forced K-step token cross-entropy plus reward and termination
     heads (no counterfactual branch)."""
 
-    def __init__(self, world_model, horizon: int = 1, *, lambda_reward: float = 1.0, lambda_termination: float = 0.1):
+    def __init__(self, world_model, horizon: int = 1, *, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
+                 lambda_pix: float = 0.0):
         super().__init__(world_model, horizon, lambda_cyc=0.0, lambda_zero=0.0, lambda_mir=0.0,
-                         lambda_reward=lambda_reward, lambda_termination=lambda_termination)
+                         lambda_reward=lambda_reward, lambda_termination=lambda_termination, lambda_pix=lambda_pix)
 
 
 class MSC2Loss(CoCoLoss):
@@ -371,11 +396,11 @@ class MSC2Loss(CoCoLoss):
     def __init__(self, world_model, horizon: int = 1, *, lambda_ref: float = 1.0, lambda_cyc: float = 1.0,
                  lambda_zero: float = 1.0, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
                  cycle_target: str = "start", cf_fraction: float = 1.0, cycle_context: str = "rollout",
-                 cf_warmup: int = 0, cycle_gate: float = 0.0):
+                 cf_warmup: int = 0, cycle_gate: float = 0.0, lambda_pix: float = 0.0):
         super().__init__(world_model, horizon, lambda_ref=lambda_ref, lambda_cyc=lambda_cyc, lambda_zero=lambda_zero,
                          lambda_mir=0.0, lambda_reward=lambda_reward, lambda_termination=lambda_termination,
                          cycle_target=cycle_target, cf_fraction=cf_fraction, cycle_context=cycle_context,
-                         cf_warmup=cf_warmup, cycle_gate=cycle_gate)
+                         cf_warmup=cf_warmup, cycle_gate=cycle_gate, lambda_pix=lambda_pix)
 
 
 class ASC2Loss(CoCoLoss):
@@ -383,9 +408,10 @@ class ASC2Loss(CoCoLoss):
     future hidden states (paper §3.3)."""
 
     def __init__(self, world_model, horizon: int = 1, *, lambda_mir: float = 0.1, lambda_reward: float = 1.0,
-                 lambda_termination: float = 0.1, cf_fraction: float = 1.0, cf_warmup: int = 0):
+                 lambda_termination: float = 0.1, cf_fraction: float = 1.0, cf_warmup: int = 0,
+                 lambda_pix: float = 0.0):
         if lambda_mir <= 0:
             raise ValueError(f"ASC2Loss needs lambda_mir > 0, got {lambda_mir}")
         super().__init__(world_model, horizon, lambda_cyc=0.0, lambda_zero=0.0, lambda_mir=lambda_mir,
                          lambda_reward=lambda_reward, lambda_termination=lambda_termination, cf_fraction=cf_fraction,
-                         cf_warmup=cf_warmup)
+                         cf_warmup=cf_warmup, lambda_pix=lambda_pix)
