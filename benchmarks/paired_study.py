@@ -16,6 +16,9 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local_ctx2 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50 --steps 12000 --seeds 0 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local_factored --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local_pix --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_detached --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_lag --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -138,6 +141,30 @@ STUDIES = {
     "metaworld_local_factored": ("baseline", {
         "baseline": {"loss": "baseline", "factored_head": True, **_LOCAL},
         "coco": {"factored_head": True, **_LOCAL},
+    }),
+    # the reward head's MSE on MetaWorld's raw rewards (up to 40 a step at action repeat 4) has a
+    # gradient ~60x the cross-entropy's at the start, and the step clips the total norm to 1:
+    # without it, and with the decoded-pixel loss and its rounded-mean readout (same --out: the
+    # same tokenizer)
+    "metaworld_local_pix": ("baseline", {
+        "baseline": {"loss": "baseline", **_LOCAL},
+        "baseline, no reward loss": {"loss": "baseline", "lambda_reward": 0.0, **_LOCAL},
+        "baseline, no reward loss, decoded pixels": {"loss": "baseline", "lambda_reward": 0.0, "lambda_pix": 100.0,
+                                                     "readout": "mean", **_LOCAL},
+        "baseline, detached heads": {"loss": "baseline", "detach_heads": True, **_LOCAL},
+    }),
+    # baseline against CoCo with the heads detached, on five times the data (the models of
+    # metaworld_local_pix overfit 6,000 transitions); same --out: the same tokenizer
+    "metaworld_local50_detached": ("baseline", {
+        "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "coco": {"detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+    }),
+    # the hand lags its target by about a step: two context frames show the motion under way,
+    # and two-step windows (horizon=2) teach what a_t does at t+2, where most of its effect is
+    "metaworld_local50_lag": ("baseline", {
+        "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "baseline, 2 context frames, K=2": {"loss": "baseline", "detach_heads": True, "context_frames": 2, "horizon": 2,
+                                            **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")

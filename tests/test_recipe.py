@@ -305,3 +305,25 @@ def test_tokenizer_frames_hold_the_agent_on_the_goal_tile(ssmb_train):
         want = torch.from_numpy(np.ascontiguousarray(render_state(after).transpose(2, 0, 1)))
         assert bool((frames == want).flatten(1).all(1).any()), f"state {i}: the agent-on-goal frame is missing"
         assert not bool((data["pixels"][:] == want).flatten(1).all(1).any())  # and no state's pixels hold it
+
+
+def test_recipe_options_of_the_metaworld_fix(tmp_path):
+    from coco_rl.data.trajectories import write_trajectories
+    from coco_rl.models.checkpoint import load_checkpoint
+    from coco_rl.training.trainer import describe_objective, loss_options
+
+    root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
+                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                             algebra="metaworld")
+    opts = ["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false", "loss=baseline",
+            "eval_horizon=3", "steps=3", "eval_every=3", "detach_heads=true", "reward_head=slots", "readout=mean",
+            "lambda_pix=100", "lambda_reward=0.5"]
+    cfg = parse_overrides(opts)
+    assert loss_options(cfg) == {"lambda_pix": 100.0, "lambda_reward": 0.5}
+    assert "decoded pixels x100 + reward x0.5" in describe_objective(cfg)
+    assert loss_options(parse_overrides(["preset=debug", "loss=baseline"])) == {}
+    res = run(cfg)
+    tf = load_checkpoint(res["checkpoint"]).config.transformer
+    assert (tf.detach_heads, tf.reward_head, tf.readout) == (True, "slots", "mean")
+    logged = tmp_path / "out" / "logs" / "scalars" / "train"
+    assert (logged / "loss_pix.csv").is_file() and (logged / "pix_mse.csv").is_file()

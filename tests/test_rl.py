@@ -342,14 +342,23 @@ def test_world_model_init_from_a_checkpoint(tmp_path):
 
     real = make_storage(50)
     EpisodeWriter(real).add_episodes(toy_episode(8, batch=1, size=64))
+    from coco_rl.rl.mbpo import world_model_config
+
     cfg = MBPOConfig.debug()
-    trained = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=cfg.horizon))
+    trained = CoCoWorldModel(world_model_config(cfg))
     path = save_checkpoint(trained, tmp_path / "ckpt")
     learner = WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path)}), seed=1)
     for key, value in trained.state_dict().items():
         assert torch.equal(learner.model.state_dict()[key], value)
     with pytest.raises(ValueError, match="differs from this run's"):
         WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path), "horizon": 4}))
+    # a main-job checkpoint (linear reward head on the trunk's gradient) needs the heads' options to match
+    plain = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=cfg.horizon)),
+                            tmp_path / "plain")
+    with pytest.raises(ValueError, match="detach_heads"):
+        WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(plain)}))
+    WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(plain), "detach_heads": False,
+                                          "reward_head": "linear"}))
 
 
 def test_imagined_reward_clamped_to_the_trained_range():

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -291,3 +293,76 @@ def test_shared_prefill_keeps_sampling_per_row(decoding):
     assert torch.equal(tok, tok0)
     assert shared.rows_computed == shared.rows_requested == 12
     assert len({tuple(r) for r in tok[:, 0].tolist()}) > 1
+
+
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_mean_readout_rounds_each_digits_expectation(decoding):
+    # vocab 40 = levels (2, 4, 5), digit offsets (1, 2, 2): code c has FSQ values
+    # (c % 2 - 1, (c // 2) % 4 - 2, (c // 8) % 5 - 2)
+    net = make(decoding=decoding, readout="mean", code_levels=(2, 4, 5))
+    logits = torch.full((3, 40), -1e4, dtype=torch.float64)
+    # half on code 3 (values 0, -1, -2) and half on code 39 (0, 1, 2): the mean (0, 0, 0) is code 1 + 2*2 + 8*2 = 21
+    logits[0, 3] = logits[0, 39] = 0.0
+    # 0.7 on code 0 (-1, -2, -2), 0.3 on code 7 (0, 1, -2): means -0.7, -1.1, -2 round to -1, -1, -2: code 0 + 2 + 0 = 2
+    logits[1, 0], logits[1, 7] = math.log(0.7), math.log(0.3)
+    # all on one code: the code itself, as argmax
+    logits[2, 17] = 0.0
+    assert net.mean_code(logits).tolist() == [21, 2, 17]
+    assert make(decoding=decoding)._pick(logits, 0.0, None, None).tolist()[2] == 17
+    # greedy generation uses it, and stays cache-consistent
+    ctx = torch.randint(0, 40, (2, 1, 9))
+    act = actions(2, 2)
+    gen = {m: net.generate(ctx, act, cache=m)["tokens"] for m in ("full", "none")}
+    assert torch.equal(gen["full"], gen["none"])
+    with pytest.raises(ValueError, match="readout"):
+        make(readout="median")
+    with pytest.raises(ValueError, match="code_levels"):
+        make(readout="mean", code_levels=(2, 4))
+
+
+@pytest.mark.parametrize("decoding", DECODINGS)
+def test_detached_heads_keep_their_losses_out_of_the_trunk(decoding):
+    torch.manual_seed(0)
+    ctx, fut = torch.randint(0, 40, (2, 1, 9)), torch.randint(0, 40, (2, 2, 9))
+    act = actions(2, 2)
+    grads = {}
+    for detach in (False, True):
+        net = make(decoding=decoding, detach_heads=detach)
+        out = net(ctx, act, fut)
+        (out["reward"].square().sum() + out["termination_logit"].sum()).backward()
+        grads[detach] = {n: p.grad for n, p in net.named_parameters()}
+        # the same weights give the same outputs either way (make() seeds)
+        grads[detach]["reward"] = out["reward"].detach()
+    assert torch.equal(grads[False]["reward"], grads[True]["reward"])
+    trunk = [n for n in grads[True] if n.startswith("blocks.")]
+    assert trunk and all(grads[False][n] is not None and grads[False][n].abs().sum() > 0 for n in trunk)
+    assert all(grads[True][n] is None for n in trunk)
+    assert grads[True]["reward_head.weight"].abs().sum() > 0 and grads[True]["termination_head.weight"].abs().sum() > 0
+
+
+def test_slot_reward_head_reads_where_things_are():
+    # the linear head reads the slots' mean, so permuting the slots leaves its reward as is;
+    # the slot head reads each slot, so the same states in other places give another reward
+    torch.manual_seed(0)
+    hidden = torch.randn(3, 9, 128, dtype=torch.float64)
+    perm = torch.randperm(9)
+    for head, invariant in (("linear", True), ("slots", False)):
+        net = make(reward_head=head)
+        got, moved = net.reward(hidden, hidden.mean(1)), net.reward(hidden[:, perm], hidden[:, perm].mean(1))
+        assert got.shape == (3, 1)
+        assert torch.allclose(got, moved) == invariant
+    # generation's cached and uncached steps give the forward pass's rewards
+    net = make(reward_head="slots", detach_heads=True)
+    ctx, act = torch.randint(0, 40, (2, 1, 9)), actions(2, 3)
+    full, none = net.generate(ctx, act, cache="full"), net.generate(ctx, act, cache="none")
+    torch.testing.assert_close(full["reward"], none["reward"])
+    fwd = net(ctx, act, full["tokens"])
+    torch.testing.assert_close(fwd["reward"], full["reward"])
+    # its loss reaches the head only
+    fwd["reward"].sum().backward()
+    assert all(p.grad is None for n, p in net.named_parameters() if n.startswith("blocks."))
+    assert net.reward_head.mlp[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="frame decoding"):
+        make(reward_head="slots", decoding="token")
+    with pytest.raises(ValueError, match="reward_head"):
+        make(reward_head="conv")

@@ -89,6 +89,21 @@ class TransformerConfig:
     evidence, and the code distribution is the product of the digits'."""
     code_levels: tuple[int, ...] = ()
     """The tokenizer's FSQ levels (synced by ``WorldModelConfig``); needed by ``factored_head``."""
+    detach_heads: bool = False
+    """The reward and termination heads read the trunk's features under stop-gradient, so their
+    losses never reach the trunk. On raw MetaWorld rewards (up to 40 a step) the reward MSE's
+    gradient is ~60x the token cross-entropy's, and with the step's gradient clipped to norm 1
+    the dynamics get a few percent of every update (docs/evaluation.md)."""
+    reward_head: str = "linear"
+    """``"linear"``: the reward is a linear map of the frame's mean hidden state; ``"slots"``
+    (frame decoding): an MLP over every slot's hidden state, each projected to 8 dims first,
+    so the reward can depend on *where* things are (MetaWorld's dense reward is a function of
+    the hand, object and goal positions, which the mean pools away)."""
+    readout: str = "argmax"
+    """Greedy decoding's pick of a slot's code: ``"argmax"`` (the most likely code) or
+    ``"mean"`` (each FSQ digit's expectation under the softmax, rounded to its level: the
+    readout that matches ``lambda_pix``'s regression, where the most likely code can stay the
+    current one while the mass moves to its neighbours). Sampling ignores it."""
     copy_logit: float = 0.0
     """Frame decoding: the starting value of a learned bonus on the logit of the token the slot
     holds now (0: none). Where most of a frame stays but its tokens flicker, a model must
@@ -119,6 +134,13 @@ class TransformerConfig:
         if self.decoding not in ("frame", "token"):
             raise ValueError(f"decoding must be 'frame' or 'token', got {self.decoding!r}")
         self.code_levels = tuple(int(x) for x in self.code_levels)
+        if self.reward_head not in ("linear", "slots"):
+            raise ValueError(f"reward_head must be 'linear' or 'slots', got {self.reward_head!r}")
+        if self.reward_head == "slots" and self.decoding != "frame":
+            raise ValueError("reward_head='slots' reads a whole frame's slots: it needs frame decoding, "
+                             f"got decoding={self.decoding!r}")
+        if self.readout not in ("argmax", "mean"):
+            raise ValueError(f"readout must be 'argmax' or 'mean', got {self.readout!r}")
         if self.copy_logit < 0 or (self.copy_logit > 0 and self.decoding != "frame"):
             raise ValueError(f"copy_logit={self.copy_logit} needs frame decoding and a value >= 0 "
                              f"(decoding={self.decoding!r})")
@@ -138,6 +160,19 @@ class TransformerConfig:
     @property
     def block_size(self) -> int:
         return self.max_frames * self.frame_len
+
+
+class SlotRewardHead(nn.Module):
+    """A reward from every slot of a frame: ``[..., N, D] -> [..., 1]`` (each slot projected to
+    ``proj`` dims, the frame's ``N * proj`` values through a one-hidden-layer MLP)."""
+
+    def __init__(self, d: int, n: int, proj: int = 8, width: int = 256):
+        super().__init__()
+        self.proj = nn.Linear(d, proj)
+        self.mlp = nn.Sequential(nn.Linear(n * proj, width), nn.GELU(), nn.Linear(width, 1))
+
+    def forward(self, slots: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.proj(slots).flatten(-2))
 
 
 class KVCache:
@@ -272,9 +307,18 @@ class WorldTransformer(nn.Module):
         else:
             self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
             self.digit_map = None
+        if config.readout == "mean":
+            if math.prod(config.code_levels) != config.vocab_size:
+                raise ValueError(f"readout='mean' needs code_levels whose product is vocab_size={config.vocab_size}, "
+                                 f"got {config.code_levels}")
+            fsq = FSQ(config.code_levels)
+            self.register_buffer("code_table", fsq.indices_to_codes(torch.arange(config.vocab_size)), persistent=False)
+            self._code_fsq = fsq
+        else:
+            self.code_table = None
         # created only when asked for: checkpoints without it keep loading strictly
         self.copy_gain = nn.Parameter(torch.tensor(float(config.copy_logit))) if config.copy_logit > 0 else None
-        self.reward_head = nn.Linear(d, 1)
+        self.reward_head = nn.Linear(d, 1) if config.reward_head == "linear" else SlotRewardHead(d, config.tokens_per_frame)
         self.termination_head = nn.Linear(d, 1)
         self.apply(self._init_weights)
         for name, p in self.named_parameters():
@@ -482,10 +526,16 @@ class WorldTransformer(nn.Module):
         return TensorDict(
             logits=self.logits(hidden, current),
             hidden=hidden,
-            reward=self.reward_head(last),
-            termination_logit=self.termination_head(last),
+            reward=self.reward(hidden, last),
+            termination_logit=self.termination_head(last.detach() if self.config.detach_heads else last),
             batch_size=[b, k],
         )
+
+    def reward(self, slots: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
+        """The reward head on a frame's slot states ``[..., N, D]`` (``"slots"``) or their summary
+        ``[..., D]`` (``"linear"``) -> ``[..., 1]``; under stop-gradient with ``detach_heads``."""
+        x = slots if self.config.reward_head == "slots" else pooled
+        return self.reward_head(x.detach() if self.config.detach_heads else x)
 
     def logits(self, hidden: torch.Tensor, current: torch.Tensor | None = None) -> torch.Tensor:
         """``hidden [..., N, D]`` -> ``[..., N, V]`` (under ``factored_head`` each code's logit is
@@ -500,6 +550,20 @@ class WorldTransformer(nn.Module):
         return out.scatter_add(-1, current.unsqueeze(-1), bonus)
 
     # ------------------------------------------------------------ generation
+    def mean_code(self, logits: torch.Tensor) -> torch.Tensor:
+        """``[..., V]`` -> the code each digit's expectation rounds to, ``[...]`` (``readout="mean"``)."""
+        dtype = torch.promote_types(logits.dtype, torch.float32)  # rounding needs more than half precision
+        q = logits.to(dtype).softmax(-1) @ self.code_table.to(dtype)  # (..., d), on the FSQ scale
+        levels = self._code_fsq.levels.to(q.device)
+        q = torch.minimum(torch.maximum(q.round(), -(levels // 2)), (levels - 1) // 2)
+        return self._code_fsq.basis.to(q.device).mul(q.long() + levels // 2).sum(-1)
+
+    def _choose(self, logits: torch.Tensor, temperature: float, top_k: int | None, generator) -> torch.Tensor:
+        """``_pick`` with the config's greedy ``readout``."""
+        if temperature <= 0 and self.code_table is not None:
+            return self.mean_code(logits)
+        return self._pick(logits, temperature, top_k, generator)
+
     @staticmethod
     def _pick(logits: torch.Tensor, temperature: float, top_k: int | None, generator) -> torch.Tensor:
         """Greedy (``temperature <= 0``) or a sample of ``softmax(logits / temperature)``,
@@ -521,7 +585,7 @@ class WorldTransformer(nn.Module):
         [B, N]`` -> the next frame's tokens ``[B, N]`` and the heads on their mean (the cached
         step and its reference share it)."""
         pooled = h.mean(1)
-        return (self._pick(self.logits(h, current), temperature, top_k, generator), self.reward_head(pooled),
+        return (self._choose(self.logits(h, current), temperature, top_k, generator), self.reward(h, pooled),
                 self.termination_head(pooled))
 
     def new_cache(self, batch: int, device=None, dtype=None) -> KVCache:
@@ -579,7 +643,7 @@ class WorldTransformer(nn.Module):
         out = []
         for j in range(n):
             h = self._run(x, cache)[:, -1]
-            tok = self._pick(self.logits(h), temperature, top_k, generator)
+            tok = self._choose(self.logits(h), temperature, top_k, generator)
             out.append(tok)
             x = self._token(tok, frame_index, j)
         h = self._run(x, cache)[:, -1]  # the last token: reward and termination read it
@@ -612,7 +676,7 @@ class WorldTransformer(nn.Module):
             length = f * (n + 1) + 1 + j
             h = self._run(x[:, :length], key_valid=None if key_valid is None else key_valid[:, :length])[:, -1]
             partial = partial.clone()
-            partial[:, j] = self._pick(self.logits(h), temperature, top_k, generator)
+            partial[:, j] = self._choose(self.logits(h), temperature, top_k, generator)
         x, key_valid = self.embed_window(torch.cat([tokens, partial[:, None]], 1), seq_actions, frames + 1, context)
         h = self._run(x, key_valid=key_valid)[:, -1]
         return partial, self.reward_head(h), self.termination_head(h)

@@ -84,7 +84,8 @@ class WorldModelConfig:
     def preset(cls, size: str = "tiny", *, algebra: str = "minigrid", context_frames: int = 1, horizon: int = 10,
                decoding: str = "frame", grid_conv: bool = True, tokenizer_grid: int = 0,
                copy_logit: float = 0.0, tokenizer_norm: str = "group",
-               tokenizer_kernel: int = 3, factored_head: bool = False) -> "WorldModelConfig":
+               tokenizer_kernel: int = 3, factored_head: bool = False, readout: str = "argmax",
+               detach_heads: bool = False, reward_head: str = "linear") -> "WorldModelConfig":
         """``tiny`` (CPU, tests), ``small``, ``medium``, ``ivideogpt`` (12 layers, 768 wide, 12 heads).
 
         ``horizon`` future frames fit after the context: ``max_frames = context + horizon``.
@@ -94,7 +95,10 @@ class WorldModelConfig:
         ``copy_logit``: the starting bonus on the logit of each slot's current token (0: none);
         ``tokenizer_norm``: the tokenizer encoder's normalisation (``"group"`` or ``"channel"``);
         ``tokenizer_kernel``: its residual convolutions' kernel (3, or 1: a per-patch encoder);
-        ``factored_head``: the token head predicts each FSQ digit of a code.
+        ``factored_head``: the token head predicts each FSQ digit of a code;
+        ``readout``: greedy decoding's pick, ``"argmax"`` or ``"mean"`` (the rounded expected FSQ code);
+        ``detach_heads``: the reward and termination heads train on stop-gradient trunk features;
+        ``reward_head``: ``"linear"`` on the frame's mean state or ``"slots"`` (an MLP over every slot).
         """
         if size not in PRESETS:
             raise ValueError(f"unknown size {size!r}; presets are {PRESETS}")
@@ -104,7 +108,9 @@ class WorldModelConfig:
             tok = dataclasses.replace(tok, grid=tokenizer_grid)
         tok = dataclasses.replace(tok, encoder_norm=tokenizer_norm, encoder_kernel=tokenizer_kernel)
         tf = getattr(TransformerConfig, size)(max_frames=max_frames, decoding=decoding, grid_conv=grid_conv,
-                                               copy_logit=copy_logit, factored_head=factored_head)
+                                               copy_logit=copy_logit, factored_head=factored_head,
+                                               readout=readout, detach_heads=detach_heads,
+                                               reward_head=reward_head)
         return cls(tokenizer=tok, transformer=tf, algebra=algebra, context_frames=context_frames)
 
     def to_dict(self) -> dict[str, Any]:

@@ -144,6 +144,13 @@ class MBPOConfig:
     """CoCo: weight of the cycle term (0, as the main job: docs/training.md)."""
     cf_fraction: float = 0.25
     """CoCo: share of each clip batch that gets the counterfactual branches."""
+    detach_heads: bool = True
+    """The reward and termination heads train on stop-gradient trunk features: the reward MSE's
+    gradient would otherwise take most of each clipped update from the dynamics (false: the
+    runs before this option; docs/rl.md)."""
+    reward_head: str = "slots"
+    """The world model's reward head: ``"slots"`` (an MLP over every slot's state) or ``"linear"``
+    (on the frame's mean state, the runs before this option)."""
 
     def __post_init__(self):
         if self.world_model not in WORLD_MODELS:
@@ -202,9 +209,12 @@ def world_model_config(cfg: MBPOConfig) -> WorldModelConfig:
         >>> c = world_model_config(MBPOConfig.cpu())
         >>> c.context_frames, c.transformer.max_frames  # 1 real frame + clip_horizon 3
         (1, 4)
+        >>> c.transformer.detach_heads, c.transformer.reward_head
+        (True, 'slots')
     """
     return WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
-                                   horizon=cfg.train_horizon)
+                                   horizon=cfg.train_horizon, detach_heads=cfg.detach_heads,
+                                   reward_head=cfg.reward_head)
 
 
 def model_weights(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -246,7 +256,7 @@ class WorldModelLearner:
             init = load_checkpoint(cfg.wm_init, device=self.device)
             if init.config != self.model.config:
                 raise ValueError(f"wm_init={cfg.wm_init}: its world-model config {init.config} differs from this run's "
-                                 f"{self.model.config} (wm_size, context_frames, horizon and the metaworld actions must match)")
+                                 f"{self.model.config} (wm_size, context_frames, horizon, detach_heads, reward_head and the metaworld actions must match)")
             self.model.load_state_dict(init.state_dict())
         self.loss = make_loss(cfg.world_model, self.model, cfg.train_horizon, **cfg.loss_options())
         self.tokenizer_loss = TokenizerLoss(self.model.tokenizer)

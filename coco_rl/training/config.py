@@ -38,6 +38,12 @@ class TrainConfig:
     """Frame decoding: a 3x3 depthwise convolution over each frame's token grid in every MLP."""
     factored_head: bool = False
     """The token head predicts each FSQ digit of a code (sum(levels) logits) instead of every code (prod(levels))."""
+    detach_heads: bool = False
+    """The reward and termination heads train on stop-gradient trunk features (their losses cannot crowd the dynamics out of the clipped step)."""
+    reward_head: str = "linear"
+    """``linear`` (on the frame's mean hidden state) or ``slots`` (an MLP over every slot's state: rewards that depend on positions)."""
+    readout: str = "argmax"
+    """Greedy decoding's code per slot: ``argmax`` or ``mean`` (each FSQ digit's expectation, rounded; pairs with ``lambda_pix``)."""
     copy_logit: float = 0.0
     """Frame decoding: starting value of a learned bonus on each slot's current-token logit (0: none; see docs/world_model.md)."""
     data: str = "small"
@@ -81,6 +87,10 @@ class TrainConfig:
     """Weight of the cycle term: 0 by default (it slows the turns; docs/training.md), 1 is the paper's MSC2 / CoCo."""
     lambda_zero: float = 1.0
     lambda_mir: float = 0.1
+    lambda_reward: float = 1.0
+    """Weight of the reward head's MSE (raw rewards: MetaWorld's reach 40 a step at action repeat 4, and the clipped gradient then goes to the reward; see docs/evaluation.md)."""
+    lambda_pix: float = 0.0
+    """Weight of the decoded-pixel loss: the softmax's expected FSQ code, decoded, against the decoded target (0: off; an ordinal signal for near-miss codes)."""
     cf_fraction: float = 0.25
     """Share of each batch that also gets the counterfactual branches (1: all; less is faster)."""
     cycle_context: str = "rollout"

@@ -216,7 +216,9 @@ def build_model(cfg: TrainConfig, data: _Data, ddp: Distributed) -> tuple[CoCoWo
                                      horizon=max(cfg.horizon, 1), decoding=cfg.decoding,
                                      grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid,
                                      copy_logit=cfg.copy_logit, tokenizer_norm=cfg.tokenizer_norm,
-                                     tokenizer_kernel=cfg.tokenizer_kernel, factored_head=cfg.factored_head)
+                                     tokenizer_kernel=cfg.tokenizer_kernel, factored_head=cfg.factored_head,
+                                     readout=cfg.readout, detach_heads=cfg.detach_heads,
+                                     reward_head=cfg.reward_head)
     model = CoCoWorldModel(wm_cfg, device=ddp.device)
     meta = {}
     if cfg.init:
@@ -410,11 +412,15 @@ def run(cfg: TrainConfig) -> dict:
 
 def loss_options(cfg: TrainConfig) -> dict:
     """The keyword arguments of ``make_loss(cfg.loss, ...)`` that ``cfg`` sets."""
+    # every objective's reference-branch terms (only what differs from the losses' defaults)
+    common = {"lambda_pix": cfg.lambda_pix} if cfg.lambda_pix > 0 else {}
+    if cfg.lambda_reward != 1.0:
+        common["lambda_reward"] = cfg.lambda_reward
     if cfg.loss == "baseline":
-        return {}
+        return common
     if cfg.loss == "asc2":
-        return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction, "cf_warmup": cfg.cf_warmup}
-    kw = {"lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero,
+        return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction, "cf_warmup": cfg.cf_warmup, **common}
+    kw = {**common, "lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero,
           "cf_fraction": cfg.cf_fraction, "cycle_context": cfg.cycle_context, "cycle_target": cfg.cycle_target,
           "cf_warmup": cfg.cf_warmup, "cycle_gate": cfg.cycle_gate}
     if cfg.loss == "coco":
@@ -424,11 +430,16 @@ def loss_options(cfg: TrainConfig) -> dict:
 
 def describe_objective(cfg: TrainConfig) -> str:
     """One line naming the objective, its terms and the protocol that produced a model."""
+    kw = loss_options(cfg)
+    extra = []
+    if kw.get("lambda_pix", 0) > 0:
+        extra.append(f"decoded pixels x{kw['lambda_pix']:g}")
+    if "lambda_reward" in kw:
+        extra.append(f"reward x{kw['lambda_reward']:g}")
     if cfg.loss == "baseline":
-        terms = "reference cross-entropy only"
+        terms = " + ".join(["reference cross-entropy", *extra]) if extra else "reference cross-entropy only"
     else:
-        kw = loss_options(cfg)
-        terms = ["reference"]
+        terms = ["reference", *extra]
         if kw.get("lambda_zero", 0) > 0:
             terms.append(f"zero x{kw['lambda_zero']:g}")
         if kw.get("lambda_cyc", 0) > 0:
