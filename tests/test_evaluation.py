@@ -127,3 +127,68 @@ def test_predictor_errors(tmp_path):
         delta.evaluate(Perfect(m), ds, horizon=2, algebra=MINIGRID, context_frames=1, progress=False)
     with pytest.raises(ValueError, match="takes 5-D actions .continuous.; .* has 4-D actions"):
         delta.evaluate(Perfect(m), ds, horizon=2, algebra="robonet", context_frames=1, progress=False)
+
+
+def test_action_sensitivity_against_direct_cross_entropies(tmp_path):
+    import torch.nn.functional as F
+
+    from coco_rl.evaluation.action_use import action_sensitivity
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig
+
+    g = torch.Generator().manual_seed(0)
+    trajs = [make_trajectory(torch.randint(0, 255, (7, 3, 64, 64), dtype=torch.uint8, generator=g),
+                             torch.rand(6, 4, generator=g) * 2 - 1, torch.rand(6, generator=g))
+             for _ in range(2)]
+    ds = TrajectoryDataset(write_trajectories(tmp_path / "d", {"test": trajs}, source="toy"), "test")
+    torch.manual_seed(0)
+    model = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1)).eval()
+    # the continuous action pathway starts at zero: the untrained model is exactly action-blind
+    blind = action_sensitivity(model, ds, max_transitions=0, batch=5)
+    assert blind["transitions"] == 12
+    ce = {k: v["all"] for k, v in blind["ce"].items()}
+    assert ce["true"] == pytest.approx(ce["shuffled"], rel=1e-6) == pytest.approx(ce["inverse"], rel=1e-6)
+    torch.nn.init.normal_(model.transformer.action_emb.weight, std=1.0)
+    out = action_sensitivity(model, ds, max_transitions=0, batch=5)
+    # independently: one batch of all transitions, the true and the negated actions
+    cur, nxt = model.encode(ds.data["pixels"]), model.encode(ds.data["next", "pixels"])
+    moved = cur != nxt
+    # MetaWorld's inverse negates the hand's x, y, z and keeps the gripper command
+    inverse = ds.data["action"] * torch.tensor([-1.0, -1.0, -1.0, 1.0])
+    for name, act in (("true", ds.data["action"]), ("inverse", inverse)):
+        with torch.no_grad():
+            pred = model.predict(cur[:, None], act[:, None].float(), nxt[:, None])
+        want = F.cross_entropy(pred["logits"][:, 0].flatten(0, 1), nxt.flatten(), reduction="none").view(nxt.shape)
+        assert out["ce"][name]["all"] == pytest.approx(float(want.mean()), rel=1e-5)
+        assert out["ce"][name]["changed"] == pytest.approx(float(want[moved].mean()), rel=1e-5)
+        if name == "true":
+            r = ds.data["next", "reward"]
+            assert out["reward_mse"] == pytest.approx(float(((pred["reward"][:, 0] - r) ** 2).mean()), rel=1e-5)
+            assert out["reward_var"] == pytest.approx(float(r.var(unbiased=False)), rel=1e-5)
+    assert out["changed_share"] == pytest.approx(float(moved.float().mean()))
+    assert out["ce"]["shuffled"]["all"] != pytest.approx(out["ce"]["true"]["all"], rel=1e-4)
+    with pytest.raises(ValueError, match="context_frames"):
+        action_sensitivity(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", context_frames=2,
+                                                                  horizon=1)), ds)
+
+
+def test_action_sensitivity_benchmark_writes_its_table(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
+
+    g = torch.Generator().manual_seed(1)
+    traj = make_trajectory(torch.randint(0, 255, (6, 3, 64, 64), dtype=torch.uint8, generator=g),
+                           torch.rand(5, 4, generator=g) * 2 - 1)
+    root = write_trajectories(tmp_path / "d", {"train": [traj], "test": [traj]}, source="toy")
+    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1)), tmp_path / "m")
+    spec = importlib.util.spec_from_file_location("action_sensitivity",
+                                                  Path(__file__).parents[1] / "benchmarks" / "action_sensitivity.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = bench.main(["--data", str(root), "--splits", "train", "test", "--checkpoints", f"m={ckpt}",
+                       "--transitions", "0", "--out", str(tmp_path / "out")])
+    assert [(r["label"], r["split"], r["transitions"]) for r in rows] == [("m", "train", 5), ("m", "test", 5)]
+    saved = json.loads((tmp_path / "out" / "action_sensitivity.json").read_text())
+    assert len(saved["rows"]) == 2 and "| m | test |" in (tmp_path / "out" / "action_sensitivity.md").read_text()
