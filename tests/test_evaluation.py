@@ -192,3 +192,25 @@ def test_action_sensitivity_benchmark_writes_its_table(tmp_path):
     assert [(r["label"], r["split"], r["transitions"]) for r in rows] == [("m", "train", 5), ("m", "test", 5)]
     saved = json.loads((tmp_path / "out" / "action_sensitivity.json").read_text())
     assert len(saved["rows"]) == 2 and "| m | test |" in (tmp_path / "out" / "action_sensitivity.md").read_text()
+
+
+def test_reward_probe_fits_four_heads(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
+
+    g = torch.Generator().manual_seed(2)
+    traj = make_trajectory(torch.randint(0, 255, (9, 3, 64, 64), dtype=torch.uint8, generator=g),
+                           torch.rand(8, 4, generator=g) * 2 - 1, torch.rand(8, generator=g))
+    root = write_trajectories(tmp_path / "d", {"train": [traj], "test": [traj]}, source="toy")
+    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1)), tmp_path / "m")
+    spec = importlib.util.spec_from_file_location("reward_probe", Path(__file__).parents[1] / "benchmarks" / "reward_probe.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = bench.main(["--data", str(root), "--checkpoint", str(ckpt), "--train", "8", "--test", "8", "--steps", "300"])
+    assert out["test_variance"] == pytest.approx(float(traj["next", "reward"].var(unbiased=False)), rel=1e-5)
+    # the same 8 transitions to fit and to score: a linear map of 8,192 slot values memorises them
+    assert out["linear on every slot"]["test"] < 0.5 * out["test_variance"]
+    assert set(out) == {"test_variance", "linear on mean of the slots", "mlp on mean of the slots",
+                        "linear on every slot", "mlp on every slot"}
