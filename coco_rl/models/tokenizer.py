@@ -218,10 +218,19 @@ class VideoTokenizer(nn.Module):
         z = self.encoder(pixels * 2 - 1)  # (B, d, h, w)
         return self.fsq.quantize(rearrange(z, "b d h w -> b h w d"))
 
-    def _decode_codes(self, q: torch.Tensor) -> torch.Tensor:
+    def _decode_codes(self, q: torch.Tensor, frozen: bool = False) -> torch.Tensor:
         x = rearrange(self.fsq.normalize(q), "b h w d -> b d h w")
-        x = self.decoder(x)
-        return self.refine(x) + 0.5  # (B, 3, H, W), centred on mid-grey
+        x = self._run_part(self.decoder, x, frozen)
+        return self._run_part(self.refine, x, frozen) + 0.5  # (B, 3, H, W), centred on mid-grey
+
+    @staticmethod
+    def _run_part(part: nn.Module, x: torch.Tensor, frozen: bool) -> torch.Tensor:
+        if not frozen:
+            return part(x)
+        # the weights enter as constants, so the tokenizer's .grad stays untouched (its own
+        # optimiser, e.g. MBPO's, must not step on another loss's gradients)
+        weights = {n: p.detach() for n, p in part.named_parameters()}
+        return torch.func.functional_call(part, (weights, dict(part.named_buffers())), (x,))
 
     def decode_latents(self, q: torch.Tensor, *, frozen: bool = True) -> torch.Tensor:
         """Codes on the FSQ scale ``[..., h*w, d]`` (each digit in ``[-(L//2), (L-1)//2]``, any
@@ -242,17 +251,7 @@ class VideoTokenizer(nn.Module):
         if q.ndim < 2 or tuple(q.shape[-2:]) != (g * g, d):
             raise ValueError(f"latents must be [..., {g * g}, {d}], got shape {tuple(q.shape)}")
         lead = q.shape[:-2]
-        x = q.reshape(-1, g, g, d).to(self._dtype)
-        if not frozen:
-            out = self._decode_codes(x)
-        else:
-            # the weights enter as constants, so the tokenizer's .grad stays untouched (its own
-            # optimiser, e.g. MBPO's, must not step on another loss's gradients)
-            x = rearrange(self.fsq.normalize(x), "b h w d -> b d h w")
-            for part in (self.decoder, self.refine):
-                weights = {n: p.detach() for n, p in part.named_parameters()}
-                x = torch.func.functional_call(part, (weights, dict(part.named_buffers())), (x,))
-            out = x + 0.5
+        out = self._decode_codes(q.reshape(-1, g, g, d).to(self._dtype), frozen)
         return out.reshape(*lead, *out.shape[-3:])
 
     def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -554,13 +554,12 @@ class WorldTransformer(nn.Module):
         """``[..., V]`` -> the code each digit's expectation rounds to, ``[...]`` (``readout="mean"``)."""
         dtype = torch.promote_types(logits.dtype, torch.float32)  # rounding needs more than half precision
         q = logits.to(dtype).softmax(-1) @ self.code_table.to(dtype)  # (..., d), on the FSQ scale
-        levels = self._code_fsq.levels.to(q.device)
-        q = torch.minimum(torch.maximum(q.round(), -(levels // 2)), (levels - 1) // 2)
-        return self._code_fsq.basis.to(q.device).mul(q.long() + levels // 2).sum(-1)
+        levels = self._code_fsq.levels
+        return self._code_fsq.codes_to_indices(torch.minimum(torch.maximum(q.round(), -(levels // 2)), (levels - 1) // 2))
 
     def _choose(self, logits: torch.Tensor, temperature: float, top_k: int | None, generator) -> torch.Tensor:
         """``_pick`` with the config's greedy ``readout``."""
-        if temperature <= 0 and self.code_table is not None:
+        if temperature <= 0 and self.config.readout == "mean":
             return self.mean_code(logits)
         return self._pick(logits, temperature, top_k, generator)
 
