@@ -18,6 +18,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local_factored --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local_pix --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_detached --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_lag --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -157,6 +158,13 @@ STUDIES = {
     "metaworld_local50_detached": ("baseline", {
         "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
         "coco": {"detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+    }),
+    # the hand lags its target by about a step: two context frames show the motion under way,
+    # and two-step windows (horizon=2) teach what a_t does at t+2, where most of its effect is
+    "metaworld_local50_lag": ("baseline", {
+        "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "baseline, 2 context frames, K=2": {"loss": "baseline", "detach_heads": True, "context_frames": 2, "horizon": 2,
+                                            **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
