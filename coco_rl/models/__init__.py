@@ -1,8 +1,9 @@
 """World-model components: tokenizer, transformer, the world model and its checkpoints."""
 
+from .blocks import KVCache
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .tokenizer import TokenizerConfig, VideoTokenizer
-from .transformer import KVCache, TransformerConfig, WorldTransformer
+from .transformer import TransformerConfig, WorldTransformer
 from .world_model import CoCoWorldModel, WorldModelConfig
 
 __all__ = [

@@ -40,7 +40,8 @@ from typing import TYPE_CHECKING, Literal
 import torch
 
 if TYPE_CHECKING:
-    from .transformer import KVCache, WorldTransformer
+    from .blocks import KVCache
+    from .transformer import WorldTransformer
 
 __all__ = ["FrameWindow", "WindowImaginer", "unique_rows"]
 
