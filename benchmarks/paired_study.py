@@ -19,6 +19,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local_pix --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_detached --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_lag --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_factored --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -165,6 +166,14 @@ STUDIES = {
         "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
         "baseline, 2 context frames, K=2": {"loss": "baseline", "detach_heads": True, "context_frames": 2, "horizon": 2,
                                             **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+    }),
+    # the digit head again, now that the reward no longer takes the gradient (metaworld_local_factored
+    # ran with the reward head on the trunk): a code one FSQ level off the target costs one
+    # digit's error instead of a whole wrong class
+    "metaworld_local50_factored": ("baseline", {
+        "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "baseline, digit head": {"loss": "baseline", "detach_heads": True, "factored_head": True,
+                                 **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
