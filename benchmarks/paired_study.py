@@ -20,6 +20,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local50_detached --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_lag --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_factored --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_ctx2k2 --steps 4000 --seeds 0 1 2 --jobs 3 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -65,6 +66,8 @@ _METAWORLD = {"data": "{data_dir}/metaworld", "eval_horizon": 4, "tokenizer_step
 # the collection with half its steps random (python -m coco_rl.data.metaworld --root <data-dir>/metaworld_explore ...)
 _EXPLORE = {**_METAWORLD, "data": "{data_dir}/metaworld_explore"}
 _LOCAL = {**_EXPLORE, "tokenizer_norm": "channel", "tokenizer_kernel": 1, "copy_logit": 6.0}
+# two context frames and two-step windows, the heads detached, on metaworld_explore50
+_LAG = {"detach_heads": True, "context_frames": 2, "horizon": 2, **_LOCAL, "data": "{data_dir}/metaworld_explore50"}
 # study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
 STUDIES = {
     "equal_compute": ("baseline", {
@@ -174,6 +177,12 @@ STUDIES = {
         "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
         "baseline, digit head": {"loss": "baseline", "detach_heads": True, "factored_head": True,
                                  **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+    }),
+    # baseline against CoCo in metaworld_local50_lag's winning form (two context frames,
+    # two-step windows, the heads detached)
+    "metaworld_local50_ctx2k2": ("baseline", {
+        "baseline": {"loss": "baseline", **_LAG},
+        "coco": {**_LAG},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
