@@ -166,9 +166,37 @@ def test_action_sensitivity_against_direct_cross_entropies(tmp_path):
             assert out["reward_var"] == pytest.approx(float(r.var(unbiased=False)), rel=1e-5)
     assert out["changed_share"] == pytest.approx(float(moved.float().mean()))
     assert out["ce"]["shuffled"]["all"] != pytest.approx(out["ce"]["true"]["all"], rel=1e-4)
-    with pytest.raises(ValueError, match="context_frames"):
-        action_sensitivity(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", context_frames=2,
-                                                                  horizon=1)), ds)
+
+
+def test_action_sensitivity_with_two_context_frames(tmp_path):
+    import torch.nn.functional as F
+
+    from coco_rl.evaluation.action_use import action_sensitivity
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig
+
+    g = torch.Generator().manual_seed(3)
+    frames = [torch.randint(0, 255, (5, 3, 64, 64), dtype=torch.uint8, generator=g) for _ in range(2)]
+    trajs = [make_trajectory(f, torch.rand(4, 4, generator=g) * 2 - 1) for f in frames]
+    ds = TrajectoryDataset(write_trajectories(tmp_path / "d", {"test": trajs}, source="toy"), "test")
+    torch.manual_seed(0)
+    model = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", context_frames=2, horizon=1)).eval()
+    torch.nn.init.normal_(model.transformer.action_emb.weight, std=1.0)
+    out = action_sensitivity(model, ds, max_transitions=0, batch=4)
+    # by hand: steps 1..3 of each 4-step episode, context (s_{t-1}, s_t), target s_{t+1}
+    assert out["transitions"] == 6
+    ces = []
+    for f, traj in zip(frames, trajs):
+        for t in range(1, 4):
+            z = model.encode(f[t - 1 : t + 2])  # (3, N)
+            with torch.no_grad():
+                pred = model.predict(z[None, :2], traj["action"][t][None, None].float(), z[None, 2:])
+            ces.append(F.cross_entropy(pred["logits"][0, 0], z[2], reduction="none"))
+    assert out["ce"]["true"]["all"] == pytest.approx(float(torch.cat(ces).mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="3 context frames"):
+        action_sensitivity(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", context_frames=3,
+                                                                  horizon=1)), TrajectoryDataset(
+            write_trajectories(tmp_path / "e", {"test": [make_trajectory(frames[0][:3], torch.zeros(2, 4))]},
+                               source="toy"), "test"))
 
 
 def test_action_sensitivity_benchmark_writes_its_table(tmp_path):

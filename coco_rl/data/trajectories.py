@@ -307,6 +307,25 @@ class TrajectoryDataset:
         ep = self.episode(i)
         return torch.cat([ep["pixels"], ep["next", "pixels"][-1:]], 0)
 
+    def context(self, index: torch.Tensor, frames: int) -> torch.Tensor:
+        """The ``frames`` frames ending in ``s_t`` of the transitions at storage ``index [n]``,
+        the episode's first frame repeated before it began: ``[n, frames, 3, H, W]`` uint8.
+
+        Examples:
+            >>> import tempfile, torch
+            >>> px = torch.arange(4, dtype=torch.uint8).view(4, 1, 1, 1).expand(4, 3, 8, 8)
+            >>> root = write_trajectories(tempfile.mkdtemp() + "/d", {"test": [make_trajectory(px, torch.zeros(3, 4))]},
+            ...                           source="toy")
+            >>> TrajectoryDataset(root, "test").context(torch.tensor([0, 2]), 2)[:, :, 0, 0, 0].tolist()
+            [[0, 0], [1, 2]]
+        """
+        if frames < 1:
+            raise ValueError(f"frames must be >= 1, got {frames}")
+        index = torch.as_tensor(index, dtype=torch.long)
+        first = self._starts[torch.searchsorted(self._starts, index.contiguous(), right=True) - 1]  # (n,)
+        idx = torch.maximum(index[:, None] + torch.arange(1 - frames, 1), first[:, None])  # (n, frames)
+        return self.data["pixels"][idx.flatten()].view(*idx.shape, *self.data["pixels"].shape[1:])
+
     def replay_buffer(self, batch_size: int, slice_len: int = 2, *, strict_length: bool = True,
                       **sampler_kwargs) -> TensorDictReplayBuffer:
         """A TorchRL replay buffer of ``[batch_size, slice_len]`` clips inside episodes

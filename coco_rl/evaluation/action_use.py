@@ -39,15 +39,17 @@ __all__ = ["action_sensitivity"]
 def action_sensitivity(model: CoCoWorldModel, dataset, max_transitions: int = 256, seed: int = 0,
                        batch: int = 128) -> dict:
     """The scores above on ``max_transitions`` transitions of ``dataset`` drawn at random
-    (``seed``; 0: all). Returns ``{"ce": {name: {"all", "changed"}}, "changed_share",
-    "reward_mse", "reward_var", "transitions"}``; cross-entropies in nats per token."""
-    if model.config.context_frames != 1:
-        raise ValueError(f"action_sensitivity scores one-frame transitions; the model has "
-                         f"context_frames={model.config.context_frames}")
+    (``seed``; 0: all). A model with ``C`` context frames sees the ``C`` frames ending in
+    ``s_t``; only transitions with ``C - 1`` frames of their episode before them are drawn.
+    Returns ``{"ce": {name: {"all", "changed"}}, "changed_share", "reward_mse",
+    "reward_var", "transitions"}``; cross-entropies in nats per token."""
+    c = model.config.context_frames
     model.eval()
     g = torch.Generator().manual_seed(seed)
-    n = len(dataset.data)
-    idx = torch.randperm(n, generator=g)[: max_transitions or n]
+    eligible = torch.nonzero(dataset.data["step"] >= c - 1).squeeze(-1)
+    if len(eligible) == 0:
+        raise ValueError(f"no transition of {dataset.root}/{dataset.split} has the {c} context frames the model needs")
+    idx = eligible[torch.randperm(len(eligible), generator=g)[: max_transitions or len(eligible)]]
     # one permutation for the whole set, without fixed points: every transition gets another's action
     shift = torch.roll(torch.arange(len(idx)), 1)
     actions = dataset.data[idx]["action"].float()
@@ -58,13 +60,14 @@ def action_sensitivity(model: CoCoWorldModel, dataset, max_transitions: int = 25
     rewards = []
     for lo in range(0, len(idx), batch):
         td = dataset.data[idx[lo : lo + batch]]
-        cur, nxt = model.encode(td["pixels"]), model.encode(td["next", "pixels"])  # (b, N)
+        ctx = model.encode(dataset.context(idx[lo : lo + batch], c))  # (b, C, N)
+        cur, nxt = ctx[:, -1], model.encode(td["next", "pixels"])  # (b, N)
         moved = cur != nxt
         changed, total = changed + int(moved.sum()), total + moved.numel()
         reward = td["next", "reward"].float().to(model.device)  # (b, 1)
         rewards.append(reward)
         for name, act in variants.items():
-            out = model.predict(cur[:, None], act[lo : lo + batch, None].to(model.device), nxt[:, None])
+            out = model.predict(ctx, act[lo : lo + batch, None].to(model.device), nxt[:, None])
             ce = F.cross_entropy(out["logits"][:, 0].flatten(0, 1).float(), nxt.flatten(), reduction="none")
             ce = ce.view(nxt.shape).double()
             sums[name] += torch.stack([ce.sum(), ce[moved].sum()]).cpu()

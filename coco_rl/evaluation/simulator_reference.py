@@ -275,14 +275,6 @@ def simulator_reference(branches: TensorDict) -> dict:
             "n_clips": len(branches)}
 
 
-def _context(dataset: TrajectoryDataset, start: torch.Tensor, c: int) -> torch.Tensor:
-    """The ``c`` frames ending in ``s_t`` (storage index ``start [n]``), the episode's first
-    frame repeated before it began: ``[n, c, 3, H, W]`` uint8."""
-    first = dataset._starts[torch.searchsorted(dataset._starts, start.contiguous(), right=True) - 1]  # (n,)
-    idx = torch.maximum(start[:, None] + torch.arange(1 - c, 1), first[:, None])  # (n, c)
-    return dataset.data["pixels"][idx.flatten()].view(*idx.shape, *dataset.data["pixels"].shape[1:])
-
-
 def branch_form(pred: torch.Tensor, branches: torch.Tensor) -> dict:
     """Branch-form ARC of rollouts ``pred`` against the true ``branches``, both
     ``[n, 3, K, 3, H, W]`` in :data:`BRANCHES` order, at every step ``k`` and on the whole
@@ -315,7 +307,7 @@ def branch_scores(model, branches: TensorDict, dataset: TrajectoryDataset, *, ba
     preds, recons = [], []
     for lo in tqdm(range(0, len(branches), batch_size), desc="branch rollouts", disable=not progress):
         part = branches[lo:lo + batch_size]
-        ctx = _context(dataset, part["clip"][:, 0], c)
+        ctx = dataset.context(part["clip"][:, 0], c)
         n, k = part["clip"].shape
         acts = part["actions"].flatten(0, 1)  # (n * 3, K, A)
         out = model.imagine(ctx.repeat_interleave(3, 0), acts)["pixels"]  # (n * 3, K, 3, H, W)
