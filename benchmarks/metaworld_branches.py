@@ -68,6 +68,9 @@ def main(argv=None) -> dict:
                         help="checkpoint folders or MBPO run directories")
     parser.add_argument("--tasks", nargs="+", default=None, help="only these tasks' clips (default: all)")
     parser.add_argument("--out", default="outputs/metaworld_branches")
+    parser.add_argument("--readout", choices=("argmax", "mean"), default="argmax",
+                        help="the models' greedy readout for these rollouts (mean: each FSQ digit's expectation, "
+                             "rounded; WorldTransformer.set_readout); rows are labelled with it")
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -101,12 +104,15 @@ def main(argv=None) -> dict:
             raise SystemExit(f"--checkpoints takes LABEL=DIR, got {spec!r}")
         if (Path(path) / "state" / "state.json").is_file():  # an MBPO run: its latest world model
             path = str(export_world_model(path))
+        if args.readout != "argmax":
+            label = f"{label}, readout={args.readout}"
         key = f"{label}={path}"
         digest = checkpoint_digest(path) if Path(path).is_dir() else None
         if key not in scores or scores[key].get("sha256") != digest:
             model = load_checkpoint(path).eval()
+            model.transformer.set_readout(args.readout)
             scores[key] = {"branch": branch_scores(model, branches, dataset, progress=not args.quiet),
-                           "sha256": digest}
+                           "sha256": digest, "label": label, "path": path}
             write_json(scores_path, scores, indent=1)
     write_json(scores_path, scores, indent=1)
     lines = ["| predictor | delta ARC_ref | delta ARC_inv | DE | branch ARC (chance 1/3) | ref | inv | zero | "
@@ -118,7 +124,8 @@ def main(argv=None) -> dict:
         if key == "simulator":
             continue
         b = s["branch"]
-        lines.append(f"| {key.split('=')[0]} (`{key.split('=', 1)[1]}`) | | | | {b['ARC_branch']:.3f} | {b['ARC_ref']:.3f} | "
+        label, path = (s["label"], s["path"]) if "label" in s else key.split("=", 1)  # older scores: no label
+        lines.append(f"| {label} (`{path}`) | | | | {b['ARC_branch']:.3f} | {b['ARC_ref']:.3f} | "
                      f"{b['ARC_inv']:.3f} | {b['ARC_zero']:.3f} | {' / '.join(f'{x:.2f}' for x in b['ARC_branch_k'])} | "
                      f"{b['ceiling_ARC_branch']:.3f} |")
     table = "\n".join(lines)

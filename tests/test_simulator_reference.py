@@ -167,6 +167,10 @@ def test_metaworld_branches_benchmark(tmp_path, collection):
     save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)), ckpt)
     again = bench.main(args)[f"m={ckpt}"]
     assert again["branch"]["ARC_branch"] != -1.0 and again["sha256"] != first["sha256"]
+    # the rounded-mean readout is scored as a row of its own beside the argmax one
+    both = bench.main(["--readout", "mean"] + args)
+    assert f"m={ckpt}" in both and 0.0 <= both[f"m, readout=mean={ckpt}"]["branch"]["ARC_branch"] <= 1.0
+    assert "| m, readout=mean (" in (tmp_path / "o" / "table.md").read_text()
     with pytest.raises(SystemExit, match="LABEL=DIR"):
         bench.main(args[:-1] + ["no-label"])
 

@@ -320,6 +320,25 @@ def test_mean_readout_rounds_each_digits_expectation(decoding):
         make(readout="mean", code_levels=(2, 4))
 
 
+def test_set_readout_switches_a_trained_model_to_the_built_readout():
+    torch.manual_seed(0)
+    trained = make(code_levels=(2, 4, 5))  # argmax, as trained
+    built = make(readout="mean", code_levels=(2, 4, 5))
+    built.load_state_dict(trained.state_dict())  # the code table is not in the state: both load strictly
+    ctx, act = torch.randint(0, 40, (3, 1, 9)), actions(3, 2)
+    argmax = trained.generate(ctx, act)["tokens"]
+    trained.set_readout("mean")
+    assert trained.config.readout == "mean"
+    mean = trained.generate(ctx, act)["tokens"]
+    assert torch.equal(mean, built.generate(ctx, act)["tokens"]) and not torch.equal(mean, argmax)
+    trained.set_readout("argmax")
+    assert torch.equal(trained.generate(ctx, act)["tokens"], argmax)
+    with pytest.raises(ValueError, match="readout"):
+        trained.set_readout("median")
+    with pytest.raises(ValueError, match="code_levels"):
+        make(code_levels=(2, 4)).set_readout("mean")
+
+
 @pytest.mark.parametrize("decoding", DECODINGS)
 def test_detached_heads_keep_their_losses_out_of_the_trunk(decoding):
     torch.manual_seed(0)

@@ -195,15 +195,9 @@ class WorldTransformer(nn.Module):
         else:
             self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
             self.digit_map = None
+        self.code_table = None
         if config.readout == "mean":
-            if math.prod(config.code_levels) != config.vocab_size:
-                raise ValueError(f"readout='mean' needs code_levels whose product is vocab_size={config.vocab_size}, "
-                                 f"got {config.code_levels}")
-            fsq = FSQ(config.code_levels)
-            self.register_buffer("code_table", fsq.indices_to_codes(torch.arange(config.vocab_size)), persistent=False)
-            self._code_fsq = fsq
-        else:
-            self.code_table = None
+            self._build_code_table()
         # created only when asked for: checkpoints without it keep loading strictly
         self.copy_gain = nn.Parameter(torch.tensor(float(config.copy_logit))) if config.copy_logit > 0 else None
         self.reward_head = nn.Linear(d, 1) if config.reward_head == "linear" else SlotRewardHead(d, config.tokens_per_frame)
@@ -438,6 +432,38 @@ class WorldTransformer(nn.Module):
         return out.scatter_add(-1, current.unsqueeze(-1), bonus)
 
     # ------------------------------------------------------------ generation
+    def _build_code_table(self) -> None:
+        cfg = self.config
+        if math.prod(cfg.code_levels) != cfg.vocab_size:
+            raise ValueError(f"readout='mean' needs code_levels whose product is vocab_size={cfg.vocab_size}, "
+                             f"got {cfg.code_levels}")
+        self._code_fsq = FSQ(cfg.code_levels)
+        table = self._code_fsq.indices_to_codes(torch.arange(cfg.vocab_size, device=self.lm_head.weight.device))
+        if "code_table" in self._buffers:
+            self.code_table = table
+        else:
+            del self.code_table  # the plain None attribute set before a buffer was needed
+            self.register_buffer("code_table", table, persistent=False)
+
+    def set_readout(self, readout: str) -> None:
+        """Switch a trained model's greedy readout (``"argmax"`` or ``"mean"``; see
+        ``TransformerConfig.readout``). The config follows, so a checkpoint saved afterwards
+        keeps the new readout.
+
+        Examples:
+            >>> net = WorldTransformer(TransformerConfig.tiny(vocab_size=8, tokens_per_frame=4, action_dim=2,
+            ...                                               code_levels=(2, 4)))
+            >>> net.set_readout("mean")
+            >>> logits = torch.tensor([9.0, 0, 9, 0, 0, 0, 9, 0])  # codes 0, 2, 6: digits (-1, -2), (-1, -1), (-1, 1)
+            >>> int(net.mean_code(logits)), int(logits.argmax())  # the mean (-1, -2/3) rounds to code 2
+            (2, 0)
+        """
+        if readout not in ("argmax", "mean"):
+            raise ValueError(f"readout must be 'argmax' or 'mean', got {readout!r}")
+        if readout == "mean" and self.code_table is None:
+            self._build_code_table()
+        self.config.readout = readout
+
     def mean_code(self, logits: torch.Tensor) -> torch.Tensor:
         """``[..., V]`` -> the code each digit's expectation rounds to, ``[...]`` (``readout="mean"``)."""
         dtype = torch.promote_types(logits.dtype, torch.float32)  # rounding needs more than half precision
