@@ -21,6 +21,11 @@ exported to ``<run>/world_model`` first. Such a model knows one task: pass ``--t
     MUJOCO_GL=egl python benchmarks/metaworld_branches.py --data data/metaworld_r2n01 --horizon 3 \
         --tasks button-press-topdown-wall --max-clips 0 --out outputs/metaworld_branches_mbpo \
         --checkpoints baseline=outputs/bench_mbpo_clip3/button-press-topdown-wall/mbpo-baseline/seed0
+
+Paired over seeds: ``--compare coco=c0,c1,c2 baseline=b0,b1,b2`` (labels of scored rows, the
+i-th of each list from the same seed) adds the mean paired difference of each branch score
+with its 95% t-interval (``coco_rl.evaluation.stats.paired_difference``) to the table and to
+``scores.json`` under ``"compare"``.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from pathlib import Path
 import torch
 
 from coco_rl.data.trajectories import TrajectoryDataset
+from coco_rl.evaluation.stats import format_difference, paired_difference
 from coco_rl.evaluation.simulator_reference import (branch_form, branch_scores, load_branches, save_branches,
                                                     simulator_branches, simulator_reference)
 from coco_rl.io import write_json
@@ -71,6 +77,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--readout", choices=("argmax", "mean"), default="argmax",
                         help="the models' greedy readout for these rollouts (mean: each FSQ digit's expectation, "
                              "rounded; WorldTransformer.set_readout); rows are labelled with it")
+    parser.add_argument("--compare", nargs=2, default=None, metavar="NAME=L1,L2,...",
+                        help="two lists of row labels paired in order (one per seed): their paired differences")
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -121,19 +129,53 @@ def main(argv=None) -> dict:
              f"{own['ARC_ref']:.3f} | {own['ARC_inv']:.3f} | {own['ARC_zero']:.3f} | "
              f"{' / '.join(f'{x:.2f}' for x in own['ARC_branch_k'])} | |"]
     for key, s in scores.items():
-        if key == "simulator":
+        if key in ("simulator", "compare"):
             continue
         b = s["branch"]
         label, path = (s["label"], s["path"]) if "label" in s else key.split("=", 1)  # older scores: no label
         lines.append(f"| {label} (`{path}`) | | | | {b['ARC_branch']:.3f} | {b['ARC_ref']:.3f} | "
                      f"{b['ARC_inv']:.3f} | {b['ARC_zero']:.3f} | {' / '.join(f'{x:.2f}' for x in b['ARC_branch_k'])} | "
                      f"{b['ceiling_ARC_branch']:.3f} |")
+    if args.compare:
+        scores["compare"] = compare(scores, *args.compare)
+        write_json(scores_path, scores, indent=1)
+        c = scores["compare"]
+        lines += ["", f"| {c['names'][0]} − {c['names'][1]}, paired over {c['n']} seeds | mean [95% t-interval] |",
+                  "|---|---|"]
+        lines += [f"| {key} | {format_difference(r)} |" for key, r in c["differences"].items()]
     table = "\n".join(lines)
     (out / "table.md").write_text(table + "\n")
     print(f"simulator per step k: ARC_inv {' / '.join(f'{x:.3f}' for x in sim['ARC_inv_k'])}, "
           f"DE {' / '.join(f'{x:.3f}' for x in sim['DE_k'])}")
     print(table)
     return scores
+
+
+BRANCH_KEYS = ("ARC_branch", "ARC_ref", "ARC_inv", "ARC_zero")
+
+
+def compare(scores: dict, first: str, second: str) -> dict:
+    """Paired differences ``first − second`` of the branch scores, e.g. ``first="coco=c0,c1"``,
+    ``second="baseline=b0,b1"``: the i-th labels of the two lists were trained from one seed."""
+    by_label = {s["label"]: s["branch"] for key, s in scores.items() if isinstance(s, dict) and "label" in s}
+    names, columns = [], []
+    for spec in (first, second):
+        name, _, labels = spec.partition("=")
+        labels = [x for x in labels.split(",") if x]
+        if not name or not labels:
+            raise SystemExit(f"--compare takes NAME=LABEL1,LABEL2,..., got {spec!r}")
+        missing = [x for x in labels if x not in by_label]
+        if missing:
+            raise SystemExit(f"--compare: no scored row labelled {missing} (scored: {sorted(by_label)})")
+        names.append(name)
+        columns.append([by_label[x] for x in labels])
+    if len(columns[0]) != len(columns[1]):
+        raise SystemExit(f"--compare pairs by seed: {len(columns[0])} labels against {len(columns[1])}")
+    if len(columns[0]) < 2:
+        raise SystemExit("--compare needs at least 2 seeds for an interval")
+    return {"names": names, "n": len(columns[0]),
+            "differences": {k: paired_difference([b[k] for b in columns[0]], [b[k] for b in columns[1]])
+                            for k in BRANCH_KEYS}}
 
 
 if __name__ == "__main__":

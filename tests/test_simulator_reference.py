@@ -175,6 +175,25 @@ def test_metaworld_branches_benchmark(tmp_path, collection):
         bench.main(args[:-1] + ["no-label"])
 
 
+def test_metaworld_branches_compare_pairs_rows_by_seed():
+    """Differences 0.2 and 0.1: mean 0.15, sd sqrt(0.005), half-width t_0.975(1) = 12.706 times
+    sd / sqrt(2) = 0.635."""
+    bench = _bench("metaworld_branches")
+
+    def row(label, arc):
+        return {"label": label, "path": "p", "branch": {k: arc for k in bench.BRANCH_KEYS}}
+
+    scores = {"simulator": {}, "c0=p": row("c0", 0.5), "c1=p": row("c1", 0.4),
+              "b0=p": row("b0", 0.3), "b1=p": row("b1", 0.3)}
+    r = bench.compare(scores, "coco=c0,c1", "baseline=b0,b1")["differences"]["ARC_branch"]
+    assert r["mean"] == pytest.approx(0.15) and r["high"] - r["mean"] == pytest.approx(0.6353, abs=1e-3)
+    assert not r["significant"]
+    with pytest.raises(SystemExit, match="no scored row labelled"):
+        bench.compare(scores, "coco=c0,c9", "baseline=b0,b1")
+    with pytest.raises(SystemExit, match="pairs by seed"):
+        bench.compare(scores, "coco=c0,c1", "baseline=b0")
+
+
 def test_lag_fit_recovers_known_weights(tmp_path):
     """Hand moves built as 2 a_t + 5 a_{t-1} (metres): the fit gives 2,000 and 5,000 mm per unit."""
     g = torch.Generator().manual_seed(0)
