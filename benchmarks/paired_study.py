@@ -184,6 +184,13 @@ STUDIES = {
         "baseline": {"loss": "baseline", **_LAG},
         "coco": {**_LAG},
     }),
+    # the same CoCo without its zero term: the lagging hand goes on moving after a zero action
+    # (the simulator's own DE is 0.71), so "the zero action leaves s_t" is not true here
+    "metaworld_local50_ctx2k2_nozero": ("baseline", {
+        "baseline": {"loss": "baseline", **_LAG},
+        "coco": {**_LAG},
+        "coco, no zero term": {**_LAG, "lambda_zero": 0.0},
+    }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
 
