@@ -195,7 +195,8 @@ class WorldTransformer(nn.Module):
         else:
             self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
             self.digit_map = None
-        self.code_table = None
+        # the mean readout's code of every index; empty (None) until that readout is asked for
+        self.register_buffer("code_table", None, persistent=False)
         if config.readout == "mean":
             self._build_code_table()
         # created only when asked for: checkpoints without it keep loading strictly
@@ -438,12 +439,7 @@ class WorldTransformer(nn.Module):
             raise ValueError(f"readout='mean' needs code_levels whose product is vocab_size={cfg.vocab_size}, "
                              f"got {cfg.code_levels}")
         self._code_fsq = FSQ(cfg.code_levels)
-        table = self._code_fsq.indices_to_codes(torch.arange(cfg.vocab_size, device=self.lm_head.weight.device))
-        if "code_table" in self._buffers:
-            self.code_table = table
-        else:
-            del self.code_table  # the plain None attribute set before a buffer was needed
-            self.register_buffer("code_table", table, persistent=False)
+        self.code_table = self._code_fsq.indices_to_codes(torch.arange(cfg.vocab_size, device=self.lm_head.weight.device))
 
     def set_readout(self, readout: str) -> None:
         """Switch a trained model's greedy readout (``"argmax"`` or ``"mean"``; see
