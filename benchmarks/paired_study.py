@@ -66,8 +66,11 @@ _METAWORLD = {"data": "{data_dir}/metaworld", "eval_horizon": 4, "tokenizer_step
 # the collection with half its steps random (python -m coco_rl.data.metaworld --root <data-dir>/metaworld_explore ...)
 _EXPLORE = {**_METAWORLD, "data": "{data_dir}/metaworld_explore"}
 _LOCAL = {**_EXPLORE, "tokenizer_norm": "channel", "tokenizer_kernel": 1, "copy_logit": 6.0}
-# two context frames and two-step windows, the heads detached, on metaworld_explore50
-_LAG = {"detach_heads": True, "context_frames": 2, "horizon": 2, **_LOCAL, "data": "{data_dir}/metaworld_explore50"}
+# five times the data (metaworld_explore50), then with the heads detached, then also with two
+# context frames and two-step windows
+_LOCAL50 = {**_LOCAL, "data": "{data_dir}/metaworld_explore50"}
+_DETACHED50 = {**_LOCAL50, "detach_heads": True}
+_LAG = {**_DETACHED50, "context_frames": 2, "horizon": 2}
 # study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
 STUDIES = {
     "equal_compute": ("baseline", {
@@ -138,8 +141,8 @@ STUDIES = {
     # <data-dir>/metaworld_explore50 --action-repeat 4 --explore 0.5 --episodes 50: the same
     # test episodes, 30,000 training transitions instead of 6,000)
     "metaworld_local50": ("baseline", {
-        "baseline": {"loss": "baseline", **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
-        "coco": {**_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "baseline": {"loss": "baseline", **_LOCAL50},
+        "coco": {**_LOCAL50},
     }),
     # the same with a head that predicts each FSQ digit (same --out: the same tokenizer)
     "metaworld_local_factored": ("baseline", {
@@ -160,23 +163,21 @@ STUDIES = {
     # baseline against CoCo with the heads detached, on five times the data (the models of
     # metaworld_local_pix overfit 6,000 transitions); same --out: the same tokenizer
     "metaworld_local50_detached": ("baseline", {
-        "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
-        "coco": {"detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "baseline": {"loss": "baseline", **_DETACHED50},
+        "coco": {**_DETACHED50},
     }),
     # the hand lags its target by about a step: two context frames show the motion under way,
     # and two-step windows (horizon=2) teach what a_t does at t+2, where most of its effect is
     "metaworld_local50_lag": ("baseline", {
-        "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
-        "baseline, 2 context frames, K=2": {"loss": "baseline", "detach_heads": True, "context_frames": 2, "horizon": 2,
-                                            **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "baseline": {"loss": "baseline", **_DETACHED50},
+        "baseline, 2 context frames, K=2": {"loss": "baseline", **_LAG},
     }),
     # the digit head again, now that the reward no longer takes the gradient (metaworld_local_factored
     # ran with the reward head on the trunk): a code one FSQ level off the target costs one
     # digit's error instead of a whole wrong class
     "metaworld_local50_factored": ("baseline", {
-        "baseline": {"loss": "baseline", "detach_heads": True, **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
-        "baseline, digit head": {"loss": "baseline", "detach_heads": True, "factored_head": True,
-                                 **_LOCAL, "data": "{data_dir}/metaworld_explore50"},
+        "baseline": {"loss": "baseline", **_DETACHED50},
+        "baseline, digit head": {"loss": "baseline", "factored_head": True, **_DETACHED50},
     }),
     # baseline against CoCo in metaworld_local50_lag's winning form (two context frames,
     # two-step windows, the heads detached)
