@@ -22,10 +22,11 @@ exported to ``<run>/world_model`` first. Such a model knows one task: pass ``--t
         --tasks button-press-topdown-wall --max-clips 0 --out outputs/metaworld_branches_mbpo \
         --checkpoints baseline=outputs/bench_mbpo_clip3/button-press-topdown-wall/mbpo-baseline/seed0
 
-Paired over seeds: ``--compare coco=c0,c1,c2 baseline=b0,b1,b2`` (labels of scored rows, the
-i-th of each list from the same seed) adds the mean paired difference of each branch score
-with its 95% t-interval (``coco_rl.evaluation.stats.paired_difference``) to the table and to
-``scores.json`` under ``"compare"``.
+Paired over seeds: ``--compare coco=c0,c1,c2 baseline=b0,b1,b2`` (the labels given to
+``--checkpoints``, the i-th of each list from the same seed) adds the mean paired difference
+of each branch score with its 95% t-interval (``coco_rl.evaluation.stats.paired_difference``)
+to the table and to ``scores.json`` under ``"compare"``, per readout: with ``--readout mean``
+it pairs those labels' mean-readout rows.
 """
 
 from __future__ import annotations
@@ -112,8 +113,7 @@ def main(argv=None) -> dict:
             raise SystemExit(f"--checkpoints takes LABEL=DIR, got {spec!r}")
         if (Path(path) / "state" / "state.json").is_file():  # an MBPO run: its latest world model
             path = str(export_world_model(path))
-        if args.readout != "argmax":
-            label = f"{label}, readout={args.readout}"
+        label = row_label(label, args.readout)
         key = f"{label}={path}"
         digest = checkpoint_digest(path) if Path(path).is_dir() else None
         if key not in scores or scores[key].get("sha256") != digest:
@@ -137,10 +137,11 @@ def main(argv=None) -> dict:
                      f"{b['ARC_inv']:.3f} | {b['ARC_zero']:.3f} | {' / '.join(f'{x:.2f}' for x in b['ARC_branch_k'])} | "
                      f"{b['ceiling_ARC_branch']:.3f} |")
     if args.compare:
-        scores["compare"] = compare(scores, *args.compare)
+        c = compare(scores, *args.compare, readout=args.readout)
+        scores["compare"] = {**scores.get("compare", {}), args.readout: c}
         write_json(scores_path, scores, indent=1)
-        c = scores["compare"]
-        lines += ["", f"| {c['names'][0]} − {c['names'][1]}, paired over {c['n']} seeds | mean [95% t-interval] |",
+        lines += ["", f"| {c['names'][0]} − {c['names'][1]}, paired over {c['n']} seeds, readout={args.readout} | "
+                  "mean [95% t-interval] |",
                   "|---|---|"]
         lines += [f"| {key} | {format_difference(r)} |" for key, r in c["differences"].items()]
     table = "\n".join(lines)
@@ -154,9 +155,15 @@ def main(argv=None) -> dict:
 BRANCH_KEYS = ("ARC_branch", "ARC_ref", "ARC_inv", "ARC_zero")
 
 
-def compare(scores: dict, first: str, second: str) -> dict:
-    """Paired differences ``first − second`` of the branch scores, e.g. ``first="coco=c0,c1"``,
-    ``second="baseline=b0,b1"``: the i-th labels of the two lists were trained from one seed."""
+def row_label(label: str, readout: str) -> str:
+    """A checkpoint's row label under ``readout`` (argmax rows keep the label as given)."""
+    return label if readout == "argmax" else f"{label}, readout={readout}"
+
+
+def compare(scores: dict, first: str, second: str, readout: str = "argmax") -> dict:
+    """Paired differences ``first − second`` of the branch scores under ``readout``, e.g.
+    ``first="coco=c0,c1"``, ``second="baseline=b0,b1"``: the i-th labels of the two lists
+    were trained from one seed."""
     by_label = {s["label"]: s["branch"] for key, s in scores.items() if isinstance(s, dict) and "label" in s}
     names, columns = [], []
     for spec in (first, second):
@@ -164,6 +171,7 @@ def compare(scores: dict, first: str, second: str) -> dict:
         labels = [x for x in labels.split(",") if x]
         if not name or not labels:
             raise SystemExit(f"--compare takes NAME=LABEL1,LABEL2,..., got {spec!r}")
+        labels = [row_label(x, readout) for x in labels]
         missing = [x for x in labels if x not in by_label]
         if missing:
             raise SystemExit(f"--compare: no scored row labelled {missing} (scored: {sorted(by_label)})")

@@ -188,6 +188,11 @@ def test_metaworld_branches_compare_pairs_rows_by_seed():
     r = bench.compare(scores, "coco=c0,c1", "baseline=b0,b1")["differences"]["ARC_branch"]
     assert r["mean"] == pytest.approx(0.15) and r["high"] - r["mean"] == pytest.approx(0.6353, abs=1e-3)
     assert not r["significant"]
+    # --readout mean pairs the same labels' mean-readout rows: differences 0.1 and 0.1
+    scores.update({"cm0=p": row("c0, readout=mean", 0.6), "cm1=p": row("c1, readout=mean", 0.5),
+                   "bm0=p": row("b0, readout=mean", 0.5), "bm1=p": row("b1, readout=mean", 0.4)})
+    m = bench.compare(scores, "coco=c0,c1", "baseline=b0,b1", readout="mean")["differences"]["ARC_branch"]
+    assert m["mean"] == pytest.approx(0.1) and m["sd"] == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(SystemExit, match="no scored row labelled"):
         bench.compare(scores, "coco=c0,c9", "baseline=b0,b1")
     with pytest.raises(SystemExit, match="pairs by seed"):
