@@ -203,9 +203,10 @@ def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, dd
         ddp.average_gradients(tok.parameters())
         opt.step()
         if step % 50 == 0 or step == cfg.tokenizer_steps - 1:
-            bar.set_postfix(psnr=f"{out['psnr'].item():.1f}")
+            psnr = float(out["psnr"])  # one host sync per 50 steps
+            bar.set_postfix(psnr=f"{psnr:.1f}")
             if ddp.main:
-                logger.log_scalar("tokenizer/psnr_train", out["psnr"].item(), step=step)
+                logger.log_scalar("tokenizer/psnr_train", psnr, step=step)
     tok.eval()
     return {"tokenizer_steps": cfg.tokenizer_steps, "tokenizer_seconds": time.perf_counter() - start}
 
