@@ -21,6 +21,8 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local50_lag --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_factored --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2 --steps 4000 --seeds 0 1 2 --jobs 3 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nozero --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nomirror --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -191,6 +193,14 @@ STUDIES = {
         "baseline": {"loss": "baseline", **_LAG},
         "coco": {**_LAG},
         "coco, no zero term": {**_LAG, "lambda_zero": 0.0},
+    }),
+    # and without its mirror term: the mirrored corner view (dx and dy swapped) is not a scene
+    # the simulator renders, and CoCo without the zero term (the mirror term alone) scored below
+    # both the baseline and CoCo
+    "metaworld_local50_ctx2k2_nomirror": ("baseline", {
+        "baseline": {"loss": "baseline", **_LAG},
+        "coco": {**_LAG},
+        "coco, no mirror term": {**_LAG, "lambda_mir": 0.0},
     }),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
