@@ -73,6 +73,8 @@ _LOCAL = {**_EXPLORE, "tokenizer_norm": "channel", "tokenizer_kernel": 1, "copy_
 _LOCAL50 = {**_LOCAL, "data": "{data_dir}/metaworld_explore50"}
 _DETACHED50 = {**_LOCAL50, "detach_heads": True}
 _LAG = {**_DETACHED50, "context_frames": 2, "horizon": 2}
+# the two runs of metaworld_local50_ctx2k2, which its term-by-term studies hold beside a variant
+_CTX2K2 = {"baseline": {"loss": "baseline", **_LAG}, "coco": {**_LAG}}
 # study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
 STUDIES = {
     "equal_compute": ("baseline", {
@@ -183,25 +185,14 @@ STUDIES = {
     }),
     # baseline against CoCo in metaworld_local50_lag's winning form (two context frames,
     # two-step windows, the heads detached)
-    "metaworld_local50_ctx2k2": ("baseline", {
-        "baseline": {"loss": "baseline", **_LAG},
-        "coco": {**_LAG},
-    }),
+    "metaworld_local50_ctx2k2": ("baseline", _CTX2K2),
     # the same CoCo without its zero term: the lagging hand goes on moving after a zero action
     # (the simulator's own DE is 0.71), so "the zero action leaves s_t" is not true here
-    "metaworld_local50_ctx2k2_nozero": ("baseline", {
-        "baseline": {"loss": "baseline", **_LAG},
-        "coco": {**_LAG},
-        "coco, no zero term": {**_LAG, "lambda_zero": 0.0},
-    }),
+    "metaworld_local50_ctx2k2_nozero": ("baseline", {**_CTX2K2, "coco, no zero term": {**_LAG, "lambda_zero": 0.0}}),
     # and without its mirror term: the mirrored corner view (dx and dy swapped) is not a scene
     # the simulator renders, and CoCo without the zero term (the mirror term alone) scored below
-    # both the baseline and CoCo
-    "metaworld_local50_ctx2k2_nomirror": ("baseline", {
-        "baseline": {"loss": "baseline", **_LAG},
-        "coco": {**_LAG},
-        "coco, no mirror term": {**_LAG, "lambda_mir": 0.0},
-    }),
+    # the baseline
+    "metaworld_local50_ctx2k2_nomirror": ("baseline", {**_CTX2K2, "coco, no mirror term": {**_LAG, "lambda_mir": 0.0}}),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
 
