@@ -35,7 +35,9 @@ CoCo's training-step time to the baseline's measured on the same machine and thr
 steps; the runs' measured training seconds are reported beside the table.
 
 Resumable: a run whose ``metrics.json`` exists and whose recorded options equal the ones
-asked for is reused; other options stop with an error naming them. Writes
+asked for is reused; other options stop with an error naming them. A run that this study
+has not trained but another study under the same ``--out`` (so with the same tokenizer)
+has, with equal recorded options, is linked in from there instead of trained again. Writes
 ``<out>/<study>.json`` (rows with their full options), ``<out>/<study>.md`` and
 ``<out>/<study>.png`` (the paired differences with their intervals).
 """
@@ -216,6 +218,23 @@ def differing(a: dict, b: dict) -> dict:
     return differing_options(a, b, ignore=LOCATION_KEYS, defaults=dataclasses.asdict(TrainConfig()))
 
 
+def same_run_elsewhere(args, seed: int, want: dict) -> Path | None:
+    """A finished run folder of another study under ``--out`` (``<out>/<study>/seed<k>/<run>``,
+    not a link itself) whose recorded options equal ``want``, or ``None``. The studies of one
+    ``--out`` share its tokenizer, so such a run is the run this study asks for."""
+    for metrics in sorted(Path(args.out).glob(f"*/seed{seed}/*/metrics.json")):
+        folder = metrics.parent
+        if folder.parent.parent.name == args.study or folder.is_symlink():
+            continue
+        try:
+            config = json.loads(metrics.read_text())["meta"]["config"]
+        except (json.JSONDecodeError, KeyError) as err:
+            raise SystemExit(f"{metrics}: not a finished run's metrics ({err!r}); delete it") from err
+        if not differing(config, want):
+            return folder
+    return None
+
+
 def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) -> dict:
     out = Path(args.out) / args.study / f"seed{seed}" / label_slug(label)
     metrics = out / "metrics.json"
@@ -228,6 +247,14 @@ def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) ->
             raise SystemExit(f"{metrics}: run {label!r} seed {seed} was trained with other options: {detail}; "
                              "delete it or pick another --out")
         return done
+    twin = None if out.exists() else same_run_elsewhere(args, seed, want)  # an unfinished run resumes
+    if twin is not None:
+        # another study of this --out (the same tokenizer) trained these very options: link
+        # its folder in rather than train the run again
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.symlink_to(os.path.relpath(twin, out.parent), target_is_directory=True)
+        print(f"reuse {label!r} seed {seed}: {twin}", flush=True)
+        return json.loads(metrics.read_text())
     pairs = [f"{k}={v}" for k, v in want.items() if k not in ("out", "tokenizer", "init") and v != ""]
     pairs += [f"out={out}", f"data_dir={args.data_dir}"]
     if tokenizer is not None:

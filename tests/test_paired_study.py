@@ -64,6 +64,25 @@ def test_a_finished_run_with_other_options_is_refused(tmp_path):
         study.train(a, "coco", 0, {**opts, "tokenizer_grid": 16}, None)
 
 
+def test_a_run_of_another_study_under_the_same_out_is_linked_in(tmp_path):
+    a = args(out=str(tmp_path), study="metaworld_local50_ctx2k2_nozero")
+    opts = study.run_options(a, {"lr": 0.002})
+    twin = tmp_path / "metaworld_local50_ctx2k2" / "seed1" / "coco"
+    twin.mkdir(parents=True)
+    (twin / "metrics.json").write_text(json.dumps({"meta": {"config": {**opts, "seed": 1}}, "final": {"x": 3}}))
+    # other options, or another seed: nothing to reuse, so the recipe would run (it cannot here)
+    assert study.same_run_elsewhere(a, 1, {**opts, "seed": 1, "lr": 0.003}) is None
+    assert study.same_run_elsewhere(a, 0, {**opts, "seed": 0}) is None
+    done = study.train(a, "coco", 1, opts, None)
+    assert done["final"] == {"x": 3}
+    linked = tmp_path / "metaworld_local50_ctx2k2_nozero" / "seed1" / "coco"
+    assert linked.is_symlink() and linked.resolve() == twin.resolve()
+    assert study.train(a, "coco", 1, opts, None)["final"] == {"x": 3}  # now its own run, through the link
+    # a link is never the source of another link (the real folder is)
+    b = args(out=str(tmp_path), study="metaworld_local50_ctx2k2_nomirror")
+    assert study.same_run_elsewhere(b, 1, {**opts, "seed": 1}) == twin
+
+
 @pytest.mark.parametrize("name", list(study.STUDIES))
 def test_every_run_differs_from_its_control_after_the_defaults(name):
     """A run whose options only restate the main job's defaults would train the control
