@@ -296,6 +296,22 @@ def test_recipe_debug_end_to_end(tmp_path, algo):
     _check_world_model_export(out, algo, tmp_path)
     with pytest.raises(ValueError, match=r"agent.hidden_dim=32 there, 64 here"):
         main(args + ["total_frames=80", "resume=true", "hidden_dim=64"])
+    # a CoCo weight changes an MBPO-CoCo run, not a DrQ-v2 one (nor an MBPO-baseline one)
+    if algo == "mbpo":
+        with pytest.raises(ValueError, match=r"mbpo.lambda_mir=0.0 there, 0.3 here"):
+            main(args + ["total_frames=80", "resume=true", "lambda_mir=0.3"])
+    else:
+        assert main(args + ["total_frames=80", "resume=true", "lambda_mir=0.3"])["frames"] == 80
+
+
+def test_a_resumed_run_ignores_only_the_options_it_never_reads():
+    from coco_rl.rl.runner import _unused_options
+
+    drq = {"algo": "drqv2", "seed": 0, "agent.lr": 1e-4, "mbpo.world_model": "coco", "mbpo.lambda_mir": 0.1}
+    assert _unused_options(drq) == {"mbpo.world_model", "mbpo.lambda_mir"}
+    base = {"algo": "mbpo", "mbpo.world_model": "baseline", "mbpo.lambda_mir": 0.1, "mbpo.wm_lr": 3e-4}
+    assert _unused_options(base) == {"mbpo.lambda_zero", "mbpo.lambda_mir", "mbpo.lambda_cyc", "mbpo.cf_fraction"}
+    assert _unused_options({**base, "mbpo.world_model": "coco"}) == set()
 
 
 def _check_world_model_export(out, algo, tmp_path):

@@ -34,8 +34,8 @@ Examples:
     >>> _ = EpisodeWriter(real).add_episodes(toy_episode(8, batch=2, size=64))
     >>> cfg = MBPOConfig.debug()
     >>> learner = WorldModelLearner(real, cfg, frame_stack=3, seed=0)
-    >>> sorted(k for k in learner.update_transformer() if k.startswith("loss_"))   # CoCo: zero and mirror terms
-    ['loss_mir', 'loss_ref', 'loss_reward', 'loss_termination', 'loss_zero']
+    >>> sorted(k for k in learner.update_transformer() if k.startswith("loss_"))   # CoCo: its zero term (no mirror here)
+    ['loss_ref', 'loss_reward', 'loss_termination', 'loss_zero']
     >>> sorted(learner.update_tokenizer())
     ['loss_l1', 'loss_mse', 'loss_tile', 'psnr']
     >>> agent = DrQV2Agent(Bounded(-1.0, 1.0, (4,)), (3, 64, 64), DrQV2Config.debug(), seed=0)
@@ -138,8 +138,9 @@ class MBPOConfig:
     """Sample among the ``top_k`` most likely tokens (0: all)."""
     lambda_zero: float = 1.0
     """CoCo: weight of the zero-action term."""
-    lambda_mir: float = 0.1
-    """CoCo: weight of the mirror term."""
+    lambda_mir: float = 0.0
+    """CoCo: weight of the mirror term (0: off; the mirrored corner view is no scene MetaWorld renders, and the
+    term cost CoCo its branch score on the library's MetaWorld collection: docs/evaluation.md, term by term)."""
     lambda_cyc: float = 0.0
     """CoCo: weight of the cycle term (0, as the main job: docs/training.md)."""
     cf_fraction: float = 0.25

@@ -71,6 +71,20 @@ _RESUMABLE = {"resume", "progress", "total_frames", "workers", "backend", "ray_a
               "eval_episodes", "checkpoint_every", "log_every"}
 
 
+# the CoCo objective's fields, which a baseline world model never reads (MBPOConfig.loss_options)
+_COCO_ONLY = ("lambda_zero", "lambda_mir", "lambda_cyc", "cf_fraction")
+
+
+def _unused_options(flat: dict) -> set[str]:
+    """The flat config keys that do not change a run of ``flat``'s ``algo`` and world model: a
+    default changed since a DrQ-v2 or baseline-MBPO run's state was written must not stop it."""
+    if flat.get("algo") == "drqv2":
+        return {k for k in flat if k.startswith("mbpo.")}
+    if flat.get("mbpo.world_model") == "baseline":
+        return {f"mbpo.{k}" for k in _COCO_ONLY}
+    return set()
+
+
 def check_task(task: str) -> str:
     """``task`` if MetaWorld has it with a scripted expert, else a ``ValueError`` naming it."""
     from ..envs.metaworld import metaworld_task_names
@@ -296,7 +310,9 @@ class _Run:
         saved, now = _flat(state["config"]), _flat(self.cfg.to_dict())
         # an option added since the state was written ran at its default there
         saved = {**{k: v for k, v in _flat(type(self.cfg)().to_dict()).items() if k not in saved}, **saved}
-        diff = sorted(k for k in set(saved) | set(now) if k not in _RESUMABLE and saved.get(k) != now.get(k))
+        unused = _unused_options(now)
+        diff = sorted(k for k in set(saved) | set(now)
+                      if k not in _RESUMABLE and k not in unused and saved.get(k) != now.get(k))
         if diff:
             there = ", ".join(f"{k}={saved.get(k)!r} there, {now.get(k)!r} here" for k in diff)
             raise ValueError(f"{path} was written by another configuration ({there}); "
