@@ -356,6 +356,8 @@ def plot(study: str, rows: list[dict], path: Path):
                         color="#1f77b4" if r["significant"] else "grey", capsize=3)
             ax.plot([by[label][s][key] - by[control][s][key] for s in common], [i] * len(common), "k.", markersize=3)
         ax.axvline(0, color="grey", linewidth=0.8)
+        ax.locator_params(axis="x", nbins=4)  # small ranges otherwise print overlapping 4-decimal ticks
+        ax.tick_params(axis="x", labelsize=7)
         ax.set_title(f"Δ{key}", fontsize=9)
     axes[0].set_yticks(range(len(labels)))
     axes[0].set_yticklabels(labels, fontsize=8)
