@@ -111,6 +111,7 @@ def cell_config(args, checkpoint: str, seed: int, out: Path, task: str = "minigr
     fields = dict(checkpoint=checkpoint, task=task, planner=args.planner, samples=args.samples,
                   iterations=args.iterations, elites=args.elites, horizon=args.horizon, episodes=args.episodes,
                   tie_tolerance=getattr(args, "tie_tolerance", 0.0), blur=getattr(args, "blur", 0.0),
+                  tile=getattr(args, "tile", 0), tile_threshold=getattr(args, "tile_threshold", 0.01),
                   remember_stays=getattr(args, "remember_stays", False), moves_only=getattr(args, "moves_only", False),
                   on_done=getattr(args, "on_done", "ignore"), avoid_stays=getattr(args, "avoid_stays", False),
                   seed=seed, data_seed=args.data_seed, strips=args.strips, threads=args.threads, out=str(out),
@@ -369,6 +370,10 @@ def main(argv=None) -> None:
                         help="categorical CEM: a random sample among those within this relative cost of the best")
     parser.add_argument("--blur", type=float, default=0.0,
                         help="add the error of frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost")
+    parser.add_argument("--tile", type=int, default=0,
+                        help="count the tiles of this side (pixels) that differ from the goal instead of VP²'s summed error")
+    parser.add_argument("--tile-threshold", type=float, default=0.01,
+                        help="--tile: mean squared difference (0..1) above which a tile differs")
     parser.add_argument("--moves-only", action="store_true", help="MiniGrid, categorical CEM: never sample the no-op")
     parser.add_argument("--remember-stays", action="store_true",
                         help="MiniGrid: imagine a move the real env refuted from this frame as the no-op")

@@ -282,6 +282,9 @@ def test_bad_options_name_the_problem(tmp_path):
         parse_plan_args(["horizn=3"])
     with pytest.raises(ValueError, match="blur=-1.0: the blur sigma must be >= 0"):
         parse_plan_args(["blur=-1"])
+    with pytest.raises(ValueError, match=r"tile=-8, tile_threshold=0.01: tile >= 0"):
+        parse_plan_args(["tile=-8"])
+    assert parse_plan_args(["tile=8", "tile_threshold=0.02"]).tile_threshold == 0.02
     with pytest.raises(ValueError, match="tie_tolerance=0.1: only categorical CEM"):
         parse_plan_args(["planner=exhaustive", "tie_tolerance=0.1"])
     # a MetaWorld model cannot plan MiniGrid

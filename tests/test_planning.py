@@ -105,6 +105,29 @@ def test_gaussian_blur_matches_a_2d_convolution():
         gaussian_blur(x, 0.0)
 
 
+def test_tiled_goal_cost_counts_the_differing_tiles_by_hand():
+    goal = torch.zeros(3, 16, 16)  # four 8x8 tiles
+    frame = goal.clone()
+    frame[:, :8, :8] = 0.2    # every value off by 0.2: mean squared difference 0.04 > 0.01, counts
+    frame[:, 8:, 8:] = 0.05   # 0.0025 < 0.01: rendering noise, does not
+    frame[0, 0, 8] = 1.0      # one value of 192 off by 1: mean 1 / 192 = 0.0052, does not
+    cost = GoalImageCost(goal, tile=8, tile_threshold=0.01)
+    assert cost.frame_cost(frame).item() == 3 * 8 * 8
+    assert GoalImageCost(goal, tile=8, tile_threshold=0.004).frame_cost(frame).item() == 2 * 3 * 8 * 8
+    # VP²'s sum on the same frame: 64 x 3 x 0.04 + 64 x 3 x 0.0025 + 1
+    assert GoalImageCost(goal).frame_cost(frame).item() == pytest.approx(64 * 3 * 0.04 + 64 * 3 * 0.0025 + 1)
+    # batched frames, a uint8 goal, and the per-step form through a rollout
+    frames = torch.stack([goal, frame, torch.ones(3, 16, 16)])
+    per_step, total = GoalImageCost((goal * 255).to(torch.uint8), tile=8)(TensorDict({"next": {"pixels": frames}}, [3]))
+    assert per_step.flatten().tolist() == [0.0, 192.0, 768.0] and total.tolist() == [960.0]
+    with pytest.raises(ValueError, match="do not split into tiles of 8x8"):
+        GoalImageCost(torch.zeros(3, 12, 16), tile=8).frame_cost(torch.zeros(3, 12, 16))
+    with pytest.raises(ValueError, match="tile must be a whole number"):
+        GoalImageCost(tile=-8)
+    with pytest.raises(ValueError, match="tile_threshold must be in"):
+        GoalImageCost(tile=8, tile_threshold=1.5)
+
+
 def test_blurred_goal_cost_by_hand_and_falls_with_distance():
     # a 1x3 strip, sigma 1: taps w(d) = exp(-d^2 / 2) for |d| <= 3, Z = their sum; zero padding
     # keeps only the taps inside the strip, so a dot at column j blurs to w(|i - j|) / Z along

@@ -19,6 +19,18 @@ only a small part moves: every pose of a MiniGrid agent off the goal differs fro
 in the same two tiles, so beyond the planning horizon all plans cost the same. Blurred, the
 agent's blob overlaps the goal's blob more the nearer it is, so the cost falls with distance.
 
+``tile=k`` replaces the sharp term by a count of the ``k x k`` tiles that differ from the goal:
+a tile counts when the mean of its ``3 k^2`` squared differences exceeds ``tile_threshold``, and
+each counted tile adds ``3 k^2`` (as if every value in it were off by 1)::
+
+    cost_t = 3 k^2 * #{tiles j : mean_{c, h, w in j} (frame_t - goal)^2 > tile_threshold}  (+ the blur terms)
+
+A world model's small rendering errors (below the threshold) then cost nothing, where in VP²'s
+sum they make a plan whose frames the model draws less exactly look worse than one it draws
+exactly: on MiniGrid, CoCo's turns (exact copies) over its forward moves, wherever the true cost
+is flat. The true dynamics' frames differ from the goal in whole tiles, so their costs keep
+VP²'s order (``k`` = the MiniGrid cell, 8 pixels).
+
 The module is a plain :class:`torch.nn.Module` over TensorDicts, not a TorchRL transform:
 ``cost(rollout)`` reads ``("next", "pixels")`` ``[..., T, 3, H, W]`` from a rollout, writes
 the per-step cost to ``("next", "goal_cost")`` ``[..., T, 1]`` and returns the per-step and
@@ -44,6 +56,12 @@ Examples:
     >>> blurred = GoalImageCost(goal, blur=(4.0,))(TensorDict({"next": {"pixels": torch.stack([far, near])}}, [2]))[0]
     >>> bool(blurred[1] < blurred[0])                                 # the nearer dot costs less
     True
+    >>> goal, near = torch.zeros(3, 8, 16), torch.zeros(3, 8, 16)     # two 8x8 tiles side by side
+    >>> goal[0, 2:6, 10:14], near[0, 2:6, 2:6] = 1.0, 1.0             # a red square in the right / left one
+    >>> noisy = goal + 0.01 * torch.randn(goal.shape)                 # rendering noise, no wrong tile
+    >>> tiled = GoalImageCost(goal, tile=8, tile_threshold=0.01)
+    >>> tiled.frame_cost(noisy).item(), tiled.frame_cost(near).item()  # near: both tiles, 2 x 3 x 8 x 8
+    (0.0, 384.0)
 """
 
 from __future__ import annotations
@@ -107,6 +125,10 @@ class GoalImageCost(nn.Module):
         out_key: where :meth:`forward` writes the per-step cost (``None``: write nothing).
         blur: Gaussian sigmas (pixels) whose blurred errors are added to the sharp one
             (``()``: VP²'s cost).
+        tile: side in pixels of the tiles counted instead of the sharp error (0: VP²'s summed
+            error); the frames' height and width must be multiples of it.
+        tile_threshold: the mean squared difference (values in ``[0, 1]``) above which a tile
+            differs from the goal's.
     """
 
     def __init__(
@@ -116,6 +138,8 @@ class GoalImageCost(nn.Module):
         pixels_key: NestedKey = ("next", "pixels"),
         out_key: NestedKey | None = ("next", "goal_cost"),
         blur: Sequence[float] = (),
+        tile: int = 0,
+        tile_threshold: float = 0.01,
     ):
         super().__init__()
         self.pixels_key = pixels_key
@@ -124,6 +148,13 @@ class GoalImageCost(nn.Module):
         bad = [s for s in self.blur if not s > 0]
         if bad:
             raise ValueError(f"blur sigmas must be > 0 pixels, got {list(blur)}")
+        if int(tile) != tile or tile < 0:
+            raise ValueError(f"tile must be a whole number of pixels >= 0 (0: VP²'s summed error), got {tile}")
+        if not 0.0 <= tile_threshold < 1.0:
+            raise ValueError(f"tile_threshold must be in [0, 1) (a mean squared difference of values in [0, 1]), "
+                             f"got {tile_threshold}")
+        self.tile = int(tile)
+        self.tile_threshold = float(tile_threshold)
         self.goal: torch.Tensor | None = None
         if goal is not None:
             self.set_goal(goal)
@@ -175,10 +206,20 @@ class GoalImageCost(nn.Module):
                 f"the goal {tuple(g.shape)} does not broadcast against the frames {tuple(frames.shape)}"
             ) from None
         diff = x - g
-        cost = diff.square().sum(dim=(-3, -2, -1))
+        cost = diff.square().sum(dim=(-3, -2, -1)) if not self.tile else self._tile_count(diff.square())
         for sigma in self.blur:  # the blur is linear: blurring the difference blurs frame and goal alike
             cost = cost + gaussian_blur(diff, sigma).square().sum(dim=(-3, -2, -1))
         return cost.unsqueeze(-1)
+
+    def _tile_count(self, sq: torch.Tensor) -> torch.Tensor:
+        """``sq`` ``[..., 3, H, W]`` squared differences -> ``[...]``: ``3 k^2`` per tile whose mean exceeds the threshold."""
+        k = self.tile
+        c, h, w = sq.shape[-3:]
+        if h % k or w % k:
+            raise ValueError(f"frames of {h}x{w} pixels do not split into tiles of {k}x{k} (tile={k})")
+        tiles = sq.reshape(*sq.shape[:-2], h // k, k, w // k, k).mean(dim=(-5, -3, -1))  # (..., 3, H/k, k, W/k, k) -> (..., H/k, W/k)
+        differ = (tiles > self.tile_threshold).sum(dim=(-2, -1))
+        return differ.to(sq.dtype) * float(c * k * k)
 
     def forward(
         self, rollout: TensorDictBase, goal: torch.Tensor | None = None

@@ -67,6 +67,10 @@ class PlanConfig:
     """Planning horizon (model steps per candidate)."""
     blur: float = 0.0
     """Add the error of the frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost (0: VP²'s cost)."""
+    tile: int = 0
+    """Count the tiles of this side (pixels) that differ from the goal instead of summing VP²'s error (0: VP²'s sum; MiniGrid's cell: 8)."""
+    tile_threshold: float = 0.01
+    """``tile > 0``: the mean squared difference (values in 0..1) above which a tile differs."""
     moves_only: bool = False
     """MiniGrid, categorical CEM: never sample the no-op (no shortest path uses it)."""
     remember_stays: bool = False
@@ -139,6 +143,9 @@ def check_config(cfg: PlanConfig) -> None:
         raise ValueError(f"on_done={cfg.on_done!r}: 'ignore' (score every frame) or 'fail' (an ended episode missed the goal)")
     if not cfg.blur >= 0.0:
         raise ValueError(f"blur={cfg.blur}: the blur sigma must be >= 0 pixels (0: VP²'s sharp cost)")
+    if cfg.tile < 0 or not 0.0 <= cfg.tile_threshold < 1.0:
+        raise ValueError(f"tile={cfg.tile}, tile_threshold={cfg.tile_threshold}: tile >= 0 pixels (0: VP²'s summed "
+                         "error), tile_threshold in [0, 1)")
     categorical_cem = cfg.task == "minigrid" and cfg.planner in ("auto", "cem")
     if cfg.tie_tolerance and not categorical_cem:
         raise ValueError(f"tie_tolerance={cfg.tie_tolerance}: only categorical CEM (task=minigrid, planner=cem) "
@@ -191,7 +198,7 @@ def _metaworld_task(name: str) -> str:
 # --------------------------------------------------------------------------- agents
 def _planner(cfg: PlanConfig, env, discrete: bool):
     kind = "cem" if cfg.planner == "auto" else cfg.planner
-    cost = GoalImageCost(blur=(cfg.blur,) if cfg.blur > 0 else ())
+    cost = GoalImageCost(blur=(cfg.blur,) if cfg.blur > 0 else (), tile=cfg.tile, tile_threshold=cfg.tile_threshold)
     if discrete:
         if kind == "cem":
             exclude = (get_algebra("minigrid").zero,) if cfg.moves_only else ()
