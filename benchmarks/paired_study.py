@@ -96,7 +96,7 @@ STUDIES = {
         "frame decoding, no grid convolution": {"loss": "baseline", "grid_conv": False},
     }),
     # issue 12: equal compute on a Mini-SSMB whose policy acts at random half the time
-    # (python -m coco_rl.data.mini_ssmb --root <data-dir>/mini_ssmb_eps05 --epsilon 0.5): ~4.7x
+    # (python -m coco_rl.data.mini_ssmb --root <data-dir>/mini_ssmb_eps05 --epsilon 0.5 --n-train 6000 --n-test 1000): ~4.7x
     # the blocked forward moves of the default data, which its models cannot plan around
     "equal_compute_eps05": ("baseline", {
         "baseline": {"loss": "baseline", "steps": "ratio", "data": "{data_dir}/mini_ssmb_eps05"},
