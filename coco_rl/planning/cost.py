@@ -27,9 +27,9 @@ each counted tile adds ``3 k^2`` (as if every value in it were off by 1)::
 
 A world model's small rendering errors (below the threshold) then cost nothing, where in VP²'s
 sum they make a plan whose frames the model draws less exactly look worse than one it draws
-exactly: on MiniGrid, CoCo's turns (exact copies) over its forward moves, wherever the true cost
-is flat. The true dynamics' frames differ from the goal in whole tiles, so their costs keep
-VP²'s order (``k`` = the MiniGrid cell, 8 pixels).
+exactly: on MiniGrid, CoCo's no-op and turns (exact copies) over its forward moves, wherever
+the true cost is flat. For the true dynamics the count keeps which cells differ from the goal
+and drops only how much of each (``k`` = the MiniGrid cell, 8 pixels).
 
 The module is a plain :class:`torch.nn.Module` over TensorDicts, not a TorchRL transform:
 ``cost(rollout)`` reads ``("next", "pixels")`` ``[..., T, 3, H, W]`` from a rollout, writes
