@@ -71,8 +71,8 @@ _RESUMABLE = {"resume", "progress", "total_frames", "workers", "backend", "ray_a
               "eval_episodes", "checkpoint_every", "log_every"}
 
 
-# the CoCo objective's fields, which a baseline world model never reads (MBPOConfig.loss_options)
-_COCO_ONLY = ("lambda_zero", "lambda_mir", "lambda_cyc", "cf_fraction")
+# the CoCo objective's fields, which a baseline world model never reads
+_COCO_ONLY = tuple(MBPOConfig(world_model="coco").loss_options())
 
 
 def _unused_options(flat: dict) -> set[str]:
