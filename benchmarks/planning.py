@@ -115,7 +115,9 @@ def cell_config(args, checkpoint: str, seed: int, out: Path, task: str = "minigr
                   remember_stays=getattr(args, "remember_stays", False), moves_only=getattr(args, "moves_only", False),
                   on_done=getattr(args, "on_done", "ignore"), avoid_stays=getattr(args, "avoid_stays", False),
                   seed=seed, data_seed=args.data_seed, strips=args.strips, threads=args.threads, out=str(out),
-                  device=args.device, progress=False, action_repeat=getattr(args, "action_repeat", 1))
+                  device=args.device, progress=False, action_repeat=getattr(args, "action_repeat", 1),
+                  # only a world model reads it: the simulator's and random policy's cells stay shared
+                  readout="" if checkpoint in ("simulator", "random") else getattr(args, "readout", ""))
     if task == "minigrid":
         fields.update(min_distance=args.min_distance, max_distance=args.max_distance, data=args.data,
                       train_seeds=args.train_seeds)
@@ -399,6 +401,9 @@ def main(argv=None) -> None:
     parser.add_argument("--report", action="store_true", help="tables from the finished cells only")
     parser.add_argument("--throughput", action="store_true", help="imagined frames/s: cache, no cache, TorchRL CEM")
     parser.add_argument("--repeats", type=int, default=3, help="timed decisions per throughput row")
+    parser.add_argument("--readout", choices=("argmax", "mean"), default="",
+                        help="the world models' greedy readout (mean: each FSQ digit's expectation, rounded); "
+                             "default: each checkpoint's own")
     parser.add_argument("--random-init", action="store_true",
                         help="throughput: also an untrained tiny model whose window holds the whole plan")
     args = parser.parse_args(argv)

@@ -260,7 +260,12 @@ def test_recipe_debug_runs_with_a_random_init_checkpoint_and_a_random_policy(tmp
                            "progress=false"])
     result = run_planning(cfg)
     _check_outputs(tmp_path / "wm", 2, "world_model")
-    assert result["agent"]["context_frames"] == 1
+    assert result["agent"]["context_frames"] == 1 and result["agent"]["readout"] == "argmax"
+    # readout= switches the loaded model's greedy pick; the checkpoint on disk keeps its own
+    cfg = parse_plan_args(["preset=debug", f"checkpoint={ckpt}", f"out={tmp_path / 'mean'}", "train_seeds=300",
+                           "progress=false", "episodes=1", "readout=mean"])
+    assert run_planning(cfg)["agent"]["readout"] == "mean"
+    assert json.loads((ckpt / "config.json").read_text())["model"]["transformer"]["readout"] == "argmax"
     cfg = parse_plan_args(["preset=debug", "checkpoint=random", f"out={tmp_path / 'rand'}", "train_seeds=300",
                            "progress=false", "strips=1"])
     result = run_planning(cfg)
@@ -285,6 +290,8 @@ def test_bad_options_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match=r"tile=-8, tile_threshold=0.01: tile >= 0"):
         parse_plan_args(["tile=-8"])
     assert parse_plan_args(["tile=8", "tile_threshold=0.02"]).tile_threshold == 0.02
+    with pytest.raises(ValueError, match="readout='median': argmax, mean, or empty"):
+        parse_plan_args(["readout=median"])
     with pytest.raises(ValueError, match="tie_tolerance=0.1: only categorical CEM"):
         parse_plan_args(["planner=exhaustive", "tie_tolerance=0.1"])
     # a MetaWorld model cannot plan MiniGrid
@@ -367,6 +374,11 @@ def test_benchmark_paired_root_and_resume_refusal(tmp_path):
     # an option MiniGrid never reads (MetaWorld's step limit, whose default changed) is not a difference
     (cell / "results.json").write_text(json.dumps({"config": {**old, "max_steps": 50}, "summary": {"x": 1}}))
     assert bench.run_cell(args, bench.SIMULATOR, 0, "simulator")["summary"] == {"x": 1}
+    # --readout is a world model's option: the simulator's cell run without it stays the same cell
+    args.readout = "mean"
+    (cell / "results.json").write_text(json.dumps({"config": old, "summary": {"x": 2}}))
+    assert bench.run_cell(args, bench.SIMULATOR, 0, "simulator")["summary"] == {"x": 2}
+    assert bench.cell_config(args, str(root / "seed0" / "coco" / "checkpoint"), 0, tmp_path / "c").readout == "mean"
 
 
 def test_goal_error_and_its_summary_by_hand():

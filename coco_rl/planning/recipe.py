@@ -102,6 +102,8 @@ class PlanConfig:
     """MetaWorld: steps of the scripted expert whose final frame is the goal."""
     temperature: float = 0.0
     """World-model decoding: 0 greedy, > 0 sampled (seeded by ``seed``)."""
+    readout: str = ""
+    """World-model greedy readout: ``argmax``, ``mean`` (each FSQ digit's expectation, rounded) or empty (the checkpoint's)."""
     strips: int = -1
     """PNG strips of the first N episodes (-1: every episode, 0: none)."""
     threads: int = 0
@@ -157,6 +159,8 @@ def check_config(cfg: PlanConfig) -> None:
         raise ValueError(f"remember_stays=true: needs a discrete no-op action (task=minigrid), not task={cfg.task}")
     if cfg.avoid_stays and cfg.task != "minigrid":
         raise ValueError(f"avoid_stays=true: needs discrete actions and exact frames (task=minigrid), not task={cfg.task}")
+    if cfg.readout not in ("", "argmax", "mean"):
+        raise ValueError(f"readout={cfg.readout!r}: argmax, mean, or empty for the checkpoint's own")
     if cfg.elites > cfg.samples:
         raise ValueError(f"elites={cfg.elites} exceeds samples={cfg.samples}")
     if cfg.planner not in PLANNERS:
@@ -243,6 +247,8 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
     env = CoCoWorldModelEnv(cfg.checkpoint, device=cfg.device, temperature=cfg.temperature)
     if cfg.temperature > 0:
         env.set_seed(cfg.seed)
+    if cfg.readout:
+        env.model.transformer.set_readout(cfg.readout)
     alg, mcfg = env.model.algebra, env.model.config
     if minigrid and (alg.kind != "discrete" or alg.n != 4):
         raise ValueError(f"checkpoint={cfg.checkpoint} takes {alg.kind} {mcfg.algebra!r} actions; task=minigrid needs a "
@@ -256,7 +262,8 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
     return PlannerAgent(planner, world_model_start(env, mcfg.context_frames), remember_stays=stays,
                         avoid_stays=cfg.avoid_stays), {
         "agent": "world_model", "planner": kind, "budget": _budget(cfg, planner), "checkpoint": str(cfg.checkpoint),
-        "context_frames": mcfg.context_frames, "label": f"{kind} / {cfg.checkpoint}"}
+        "context_frames": mcfg.context_frames, "readout": env.model.transformer.config.readout,
+        "label": f"{kind} / {cfg.checkpoint}"}
 
 
 # ------------------------------------------------------------------------ outputs
