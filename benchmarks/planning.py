@@ -56,9 +56,11 @@ import torch
 
 from coco_rl.io import atomic_file, differing_options, label_slug, write_json
 from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
-from coco_rl.planning.recipe import PlanConfig, check_config, model_steps_per_decision, run_planning
+from coco_rl.planning.recipe import PLAN_PRESETS, PlanConfig, check_config, model_steps_per_decision, run_planning
 
 SIMULATOR, RANDOM = "true simulator", "random policy"
+# the planner options a --preset sets where they are not given
+PRESET_FIELDS = ("planner", "samples", "iterations", "elites", "horizon")
 # throughput modes: the env shares candidates' prefixes (the default), caches per candidate, or recomputes per step
 SHARED, CACHE, NAIVE = "shared prefixes + cache", "per candidate + cache", "per candidate, no cache"
 TORCHRL, TORCHRL_FLOAT = "torchrl CEMPlanner", "torchrl CEM, float 1-hot"
@@ -99,6 +101,18 @@ def planners(args, task: str = "minigrid") -> dict[str, dict[int, str]]:
             if missing:
                 raise SystemExit(f"--paired-root {root}: model {label!r} has no checkpoint for seeds {missing}")
     return out
+
+
+def apply_preset(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill the planner options left unset (``None``) from ``--preset`` (a :data:`PLAN_PRESETS`
+    entry; ``auto`` is recorded as ``cem``, so that the cpu preset's cells match those run before
+    the option existed)."""
+    base = PLAN_PRESETS[args.preset]()
+    for name in PRESET_FIELDS:
+        if getattr(args, name) is None:
+            value = getattr(base, name)
+            setattr(args, name, "cem" if (name, value) == ("planner", "auto") else value)
+    return args
 
 
 def cell_dir(args, task: str, label: str, seed: int) -> Path:
@@ -363,11 +377,14 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=20, help="episodes per (planner, seed) cell")
     parser.add_argument("--task", nargs="+", default=["minigrid"], help="minigrid and/or MetaWorld task names")
     parser.add_argument("--labels", nargs="+", default=None, help="--paired-root: only these model labels")
-    parser.add_argument("--planner", choices=["cem", "exhaustive", "mppi"], default="cem",
+    parser.add_argument("--preset", choices=sorted(set(PLAN_PRESETS) - {"debug"}), default="cpu",
+                        help="the planner's defaults: cpu (fits 2 cores), vp2 (VP²'s CEM), vp2_mppi (VP²'s MPPI); "
+                             "--planner, --samples, --iterations, --elites and --horizon override them")
+    parser.add_argument("--planner", choices=["cem", "exhaustive", "mppi"], default=None,
                         help="cem: categorical CEM on MiniGrid, VP²'s CEM on MetaWorld; mppi: MetaWorld only")
-    parser.add_argument("--samples", type=int, default=64)
-    parser.add_argument("--iterations", type=int, default=2)
-    parser.add_argument("--elites", type=int, default=8)
+    parser.add_argument("--samples", type=int, default=None)
+    parser.add_argument("--iterations", type=int, default=None)
+    parser.add_argument("--elites", type=int, default=None)
     parser.add_argument("--tie-tolerance", type=float, default=0.0,
                         help="categorical CEM: a random sample among those within this relative cost of the best")
     parser.add_argument("--blur", type=float, default=0.0,
@@ -384,7 +401,7 @@ def main(argv=None) -> None:
     parser.add_argument("--on-done", choices=["ignore", "fail"], default="ignore",
                         help="fail: a plan whose env ends its episode (a model's termination head; MiniGrid's GOAL tile "
                              "in the simulator and the real env) missed the goal")
-    parser.add_argument("--horizon", type=int, default=4)
+    parser.add_argument("--horizon", type=int, default=None)
     parser.add_argument("--min-distance", type=int, default=3)
     parser.add_argument("--max-distance", type=int, default=8)
     parser.add_argument("--data", default="", help="the Mini-SSMB folder the models trained on (exact held-out rooms)")
@@ -406,7 +423,7 @@ def main(argv=None) -> None:
                              "default: each checkpoint's own")
     parser.add_argument("--random-init", action="store_true",
                         help="throughput: also an untrained tiny model whose window holds the whole plan")
-    args = parser.parse_args(argv)
+    args = apply_preset(parser.parse_args(argv))
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     out = Path(args.out)

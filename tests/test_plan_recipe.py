@@ -423,3 +423,28 @@ def test_benchmark_metaworld_tasks_have_no_simulator_and_nest_their_cells(tmp_pa
     assert summ["coco"]["goal_error_minus_random"]["mean"] == pytest.approx(-0.2)
     assert summ["baseline"]["goal_error_minus_random"]["mean"] == pytest.approx(-0.05)
     assert "baseline − random policy: -0.050" in text and "minus_random" not in summ[bench.RANDOM]
+
+
+def test_vp2_presets_carry_vp2s_planner_settings():
+    # VP²'s settings as its paper and the issue state them: CEM 200 samples x 3 iterations with
+    # 10 elites (5%), MPPI 200 samples x 1 iteration; planning horizon 10 for both
+    cem = parse_plan_args(["preset=vp2"])
+    assert (cem.planner, cem.samples, cem.iterations, cem.elites, cem.horizon) == ("cem", 200, 3, 10, 10)
+    mppi = parse_plan_args(["preset=vp2_mppi", "task=reach", "checkpoint=random", "horizon=8"])
+    assert (mppi.planner, mppi.samples, mppi.iterations, mppi.horizon) == ("mppi", 200, 1, 8)
+    with pytest.raises(ValueError, match="planner=mppi: MPPI plans continuous actions"):
+        parse_plan_args(["preset=vp2_mppi"])  # MiniGrid's actions are discrete
+    with pytest.raises(ValueError, match=r"unknown preset 'vp3'; presets are \['cpu', 'debug', 'vp2', 'vp2_mppi'\]"):
+        parse_plan_args(["preset=vp3"])
+
+
+def test_benchmark_preset_fills_only_the_options_left_unset():
+    def given(**kw):
+        fields = dict(planner=None, samples=None, iterations=None, elites=None, horizon=None)
+        return argparse.Namespace(**{**fields, **kw})
+    # the CPU settings the benchmark documents (categorical CEM, 64 samples x horizon 4 x 2
+    # iterations, 8 elites), recorded as "cem" as before the option existed
+    cpu = bench.apply_preset(given(preset="cpu"))
+    assert (cpu.planner, cpu.samples, cpu.iterations, cpu.elites, cpu.horizon) == ("cem", 64, 2, 8, 4)
+    vp2 = bench.apply_preset(given(preset="vp2", horizon=5, samples=100))
+    assert (vp2.planner, vp2.samples, vp2.iterations, vp2.elites, vp2.horizon) == ("cem", 100, 3, 10, 5)

@@ -48,7 +48,7 @@ class PlanConfig:
     """Options of ``recipes/plan_worldmodel.py`` (``key=value``; ``preset`` picks the defaults)."""
 
     preset: str = "cpu"
-    """``cpu`` (the default: one decision <= 2 s on 2 CPU cores with the tiny model) or ``debug`` (seconds)."""
+    """``cpu`` (the default: one decision <= 2 s on 2 CPU cores with the tiny model), ``debug`` (seconds), or VP²'s settings for a GPU: ``vp2`` (CEM), ``vp2_mppi`` (MPPI)."""
     checkpoint: str = "simulator"
     """A world-model checkpoint folder, ``simulator`` (the true MiniGrid dynamics: the upper bound) or ``random``."""
     task: str = "minigrid"
@@ -122,8 +122,24 @@ class PlanConfig:
     def cpu(cls) -> "PlanConfig":
         return cls()
 
+    @classmethod
+    def vp2(cls) -> "PlanConfig":
+        """VP²'s CEM, sized for a GPU: 200 samples x horizon 10 x 3 iterations, 10 elites (5%), correlated
+        noise (beta 0.5), the best sample of the last iteration executed, replanning every step. The
+        model's window should hold the whole plan (``max_frames >= context_frames + 10``), or every
+        imagined step past it recomputes the window."""
+        return cls(preset="vp2", planner="cem", samples=200, iterations=3, elites=10, horizon=10,
+                   out="outputs/plan_worldmodel_vp2")
 
-PLAN_PRESETS = {"debug": PlanConfig.debug, "cpu": PlanConfig.cpu}
+    @classmethod
+    def vp2_mppi(cls) -> "PlanConfig":
+        """VP²'s default planner, MPPI, sized for a GPU: 200 samples x horizon 10 x 1 iteration, weights
+        ``exp(0.05 (score - max))``, a fixed std, warm start from the previous plan shifted by one."""
+        return cls(preset="vp2_mppi", planner="mppi", samples=200, iterations=1, horizon=10,
+                   out="outputs/plan_worldmodel_vp2")
+
+
+PLAN_PRESETS = {"debug": PlanConfig.debug, "cpu": PlanConfig.cpu, "vp2": PlanConfig.vp2, "vp2_mppi": PlanConfig.vp2_mppi}
 
 
 def parse_plan_args(argv: Sequence[str]) -> PlanConfig:
