@@ -7,12 +7,15 @@ held-out rooms, or a MetaWorld task with the scripted expert's final frame as th
     python recipes/plan_worldmodel.py checkpoint=CKPT planner=exhaustive horizon=3
     python recipes/plan_worldmodel.py preset=debug checkpoint=simulator    # seconds: a smoke run
     MUJOCO_GL=egl python recipes/plan_worldmodel.py task=button-press-topdown checkpoint=CKPT planner=mppi episodes=5
+    MUJOCO_GL=egl python recipes/plan_worldmodel.py preset=vp2_mppi task=button-press-topdown checkpoint=CKPT device=cuda
 
-Options are ``key=value`` (see ``coco_rl.planning.recipe.PlanConfig``): checkpoint, task,
+Options are ``key=value`` (see ``coco_rl.planning.recipe.PlanConfig``): preset (cpu | debug |
+vp2 | vp2_mppi: VP²'s CEM or MPPI settings, for a GPU), checkpoint, task,
 planner (cem | exhaustive | mppi | auto), samples, iterations, elites, horizon,
 action_repeat, episodes, seed, min_distance, max_distance, step_limit, data, max_steps,
-expert_steps, temperature, strips, threads, out, device. Writes ``<out>/results.json``,
-``<out>/goals.npz`` and ``<out>/strips/episode_NNN.png``; prints the success table.
+expert_steps, temperature, readout, tile, tile_threshold, tie_tolerance, on_done, strips,
+threads, out, device. Writes ``<out>/results.json``, ``<out>/goals.npz`` and
+``<out>/strips/episode_NNN.png``; prints the success table.
 """
 
 import sys
