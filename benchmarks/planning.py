@@ -18,6 +18,11 @@ t-interval, normalised by the true simulator's success, the seconds per decision
 and max), and every model's paired difference to ``baseline`` by seed
 (:func:`~coco_rl.evaluation.stats.paired_difference`).
 
+``--preset`` picks the planner's defaults: ``cpu`` (the default, below), or VP²'s settings for
+a GPU, ``vp2`` (CEM, 200 samples x 3 iterations, 10 elites, horizon 10) and ``vp2_mppi`` (MPPI,
+200 x 1, horizon 10); ``--planner``, ``--samples``, ``--iterations``, ``--elites`` and
+``--horizon`` override it.
+
 Resumable: a cell is done when its ``results.json`` exists (written atomically, last); a
 done cell run with other options stops with an error naming them. Writes
 ``<out>/cells/<planner>/seed<k>/``, ``<out>/planning.json``, ``<out>/planning.md`` and
