@@ -45,6 +45,7 @@ from coco_rl.evaluation.simulator_reference import (branch_form, branch_scores, 
                                                     simulator_branches, simulator_reference)
 from coco_rl.io import write_json
 from coco_rl.models.checkpoint import load_checkpoint
+from coco_rl.models.transformer import READOUTS
 from coco_rl.rl.runner import export_world_model
 
 
@@ -75,7 +76,7 @@ def main(argv=None) -> dict:
                         help="checkpoint folders or MBPO run directories")
     parser.add_argument("--tasks", nargs="+", default=None, help="only these tasks' clips (default: all)")
     parser.add_argument("--out", default="outputs/metaworld_branches")
-    parser.add_argument("--readout", choices=("argmax", "mean"), default="argmax",
+    parser.add_argument("--readout", choices=READOUTS, default="argmax",
                         help="the models' greedy readout for these rollouts (mean: each FSQ digit's expectation, "
                              "rounded; WorldTransformer.set_readout); rows are labelled with it")
     parser.add_argument("--compare", nargs=2, default=None, metavar="NAME=L1,L2,...",

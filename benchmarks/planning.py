@@ -60,6 +60,7 @@ from pathlib import Path
 import torch
 
 from coco_rl.io import atomic_file, differing_options, label_slug, write_json
+from coco_rl.models.transformer import READOUTS
 from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
 from coco_rl.planning.recipe import PLAN_PRESETS, PlanConfig, check_config, model_steps_per_decision, run_planning
 
@@ -423,7 +424,7 @@ def main(argv=None) -> None:
     parser.add_argument("--report", action="store_true", help="tables from the finished cells only")
     parser.add_argument("--throughput", action="store_true", help="imagined frames/s: cache, no cache, TorchRL CEM")
     parser.add_argument("--repeats", type=int, default=3, help="timed decisions per throughput row")
-    parser.add_argument("--readout", choices=("argmax", "mean"), default="",
+    parser.add_argument("--readout", choices=READOUTS, default="",
                         help="the world models' greedy readout (mean: each FSQ digit's expectation, rounded); "
                              "default: each checkpoint's own")
     parser.add_argument("--random-init", action="store_true",

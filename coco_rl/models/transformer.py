@@ -57,7 +57,10 @@ from tensordict import TensorDict
 from .blocks import Block, KVCache, SlotRewardHead
 from .tokenizer import FSQ
 
-__all__ = ["TransformerConfig", "WorldTransformer", "KVCache"]
+__all__ = ["TransformerConfig", "WorldTransformer", "KVCache", "READOUTS"]
+
+# the greedy readouts of a token: the most likely code, or the code each FSQ digit's expectation rounds to
+READOUTS = ("argmax", "mean")
 
 
 @dataclass
@@ -140,7 +143,7 @@ class TransformerConfig:
         if self.reward_head == "slots" and self.decoding != "frame":
             raise ValueError("reward_head='slots' reads a whole frame's slots: it needs frame decoding, "
                              f"got decoding={self.decoding!r}")
-        if self.readout not in ("argmax", "mean"):
+        if self.readout not in READOUTS:
             raise ValueError(f"readout must be 'argmax' or 'mean', got {self.readout!r}")
         if self.copy_logit < 0 or (self.copy_logit > 0 and self.decoding != "frame"):
             raise ValueError(f"copy_logit={self.copy_logit} needs frame decoding and a value >= 0 "
@@ -454,7 +457,7 @@ class WorldTransformer(nn.Module):
             >>> int(net.mean_code(logits)), int(logits.argmax())  # the mean (-1, -2/3) rounds to code 2
             (2, 0)
         """
-        if readout not in ("argmax", "mean"):
+        if readout not in READOUTS:
             raise ValueError(f"readout must be 'argmax' or 'mean', got {readout!r}")
         if readout == "mean" and self.code_table is None:
             self._build_code_table()

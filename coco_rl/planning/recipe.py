@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 
 from ..actions import get_algebra
 from ..io import atomic_file, write_json
+from ..models.transformer import READOUTS
 from ..training.config import apply_overrides, preset_config, split_pairs
 from .cost import GoalImageCost
 from .planners import CategoricalCEMPlanner, CEMGoalPlanner, ExhaustivePlanner, MPPIGoalPlanner
@@ -175,7 +176,7 @@ def check_config(cfg: PlanConfig) -> None:
         raise ValueError(f"remember_stays=true: needs a discrete no-op action (task=minigrid), not task={cfg.task}")
     if cfg.avoid_stays and cfg.task != "minigrid":
         raise ValueError(f"avoid_stays=true: needs discrete actions and exact frames (task=minigrid), not task={cfg.task}")
-    if cfg.readout not in ("", "argmax", "mean"):
+    if cfg.readout not in ("", *READOUTS):
         raise ValueError(f"readout={cfg.readout!r}: argmax, mean, or empty for the checkpoint's own")
     if cfg.elites > cfg.samples:
         raise ValueError(f"elites={cfg.elites} exceeds samples={cfg.samples}")
