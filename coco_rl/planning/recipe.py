@@ -137,7 +137,7 @@ class PlanConfig:
         """VP²'s default planner, MPPI, sized for a GPU: 200 samples x horizon 10 x 1 iteration, weights
         ``exp(0.05 (score - max))``, a fixed std, warm start from the previous plan shifted by one."""
         return cls(preset="vp2_mppi", planner="mppi", samples=200, iterations=1, horizon=10,
-                   out="outputs/plan_worldmodel_vp2")
+                   out="outputs/plan_worldmodel_vp2_mppi")
 
 
 PLAN_PRESETS = {"debug": PlanConfig.debug, "cpu": PlanConfig.cpu, "vp2": PlanConfig.vp2, "vp2_mppi": PlanConfig.vp2_mppi}
