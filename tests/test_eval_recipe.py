@@ -90,6 +90,27 @@ def test_eval_recipe_on_trajectories_writes_table_json_and_grid(squares, tmp_pat
     assert (tmp_path / "rollouts.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_readout_option_switches_the_loaded_model_only(squares, tmp_path):
+    # readout=mean must score what the mean readout predicts (checked against the hand-made
+    # metrics on a model switched by hand), and leave the checkpoint on disk as it was
+    _, root, ckpt = squares
+    from coco_rl.data import TrajectoryDataset
+    from coco_rl.models import load_checkpoint
+
+    result = evaluate_checkpoint(parse_eval_args([f"checkpoint={ckpt}", f"data={root}", f"out={tmp_path}", "horizon=3",
+                                                  "lpips=none", "fvd=false", "progress=false", "readout=mean"]))
+    model = load_checkpoint(ckpt).eval()
+    assert model.transformer.config.readout == "argmax"
+    model.transformer.set_readout("mean")
+    expected = _independent_delta_metrics(model, TrajectoryDataset(root, "test"), 3)
+    for key in ("ARC_ref", "ARC_inv", "DE"):
+        assert result["metrics"][key] == pytest.approx(expected[key], rel=1e-6, abs=1e-9), key
+    assert result["metrics"]["readout"] == "mean" and result["config"]["readout"] == "mean"
+    assert json.loads((Path(ckpt) / "config.json").read_text())["model"]["transformer"]["readout"] == "argmax"
+    with pytest.raises(ValueError, match="readout='median': choose argmax, mean"):
+        parse_eval_args(["checkpoint=a", "data=b", "readout=median"])
+
+
 def test_rollout_beyond_max_frames_slides_the_window(squares):
     # horizon 6 > the model's 3 future frames: imagine slides the context window as the env does
     _, root, ckpt = squares

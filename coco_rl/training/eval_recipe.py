@@ -29,6 +29,7 @@ from ..data import MiniSSMB, open_dataset
 from ..data.storage import DatasetError
 from ..io import write_json
 from ..models import load_checkpoint
+from ..models.transformer import READOUTS
 from .config import apply_overrides, split_pairs
 from ..evaluation import branch, delta, spread_indices
 
@@ -57,6 +58,8 @@ class EvalConfig:
     """``best`` (best of N per video, as iVideoGPT reports) or ``mean`` over the N samples."""
     temperature: float = 1.0
     """Sampling temperature when ``samples > 1``."""
+    readout: str = ""
+    """Greedy readout: ``argmax``, ``mean`` (each FSQ digit's expectation, rounded) or empty (the checkpoint's)."""
     lpips: str = "auto"
     """``alex`` | ``vgg`` | ``none`` | ``auto`` (AlexNet when its backbone weights are found)."""
     fvd: str = "auto"
@@ -82,6 +85,8 @@ def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
         raise ValueError(f"lpips={cfg.lpips!r}: choose auto, alex, vgg or none")
     if cfg.fvd not in ("auto", "true", "false"):
         raise ValueError(f"fvd={cfg.fvd!r}: choose auto, true or false")
+    if cfg.readout not in ("", *READOUTS):
+        raise ValueError(f"readout={cfg.readout!r}: choose {', '.join(READOUTS)}, or empty for the checkpoint's own")
     return cfg
 
 
@@ -154,6 +159,9 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     model = load_checkpoint(cfg.checkpoint, device=cfg.device).eval()
+    if cfg.readout:
+        # switched on the loaded copy only: the checkpoint on disk keeps its own readout
+        model.transformer.set_readout(cfg.readout)
     dataset, branches = _open(cfg, out)
     notes: list[str] = []
     if branches:
@@ -179,6 +187,7 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
         columns = delta.COLUMNS + tuple(k for k in ("LPIPS", "FVD") if k in table)
         grid = delta.save_grid(model, dataset, clips[spread_indices(len(clips), cfg.grid_clips)], out / "rollouts.png")
         table["form"] = "delta"
+    table["readout"] = model.transformer.config.readout
     result = {"metrics": table, "columns": list(columns), "notes": notes, "config": asdict(cfg),
               "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,
               "grid": str(grid)}
