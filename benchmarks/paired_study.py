@@ -23,6 +23,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2 --steps 4000 --seeds 0 1 2 --jobs 3 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nozero --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nomirror --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_zero --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -195,6 +196,10 @@ STUDIES = {
     # the simulator renders, and CoCo without the zero term (the mirror term alone) scored below
     # the baseline
     "metaworld_local50_ctx2k2_nomirror": ("baseline", {**_CTX2K2, "coco, no mirror term": {**_LAG, "lambda_mir": 0.0}}),
+    # the baseline against the CoCo that the term-by-term study left for MetaWorld (zero term
+    # only, the MBPO recipe's default): its runs are linked from the nomirror study when present
+    "metaworld_local50_ctx2k2_zero": ("baseline", {"baseline": _CTX2K2["baseline"],
+                                                   "coco, no mirror term": {**_LAG, "lambda_mir": 0.0}}),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
 
