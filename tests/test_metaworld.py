@@ -267,3 +267,14 @@ def test_action_repeat_equals_repeated_steps():
     finally:
         slow.close()
         fast.close()
+
+
+def test_collection_command_runs_as_a_module_without_runpy_warning():
+    # coco_rl.data must not import its metaworld module eagerly, or ``python -m`` warns
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "coco_rl.data.metaworld", "--help"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "usage: python -m coco_rl.data.metaworld" in out.stdout
