@@ -18,6 +18,16 @@ reported as the mean over seeds with its 95% t-interval; MBPO-CoCo against MBPO-
 and against DrQ-v2 also as paired differences (same seed: same env starts and
 initialisation). Writes ``<out>/summary.json``, ``<out>/summary.md`` and ``<out>/curves.png``.
 
+``--results DIR`` keeps the study's record outside ``--out``: each run that finishes has its
+``metrics.json`` copied to ``DIR/<task>/<method>/seed<seed>/``, and a run recorded there
+(with ``--frames`` reached) is done: it is not run again and the report reads it. A recorded
+run of other options (``--set``, ``--preset``, ...) stops the benchmark, naming them. The
+repository's record of the CPU study is ``benchmarks/results/mbpo`` (the cells finished so
+far, committed), so that the 18-cell study builds up across machines whose outputs are lost::
+
+    MUJOCO_GL=egl python benchmarks/mbpo.py --set demos=5 checkpoint_every=2000 --threads 1 \
+        --results benchmarks/results/mbpo --out outputs/bench_mbpo_detach
+
 ``--throughput`` times TorchRL ``Collector``s with ``num_collectors`` = 1, 2, 4 (processes
 on this machine; uniform random actions unless ``--with-policy``, which acts with the
 DrQ-v2 policy of the preset) for ``--steps`` agent steps after a warm-up batch and
@@ -52,6 +62,56 @@ def _status(path: Path, frames: int) -> str:
     return "resume" if (path / "state" / "state.json").is_file() else "new"
 
 
+def run_config(args, task: str, method: str, seed: int):
+    """The ``RLConfig`` that ``recipes/mbpo_metaworld.py`` builds for one run of the benchmark."""
+    from coco_rl.rl.config import parse_overrides
+
+    return parse_overrides([f"preset={args.preset}", f"task={task}", *METHODS[method], f"seed={seed}",
+                            f"total_frames={args.frames}", *args.set])
+
+
+def recorded(args, task: str, method: str, seed: int) -> dict | None:
+    """The ``metrics.json`` of this run under ``--results`` when it reached ``--frames`` with
+    the options asked for; ``None`` when there is none; stops, naming them, on other options."""
+    if not args.results:
+        return None
+    from coco_rl.io import read_json
+    from coco_rl.rl.runner import config_differences
+
+    path = run_dir(Path(args.results), task, method, seed) / "metrics.json"
+    if not path.is_file():
+        return None
+    done = read_json(path, error=SystemExit, what="recorded run")
+    if "config" not in done or "frames" not in done:
+        raise SystemExit(f"{path} is not a finished run's metrics.json (no 'config' or 'frames')")
+    diff = config_differences(done["config"], run_config(args, task, method, seed))
+    if diff:
+        raise SystemExit(f"{path} records a run of other options ({diff}): pass the same --set / --preset, "
+                         "or another --results")
+    return done if done["frames"] >= args.frames else None
+
+
+def record(args, task: str, method: str, seed: int) -> None:
+    """Copy a finished run's ``metrics.json`` into ``--results`` (complete, then renamed)."""
+    from coco_rl.io import write_json
+
+    metrics = run_dir(Path(args.out), task, method, seed) / "metrics.json"
+    done = json.loads(metrics.read_text())
+    if done["frames"] >= args.frames:
+        target = run_dir(Path(args.results), task, method, seed) / "metrics.json"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write_json(target, done, indent=1)
+        print(f"    recorded in {target}", flush=True)
+
+
+def _metrics_path(args, task: str, method: str, seed: int) -> Path | None:
+    """The run's ``metrics.json`` under ``--out``, else under ``--results``, else ``None``."""
+    for root in (args.out, args.results):
+        if root and (path := run_dir(Path(root), task, method, seed) / "metrics.json").is_file():
+            return path
+    return None
+
+
 def run_all(args) -> None:
     out = Path(args.out)
     jobs = [(t, m, s) for t in args.tasks for m in args.methods for s in args.seeds]
@@ -61,8 +121,12 @@ def run_all(args) -> None:
     for i, (task, method, seed) in enumerate(jobs):
         path = run_dir(out, task, method, seed)
         status = _status(path, args.frames)
+        if status != "done" and recorded(args, task, method, seed) is not None:
+            status = f"done (recorded in {args.results})"
         print(f"[{i + 1}/{len(jobs)}] {task} {method} seed {seed}: {status}", flush=True)
-        if status == "done":
+        if status.startswith("done"):
+            if args.results and status == "done" and recorded(args, task, method, seed) is None:
+                record(args, task, method, seed)  # finished under --out before --results was given
             continue
         cmd = [sys.executable, str(ROOT / "recipes" / "mbpo_metaworld.py"), f"preset={args.preset}", f"task={task}",
                *METHODS[method], f"seed={seed}", f"total_frames={args.frames}", f"out={path}",
@@ -74,6 +138,8 @@ def run_all(args) -> None:
         print(f"    exit {rc} after {time.perf_counter() - start:.0f} s", flush=True)
         if rc != 0 and not args.keep_going:
             raise SystemExit(f"run {path} failed (exit {rc}); rerun to resume it, or --keep-going")
+        if rc == 0 and args.results:
+            record(args, task, method, seed)
 
 
 def _at(history: list[dict], frames: int) -> float | None:
@@ -91,8 +157,8 @@ def report(args) -> dict:
         for method in args.methods:
             histories = {}
             for seed in args.seeds:
-                path = run_dir(out, task, method, seed) / "metrics.json"
-                if path.is_file():
+                path = _metrics_path(args, task, method, seed)
+                if path is not None:
                     histories[seed] = json.loads(path.read_text())["history"]
             if not histories:
                 continue
@@ -239,6 +305,8 @@ def main(argv=None):
     p.add_argument("--set", nargs="*", default=[], help="more key=value options of every run")
     p.add_argument("--threads", type=int, default=2, help="torch threads per run")
     p.add_argument("--out", default="outputs/bench_mbpo")
+    p.add_argument("--results", default=None, help="a record of finished runs' metrics.json (e.g. benchmarks/results/mbpo): "
+                   "runs recorded there are done, runs finished here are copied there")
     p.add_argument("--report", action="store_true", help="only the table and curves of what has run")
     p.add_argument("--throughput", action="store_true", help="only the collector throughput")
     p.add_argument("--workers", nargs="+", type=int, default=[1, 2, 4])

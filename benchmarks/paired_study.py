@@ -41,6 +41,12 @@ has not trained but another study under the same ``--out`` (so with the same tok
 has, with equal recorded options, is linked in from there instead of trained again. Writes
 ``<out>/<study>.json`` (rows with their full options), ``<out>/<study>.md`` and
 ``<out>/<study>.png`` (the paired differences with their intervals).
+
+``--results DIR`` keeps a record of the finished runs outside ``--out``: each run's
+``metrics.json`` is copied to ``DIR/<study>/seed<k>/<run>/`` when it finishes, and a run
+recorded there with equal options is done (not trained again; the tables read it), so that a
+study can be spread over machines whose outputs are lost. A recorded run of other options
+stops the study, naming them. The repository's record is ``benchmarks/results/paired``.
 """
 
 from __future__ import annotations
@@ -58,7 +64,7 @@ from pathlib import Path
 import torch
 
 from coco_rl.evaluation.stats import format_difference, paired_difference
-from coco_rl.io import differing_options, label_slug
+from coco_rl.io import differing_options, label_slug, read_json, write_json
 from coco_rl.models import TokenizerConfig, WorldModelConfig
 from coco_rl.training import TrainConfig
 from coco_rl.training.trainer import train_tokenizer_only
@@ -240,18 +246,37 @@ def same_run_elsewhere(args, seed: int, want: dict) -> Path | None:
     return None
 
 
+def _finished(metrics: Path, label: str, seed: int, want: dict, where: str) -> dict:
+    """A finished run's ``metrics.json``, checked to have been trained with ``want``."""
+    done = read_json(metrics, error=SystemExit, what=f"run {label!r} seed {seed}")
+    diff = differing(done["meta"]["config"], want)
+    if diff:
+        detail = ", ".join(f"{k}={old!r} (now {new!r})" for k, (old, new) in diff.items())
+        raise SystemExit(f"{metrics}: run {label!r} seed {seed} was trained with other options: {detail}; "
+                         f"delete it or pick another {where}")
+    return done
+
+
+def recorded_metrics(args, label: str, seed: int) -> Path | None:
+    """Where ``--results`` records run ``label`` of ``seed`` (``None`` without ``--results``)."""
+    if not args.results:
+        return None
+    return Path(args.results) / args.study / f"seed{seed}" / label_slug(label) / "metrics.json"
+
+
 def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) -> dict:
     out = Path(args.out) / args.study / f"seed{seed}" / label_slug(label)
     metrics = out / "metrics.json"
     want = {**options, "seed": seed}
+    record = recorded_metrics(args, label, seed)
     if metrics.exists():
-        done = json.loads(metrics.read_text())
-        diff = differing(done["meta"]["config"], want)
-        if diff:
-            detail = ", ".join(f"{k}={old!r} (now {new!r})" for k, (old, new) in diff.items())
-            raise SystemExit(f"{metrics}: run {label!r} seed {seed} was trained with other options: {detail}; "
-                             "delete it or pick another --out")
+        done = _finished(metrics, label, seed, want, "--out")
+        if record is not None and not record.exists():
+            write_json(record, done, indent=1)
         return done
+    if record is not None and record.exists():
+        print(f"recorded {label!r} seed {seed}: {record}", flush=True)
+        return _finished(record, label, seed, want, "--results")
     twin = None if out.exists() else same_run_elsewhere(args, seed, want)  # an unfinished run resumes
     if twin is not None:
         # another study of this --out (the same tokenizer) trained these very options: link
@@ -271,7 +296,10 @@ def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) ->
     if res.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-3000:]}")
     print(f"done  {label!r} seed {seed}", flush=True)
-    return json.loads(metrics.read_text())
+    done = json.loads(metrics.read_text())
+    if record is not None:
+        write_json(record, done, indent=1)  # complete, then renamed
+    return done
 
 
 def train_shared_tokenizer(args, seed: int, options: dict, tokenizer: Path) -> None:
@@ -381,6 +409,8 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", default="outputs/paired_study")
     parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--results", default=None, help="a record of finished runs' metrics.json (e.g. "
+                        "benchmarks/results/paired): runs recorded there are done, runs finished here are copied there")
     parser.add_argument("--report", action="store_true", help="tables from the finished runs only")
     parser.add_argument("--runs", nargs="+", default=None, metavar="LABEL", help="only these runs of the study (the control always)")
     args = parser.parse_args()
@@ -397,8 +427,11 @@ def main() -> None:
     if args.report:
         for label, seed, opts in todo:
             metrics = out / args.study / f"seed{seed}" / label_slug(label) / "metrics.json"
+            record = recorded_metrics(args, label, seed)
+            if not metrics.exists() and record is not None and record.exists():
+                metrics = record
             if metrics.exists():
-                rows.append(row(label, seed, json.loads(metrics.read_text())))
+                rows.append(row(label, seed, _finished(metrics, label, seed, {**opts, "seed": seed}, "--out")))
     else:
         if not (tokenizer / "config.json").exists():
             train_shared_tokenizer(args, todo[0][1], todo[0][2], tokenizer)

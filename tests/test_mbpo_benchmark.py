@@ -48,3 +48,51 @@ def test_update_cost_benchmark_runs_and_names_its_settings(capsys):
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
     rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in lines[1:]}
     assert rows == {"0 (= horizon 10)": "11", "2": "3"}  # clip frames: context 1 + clip transitions
+
+
+def _config(*extra: str) -> dict:
+    from coco_rl.rl.config import parse_overrides
+
+    return parse_overrides(["preset=debug", f"task={TASK}", "algo=drqv2", "seed=0", "total_frames=20000",
+                            *extra]).to_dict()
+
+
+def _cell(root: Path, config: dict, frames: int = 20_000) -> Path:
+    path = bench.run_dir(root, TASK, "drqv2", 0) / "metrics.json"
+    path.parent.mkdir(parents=True)
+    history = [{"frames": 10_000, "success_rate": 0.25}, {"frames": frames, "success_rate": 0.75}]
+    path.write_text(json.dumps({"frames": frames, "history": history, "config": config}))
+    return path
+
+
+ARGS = ["--tasks", TASK, "--methods", "drqv2", "--seeds", "0", "--preset", "debug", "--frames", "20000",
+        "--at", "20000", "--quiet"]
+
+
+def test_results_record_makes_a_run_done_and_feeds_the_report(tmp_path, monkeypatch):
+    """A run recorded under --results is not run again and the report reads it; a run that
+    finishes under --out is copied into --results."""
+    out, results = tmp_path / "out", tmp_path / "results"
+    _cell(results, _config())
+    monkeypatch.setattr(bench.subprocess, "run", lambda *a, **k: pytest.fail("a recorded run was started"))
+    summary = bench.main([*ARGS, "--out", str(out), "--results", str(results)])
+    assert summary["table"][0]["mean"] == 0.75
+
+    def finish(cmd, env):  # the recipe, as far as the benchmark sees it: a metrics.json under out=
+        folder = Path(next(c for c in cmd if c.startswith("out=")).removeprefix("out="))
+        _cell(folder.parents[2], _config("seed=1"))
+        return bench.subprocess.CompletedProcess(cmd, 0)
+
+    (results / TASK / "drqv2" / "seed0" / "metrics.json").unlink()
+    monkeypatch.setattr(bench.subprocess, "run", finish)
+    bench.main([*ARGS, "--out", str(out), "--results", str(results)])
+    copied = json.loads((results / TASK / "drqv2" / "seed0" / "metrics.json").read_text())
+    assert copied["history"][-1]["success_rate"] == 0.75 and copied["config"]["seed"] == 1
+
+
+def test_results_record_of_other_options_stops_naming_them(tmp_path, monkeypatch):
+    results = tmp_path / "results"
+    _cell(results, _config("demos=5"))
+    monkeypatch.setattr(bench.subprocess, "run", lambda *a, **k: pytest.fail("a run was started"))
+    with pytest.raises(SystemExit, match=r"other options \(demos=5 there, 0 here\)"):
+        bench.main([*ARGS, "--out", str(tmp_path / "out"), "--results", str(results)])

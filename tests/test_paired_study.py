@@ -16,7 +16,7 @@ spec.loader.exec_module(study)
 
 def args(**kw):
     base = dict(study="equal_compute", steps=0, ratio=1.5, final_eval_states=0, threads=1, jobs=1,
-                out="unused", data_dir="data", report=False)
+                out="unused", data_dir="data", report=False, results=None)
     return argparse.Namespace(**{**base, **kw})
 
 
@@ -81,6 +81,26 @@ def test_a_run_of_another_study_under_the_same_out_is_linked_in(tmp_path):
     # a link is never the source of another link (the real folder is)
     b = args(out=str(tmp_path), study="metaworld_local50_ctx2k2_nomirror")
     assert study.same_run_elsewhere(b, 1, {**opts, "seed": 1}) == twin
+
+
+def test_results_record_is_a_finished_run_and_gets_each_finished_run(tmp_path, monkeypatch):
+    """--results: a run recorded there is not trained again (and a record of other options is
+    refused); a run finished under --out is copied there."""
+    monkeypatch.setattr(study.subprocess, "run", lambda *a, **k: pytest.fail("a recorded run was trained"))
+    a = args(out=str(tmp_path / "out"), results=str(tmp_path / "results"))
+    opts = study.run_options(a, {})
+    record = tmp_path / "results" / "equal_compute" / "seed2" / "coco" / "metrics.json"
+    record.parent.mkdir(parents=True)
+    record.write_text(json.dumps({"meta": {"config": {**opts, "seed": 2}}, "final": {"x": 1}}))
+    assert study.train(a, "coco", 2, opts, None)["final"] == {"x": 1}
+    with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\)"):
+        study.train(a, "coco", 2, {**opts, "lr": 0.5}, None)
+    done = tmp_path / "out" / "equal_compute" / "seed0" / "coco"
+    done.mkdir(parents=True)
+    (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**opts, "seed": 0}}, "final": {"x": 5}}))
+    study.train(a, "coco", 0, opts, None)
+    copied = tmp_path / "results" / "equal_compute" / "seed0" / "coco" / "metrics.json"
+    assert json.loads(copied.read_text())["final"] == {"x": 5}
 
 
 @pytest.mark.parametrize("name", list(study.STUDIES))

@@ -191,6 +191,29 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def config_differences(saved: dict, cfg: RLConfig) -> str:
+    """The options that make a run recorded with config ``saved`` (its ``metrics.json`` or
+    state's ``"config"``) another run than ``cfg``'s, as ``"key=old there, new here"`` pairs
+    joined by commas; ``""`` when it is the same run. Options that only say where or how long
+    a run goes (``out``, ``total_frames``, ``workers``, ...) and options the run's algorithm
+    never reads do not count; an option added since ``saved`` was written ran at its default.
+
+    Examples:
+        >>> from coco_rl.rl.config import parse_overrides
+        >>> a = parse_overrides(["preset=debug", "algo=drqv2"])
+        >>> config_differences(a.to_dict(), parse_overrides(["preset=debug", "algo=drqv2", "out=elsewhere"]))
+        ''
+        >>> config_differences(a.to_dict(), parse_overrides(["preset=debug", "algo=drqv2", "seed=3"]))
+        'seed=0 there, 3 here'
+    """
+    saved, now = _flat(saved), _flat(cfg.to_dict())
+    saved = {**{k: v for k, v in _flat(type(cfg)().to_dict()).items() if k not in saved}, **saved}
+    unused = _unused_options(now)
+    diff = sorted(k for k in set(saved) | set(now)
+                  if k not in _RESUMABLE and k not in unused and saved.get(k) != now.get(k))
+    return ", ".join(f"{k}={saved.get(k)!r} there, {now.get(k)!r} here" for k in diff)
+
+
 def export_world_model(run_dir: str | Path, path: str | Path | None = None, *, device=None) -> Path:
     """Write the world model of an MBPO run's latest saved state (``<run_dir>/state``, also
     of a run still going or interrupted) as a checkpoint folder, ``<run_dir>/world_model``
@@ -307,15 +330,9 @@ class _Run:
     def load(self) -> None:
         path = self.state_path
         state = read_json(path / "state.json", what="RL train state")
-        saved, now = _flat(state["config"]), _flat(self.cfg.to_dict())
-        # an option added since the state was written ran at its default there
-        saved = {**{k: v for k, v in _flat(type(self.cfg)().to_dict()).items() if k not in saved}, **saved}
-        unused = _unused_options(now)
-        diff = sorted(k for k in set(saved) | set(now)
-                      if k not in _RESUMABLE and k not in unused and saved.get(k) != now.get(k))
+        diff = config_differences(state["config"], self.cfg)
         if diff:
-            there = ", ".join(f"{k}={saved.get(k)!r} there, {now.get(k)!r} here" for k in diff)
-            raise ValueError(f"{path} was written by another configuration ({there}); "
+            raise ValueError(f"{path} was written by another configuration ({diff}); "
                              "resume=false with another out=, or the same options")
         tensors = load_tensors(path / "agent.safetensors", self.device)
         self.agent.load_state_dict({k: v for k, v in tensors.items() if not k.startswith(("rng.", "augment."))})
