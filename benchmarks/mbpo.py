@@ -121,12 +121,13 @@ def run_all(args) -> None:
     for i, (task, method, seed) in enumerate(jobs):
         path = run_dir(out, task, method, seed)
         status = _status(path, args.frames)
-        if status != "done" and recorded(args, task, method, seed) is not None:
+        kept = recorded(args, task, method, seed)  # also stops on a record of other options
+        if status == "done" and args.results and kept is None:
+            record(args, task, method, seed)  # finished under --out before --results was given
+        elif status != "done" and kept is not None:
             status = f"done (recorded in {args.results})"
         print(f"[{i + 1}/{len(jobs)}] {task} {method} seed {seed}: {status}", flush=True)
         if status.startswith("done"):
-            if args.results and status == "done" and recorded(args, task, method, seed) is None:
-                record(args, task, method, seed)  # finished under --out before --results was given
             continue
         cmd = [sys.executable, str(ROOT / "recipes" / "mbpo_metaworld.py"), f"preset={args.preset}", f"task={task}",
                *METHODS[method], f"seed={seed}", f"total_frames={args.frames}", f"out={path}",

@@ -257,26 +257,40 @@ def _finished(metrics: Path, label: str, seed: int, want: dict, where: str) -> d
     return done
 
 
+def run_folder(root: str | Path, study: str, label: str, seed: int) -> Path:
+    """``<root>/<study>/seed<k>/<run>``: a run's folder under ``--out``, or its record under ``--results``."""
+    return Path(root) / study / f"seed{seed}" / label_slug(label)
+
+
 def recorded_metrics(args, label: str, seed: int) -> Path | None:
     """Where ``--results`` records run ``label`` of ``seed`` (``None`` without ``--results``)."""
-    if not args.results:
-        return None
-    return Path(args.results) / args.study / f"seed{seed}" / label_slug(label) / "metrics.json"
+    return run_folder(args.results, args.study, label, seed) / "metrics.json" if args.results else None
+
+
+def finished_run(args, label: str, seed: int, want: dict) -> dict | None:
+    """The run's ``metrics.json`` under ``--out``, else its record under ``--results``
+    (each checked against ``want``), else ``None``."""
+    metrics = run_folder(args.out, args.study, label, seed) / "metrics.json"
+    if metrics.exists():
+        return _finished(metrics, label, seed, want, "--out")
+    record = recorded_metrics(args, label, seed)
+    if record is not None and record.exists():
+        return _finished(record, label, seed, want, "--results")
+    return None
 
 
 def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) -> dict:
-    out = Path(args.out) / args.study / f"seed{seed}" / label_slug(label)
+    out = run_folder(args.out, args.study, label, seed)
     metrics = out / "metrics.json"
     want = {**options, "seed": seed}
     record = recorded_metrics(args, label, seed)
-    if metrics.exists():
-        done = _finished(metrics, label, seed, want, "--out")
-        if record is not None and not record.exists():
+    done = finished_run(args, label, seed, want)
+    if done is not None:
+        if not metrics.exists():
+            print(f"recorded {label!r} seed {seed}: {record}", flush=True)
+        elif record is not None and not record.exists():
             write_json(record, done, indent=1)
         return done
-    if record is not None and record.exists():
-        print(f"recorded {label!r} seed {seed}: {record}", flush=True)
-        return _finished(record, label, seed, want, "--results")
     twin = None if out.exists() else same_run_elsewhere(args, seed, want)  # an unfinished run resumes
     if twin is not None:
         # another study of this --out (the same tokenizer) trained these very options: link
@@ -426,12 +440,9 @@ def main() -> None:
     rows = []
     if args.report:
         for label, seed, opts in todo:
-            metrics = out / args.study / f"seed{seed}" / label_slug(label) / "metrics.json"
-            record = recorded_metrics(args, label, seed)
-            if not metrics.exists() and record is not None and record.exists():
-                metrics = record
-            if metrics.exists():
-                rows.append(row(label, seed, _finished(metrics, label, seed, {**opts, "seed": seed}, "--out")))
+            done = finished_run(args, label, seed, {**opts, "seed": seed})
+            if done is not None:
+                rows.append(row(label, seed, done))
     else:
         if not (tokenizer / "config.json").exists():
             train_shared_tokenizer(args, todo[0][1], todo[0][2], tokenizer)
