@@ -30,7 +30,9 @@ state) and ``state/`` (the resumable state: agent, optimisers, world model, both
 storages, counters; safetensors, JSON and memmaps, never a pickle; written atomically).
 A resumed run continues from the saved state with freshly reset environments: it matches
 the uninterrupted run in every saved quantity but not bit for bit (the envs' simulator
-states and the collector's random draws are not saved).
+states and the collector's random draws are not saved). A fresh run is bit for bit the
+same for one seed, options and torch thread count (not with the Ray backend, whose workers'
+generators the collector does not seed).
 """
 
 from __future__ import annotations
@@ -367,19 +369,25 @@ class _Run:
         kwargs = dict(frames_per_batch=fpb, total_frames=remaining, init_random_frames=random_steps or None,
                       policy_device=self.device, env_device="cpu", storing_device="cpu")
         local = dict(auto_register_policy_transforms=False)  # the policy is stateless: no InitTracker
-        env_fn = metaworld_env_fn(cfg.task, **self.env_kwargs)
+        # Each worker's env is seeded when it is built: a Collector resets its env on
+        # construction, and the single-process one does not reset again after set_seed, so
+        # that first episode's object and goal positions came from an unseeded draw and two
+        # runs of one seed differed (docs/rl.md, "Reproducible runs").
+        seed = _seed(cfg.seed, 1, self.resumes * 1_000)
+        env_fns = [metaworld_env_fn(cfg.task, seed=seed + i, **self.env_kwargs) for i in range(cfg.workers)]
         if cfg.workers == 1 and cfg.backend == "process":
-            collector = Collector(env_fn, self.agent.policy, **kwargs, **local)
-        elif cfg.backend == "process":
+            return Collector(env_fns[0], self.agent.policy, **kwargs, **local)
+        if cfg.backend == "process":
             # workers copy the weights when update_policy_weights_() says so, never mid-step
             schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
-            collector = Collector(env_fn, self.agent.policy, num_collectors=cfg.workers, sync=True,
+            collector = Collector(env_fns, self.agent.policy, num_collectors=cfg.workers, sync=True,
                                   weight_sync_schemes=schemes, **kwargs, **local)
-        else:
-            collector = Collector(env_fn, self.agent.policy, num_collectors=cfg.workers, backend="ray", sync=True,
-                                  backend_options={**ray_options(cfg), "collector_kwargs": local}, **kwargs)
-        collector.set_seed(_seed(cfg.seed, 1, self.resumes * 1_000))
-        return collector
+            # also seeds each worker's torch and numpy generators (its seed-phase random
+            # actions), then resets the envs
+            collector.set_seed(seed)
+            return collector
+        return Collector(env_fns, self.agent.policy, num_collectors=cfg.workers, backend="ray", sync=True,
+                         backend_options={**ray_options(cfg), "collector_kwargs": local}, **kwargs)
 
     def world_model_step(self, before: int, after: int) -> None:
         cfg, m = self.cfg.mbpo, self.learner
