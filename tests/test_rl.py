@@ -304,7 +304,8 @@ def test_recipe_debug_end_to_end(tmp_path, algo):
         assert main(args + ["total_frames=80", "resume=true", "lambda_mir=0.3"])["frames"] == 80
 
 
-def test_one_seed_gives_one_run(tmp_path):
+@pytest.mark.parametrize("algo", ["drqv2", "mbpo"])
+def test_one_seed_gives_one_run(tmp_path, algo):
     # Two runs of one seed must write the same transitions and weights: the collector's
     # first episode once started from an unseeded reset, so its object and goal positions
     # (and, through them, every later update) differed from run to run.
@@ -315,16 +316,21 @@ def test_one_seed_gives_one_run(tmp_path):
 
     def once(name):
         out = tmp_path / name
-        run(parse_overrides(["preset=debug", "algo=drqv2", "task=reach", "total_frames=40", "progress=false",
+        run(parse_overrides(["preset=debug", f"algo={algo}", "task=reach", "total_frames=40", "progress=false",
                              f"out={out}"]))
-        return TensorDict.load_memmap(out / "state" / "real" / "data"), load_file(out / "state" / "agent.safetensors")
+        weights = {f.name: load_file(f) for f in sorted((out / "state").glob("*.safetensors"))}
+        return TensorDict.load_memmap(out / "state" / "real" / "data"), weights
 
     (data_a, weights_a), (data_b, weights_b) = once("a"), once("b")
     assert data_a.batch_size == data_b.batch_size and data_a.batch_size[0] > 10  # the collector's episodes too
     for key in (("state",), ("pixels",), ("action",), ("next", "reward")):
         assert torch.equal(data_a[key], data_b[key]), key
+    # the agent's (and MBPO's world model's) weights
+    assert "agent.safetensors" in weights_a and (algo == "drqv2" or "world_model.safetensors" in weights_a)
     assert weights_a.keys() == weights_b.keys()
-    assert all(torch.equal(weights_a[k], weights_b[k]) for k in weights_a)
+    for name in weights_a:
+        assert weights_a[name].keys() == weights_b[name].keys(), name
+        assert all(torch.equal(weights_a[name][k], weights_b[name][k]) for k in weights_a[name]), name
 
 
 def test_a_resumed_run_ignores_only_the_options_it_never_reads():
