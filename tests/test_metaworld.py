@@ -198,6 +198,34 @@ def test_expert_explore_mixes_uniform_actions():
         MetaWorldExpertPolicy(TASK, explore=1.5)
 
 
+def test_expert_explore_hold_and_scale():
+    s = np.zeros(39)
+    pol = MetaWorldExpertPolicy(TASK, noise=0.0, seed=3, explore=1.0, explore_hold=3, explore_scale=0.5)
+    acts = np.stack([pol.act(s) for _ in range(9)])
+    # the same stream drawn by hand: one acceptance draw, then the uniform action, kept 3 steps
+    rng = np.random.default_rng(3)
+    want = []
+    for _ in range(3):
+        rng.random()
+        e = rng.uniform(-1.0, 1.0, size=4).astype(np.float32)
+        e[:3] *= np.float32(0.5)
+        want += [e] * 3
+    np.testing.assert_array_equal(acts, np.stack(want))
+    # reseeding drops a held action: the stream starts again from its first draw
+    pol.reseed(3)
+    pol.act(s)
+    pol.reseed(3)
+    np.testing.assert_array_equal(pol.act(s), want[0])
+    # hold=1, scale=1 is the plain exploration stream
+    a = MetaWorldExpertPolicy(TASK, noise=0.2, seed=5, explore=0.5)
+    b = MetaWorldExpertPolicy(TASK, noise=0.2, seed=5, explore=0.5, explore_hold=1, explore_scale=1.0)
+    assert all(np.array_equal(a.act(s), b.act(s)) for _ in range(20))
+    with pytest.raises(ValueError, match="explore_hold"):
+        MetaWorldExpertPolicy(TASK, explore=0.5, explore_hold=0)
+    with pytest.raises(ValueError, match="explore_scale"):
+        MetaWorldExpertPolicy(TASK, explore=0.5, explore_scale=0.0)
+
+
 def test_episode_seeds_disjoint():
     train = {episode_seed(0, k, "train", i) for k in range(6) for i in range(100)}
     test = {episode_seed(0, k, "test", i) for k in range(6) for i in range(100)}
@@ -234,6 +262,22 @@ def test_tiny_collection(tmp_path):
     assert torch.equal(again.data["pixels"], d["pixels"]) and torch.equal(again.data["action"], d["action"])
     with pytest.raises(FileExistsError):
         collect_metaworld(tmp_path / "mw", **kw)
+
+
+def test_collection_cli_holds_exploratory_actions(tmp_path):
+    from coco_rl.data.metaworld import main
+
+    root = main(["--root", str(tmp_path / "held"), "--tasks", TASK, "--episodes", "1", "--test-episodes", "0",
+                 "--max-steps", "6", "--image-size", "16", "--explore", "1", "--explore-hold", "2",
+                 "--explore-scale", "0.5", "--quiet"])
+    ds = TrajectoryDataset(root, "train")
+    a = ds.data["action"]
+    assert torch.equal(a[0::2], a[1::2]) and not torch.equal(a[0], a[2])  # pairs of one draw each
+    assert a[:, :3].abs().max() <= 0.5
+    info = ds.metadata["info"]
+    assert info["explore_hold"] == 2 and info["explore_scale"] == 0.5
+    with pytest.raises(ValueError, match="explore_hold"):
+        collect_metaworld(tmp_path / "bad", tasks=[TASK], explore=0.5, explore_hold=0, progress=False)
 
 
 def test_paper_tasks_have_experts():

@@ -129,6 +129,8 @@ def collect_metaworld(
     overwrite: bool = False,
     action_repeat: int = 1,
     explore: float = 0.0,
+    explore_hold: int = 1,
+    explore_scale: float = 1.0,
 ) -> Path:
     """Collect noisy-expert MetaWorld episodes into a trajectory dataset at ``root``.
 
@@ -146,6 +148,8 @@ def collect_metaworld(
         explore: probability per step of a uniform random action in place of the noisy
             expert's (:class:`~coco_rl.envs.metaworld.MetaWorldExpertPolicy`); 0 keeps the
             expert-only data, whose actions are nearly a function of the state.
+        explore_hold, explore_scale: steps each exploratory action is kept, and the factor on
+            its ``dx, dy, dz`` (the policy's, as ``explore``).
         camera: MetaWorld camera (frames upright, see :class:`~coco_rl.envs.metaworld.MetaWorldPixelEnv`).
         progress: tqdm progress bar and a summary line at the end.
         overwrite: replace an existing dataset.
@@ -169,6 +173,10 @@ def collect_metaworld(
         raise ValueError(f"noise must be >= 0, got {noise}")
     if not 0.0 <= explore <= 1.0:
         raise ValueError(f"explore is a probability in [0, 1], got {explore}")
+    if int(explore_hold) != explore_hold or explore_hold < 1:
+        raise ValueError(f"explore_hold is a whole number of steps >= 1, got {explore_hold}")
+    if not 0.0 < explore_scale <= 1.0:
+        raise ValueError(f"explore_scale must lie in (0, 1], got {explore_scale}")
     root = Path(root)
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
@@ -184,7 +192,8 @@ def collect_metaworld(
     for k, task in enumerate(tasks):
         env = MetaWorldPixelEnv(task, image_size=image_size, max_steps=max_steps, camera=camera,
                                 action_repeat=action_repeat)
-        policy = MetaWorldExpertPolicy(task, noise=noise, explore=explore)
+        policy = MetaWorldExpertPolicy(task, noise=noise, explore=explore, explore_hold=explore_hold,
+                                       explore_scale=explore_scale)
         policies[env.task] = type(policy.expert).__name__
         try:
             for split in splits:
@@ -212,6 +221,8 @@ def collect_metaworld(
         "episodes_per_task": counts,
         "noise": noise,
         "explore": explore,
+        "explore_hold": explore_hold,
+        "explore_scale": explore_scale,
         "seed": seed,
         "image_size": image_size,
         "max_steps": max_steps,
@@ -221,7 +232,8 @@ def collect_metaworld(
         "render": {"shadows": False, "multisample": 0, "reflections": False,
                    "mujoco_gl": os.environ.get("MUJOCO_GL", "")},
         "policy": ("MetaWorld scripted expert, clip(clip(expert, -1, 1) + N(0, noise^2), -1, 1); "
-                   "with probability explore per step U([-1, 1]^4) instead"),
+                   "with probability explore per step U([-1, 1]^4) instead (dx, dy, dz times explore_scale), "
+                   "kept for explore_hold steps"),
         "expert_classes": policies,
         "action_layout": ["dx", "dy", "dz", "gripper"],
         "state_observation": "MetaWorld 39-d, goal observable (MT1 setting)",
@@ -259,6 +271,9 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--action-repeat", type=int, default=1, help="simulator steps per recorded step")
     parser.add_argument("--explore", type=float, default=0.0,
                         help="probability per step of a uniform random action instead of the expert's")
+    parser.add_argument("--explore-hold", type=int, default=1, help="steps each exploratory action is kept")
+    parser.add_argument("--explore-scale", type=float, default=1.0,
+                        help="factor on the exploratory action's dx, dy, dz, in (0, 1]")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -266,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         args.root, args.tasks, args.episodes, args.test_episodes, args.noise, args.seed,
         image_size=args.image_size, max_steps=args.max_steps, camera=args.camera,
         overwrite=args.overwrite, progress=not args.quiet, action_repeat=args.action_repeat,
-        explore=args.explore,
+        explore=args.explore, explore_hold=args.explore_hold, explore_scale=args.explore_scale,
     )
 
 

@@ -465,13 +465,18 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
     each step independently takes instead, with that probability, an action drawn uniformly
     from [-1, 1]^4: an expert-only collection makes the action nearly a function of the
     state (the bias of the paper), and these steps break that link while the expert's
-    steps still carry the episode through the task.
+    steps still carry the episode through the task. ``explore_hold`` keeps each exploratory
+    action for that many steps (temporally correlated exploration, as the hand follows its
+    target with a lag), and ``explore_scale`` shrinks its ``dx, dy, dz`` (the gripper keeps
+    its full range).
 
     Args:
         task: MetaWorld task name (with or without ``-v3``).
         noise: std of the Gaussian action noise (0: the deterministic expert).
         seed: seed of the noise generator (``reseed`` sets it again, e.g. per episode).
         explore: probability per step of a uniform random action instead of the expert's.
+        explore_hold: steps each exploratory action is kept (1: a new draw every step).
+        explore_scale: factor on the exploratory ``dx, dy, dz`` (in (0, 1]).
 
     Examples:
         >>> import pytest; _ = pytest.importorskip("metaworld")
@@ -484,7 +489,7 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
     """
 
     def __init__(self, task: str, noise: float = 0.0, seed: int | Sequence[int] | None = None,
-                 explore: float = 0.0):
+                 explore: float = 0.0, explore_hold: int = 1, explore_scale: float = 1.0):
         super().__init__()
         _, _, policies = _import_metaworld()
         name = _env_name(task)
@@ -494,17 +499,24 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
             raise ValueError(f"noise must be >= 0, got {noise}")
         if not 0.0 <= explore <= 1.0:
             raise ValueError(f"explore is a probability in [0, 1], got {explore}")
+        if int(explore_hold) != explore_hold or explore_hold < 1:
+            raise ValueError(f"explore_hold is a whole number of steps >= 1, got {explore_hold}")
+        if not 0.0 < explore_scale <= 1.0:
+            raise ValueError(f"explore_scale must lie in (0, 1], got {explore_scale}")
         self.task = name[: -len("-v3")]
         self.expert = policies.ENV_POLICY_MAP[name]()
         self.noise = float(noise)
         self.explore = float(explore)
+        self.explore_hold = int(explore_hold)
+        self.explore_scale = float(explore_scale)
         self.in_keys = ["state"]
         self.out_keys = ["action"]
         self.reseed(seed)
 
     def reseed(self, seed: int | Sequence[int] | None) -> None:
-        """Restart the noise generator from ``seed``."""
+        """Restart the noise generator from ``seed`` (and drop a held exploratory action)."""
         self.rng = np.random.default_rng(seed)
+        self._held, self._hold_left = None, 0
 
     def act(self, state: np.ndarray) -> np.ndarray:
         """The action ``[4]`` float32 for one MetaWorld observation ``[39]``."""
@@ -512,9 +524,15 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
             warnings.simplefilter("ignore")
             a = np.asarray(self.expert.get_action(np.asarray(state, dtype=np.float64)), dtype=np.float64)
         a = np.clip(a, -1.0, 1.0)
+        if self._hold_left > 0:
+            self._hold_left -= 1
+            return self._held.copy()
         # no draw at explore=0: expert-only collections keep the noise stream they always had
         if self.explore > 0 and self.rng.random() < self.explore:
-            return self.rng.uniform(-1.0, 1.0, size=a.shape).astype(np.float32)
+            e = self.rng.uniform(-1.0, 1.0, size=a.shape).astype(np.float32)
+            e[:3] *= np.float32(self.explore_scale)
+            self._held, self._hold_left = e, self.explore_hold - 1
+            return e.copy()
         if self.noise > 0:
             a = np.clip(a + self.rng.normal(0.0, self.noise, size=a.shape), -1.0, 1.0)
         return a.astype(np.float32)
