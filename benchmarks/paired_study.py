@@ -24,6 +24,7 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nozero --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nomirror --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_zero --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
+    python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_zero_dec --steps 7000 --seeds 0 1 2 --out outputs/paired_metaworld_dec
 
 Every run is ``recipes/train_worldmodel.py`` with the main job's defaults (the ``cpu``
 preset) plus the run's options, in its own process with ``--threads`` torch threads,
@@ -206,6 +207,11 @@ STUDIES = {
     # only, the MBPO recipe's default): its runs are linked from the nomirror study when present
     "metaworld_local50_ctx2k2_zero": ("baseline", {"baseline": _CTX2K2["baseline"],
                                                    "coco, no mirror term": {**_LAG, "lambda_mir": 0.0}}),
+    # the same with the tokenizer's decoder refined on its frozen codes after the tokenizer phase
+    # (coco_rl.training.decoder): the same codes, sharper frames, so a higher delta-form ceiling
+    "metaworld_local50_ctx2k2_zero_dec": ("baseline", {
+        "baseline": {**_CTX2K2["baseline"], "decoder_steps": 2000},
+        "coco, no mirror term": {**_LAG, "lambda_mir": 0.0, "decoder_steps": 2000}}),
 }
 LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
 

@@ -215,7 +215,8 @@ def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
                                                      "test": _square_trajectories(2, 10, 1)}, source="metaworld",
                              algebra="metaworld")
     res = run(parse_overrides(["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false",
-                               "loss=coco", "eval_horizon=3", "steps=4", "eval_every=2"]))
+                               "loss=coco", "eval_horizon=3", "steps=4", "eval_every=2", "decoder_steps=3"]))
+    assert res["meta"]["decoder_steps"] == 3 and res["meta"]["decoder_seconds"] > 0  # the refinement ran
     final = res["final"]
     for key in ("ARC_ref", "ARC_inv", "DE", "DE_mse", "PSNR", "SSIM"):
         assert key in final and final[key] == final[key], key  # present and not NaN

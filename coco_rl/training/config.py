@@ -60,6 +60,10 @@ class TrainConfig:
     """World-model optimisation steps."""
     tokenizer_steps: int = 800
     """Tokenizer optimisation steps (skipped when ``out`` already holds a trained tokenizer)."""
+    decoder_steps: int = 0
+    """Steps refining the decoder on the frozen encoder's codes after the tokenizer phase (``coco_rl.training.decoder``; only when this run trains its tokenizer): sharper frames, the same codes."""
+    decoder_lr: float = 1e-3
+    """Peak learning rate of the decoder refinement."""
     tokenizer: str = ""
     """Path of a trained tokenizer checkpoint to reuse instead of training one."""
     tokenizer_grid: int = 0

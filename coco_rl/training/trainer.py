@@ -45,6 +45,7 @@ from ..io import atomic_directory, read_json, write_json
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
+from .decoder import refine_decoder
 from ..evaluation import branch, delta, save_curves, spread_indices
 from .optim import decay_param_groups
 from .state import load_optimizer, load_tensors, save_optimizer, save_tensors
@@ -246,6 +247,11 @@ def fit_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, ddp: Dis
         meta["tokenizer"] = "reused"
     else:
         meta.update(train_tokenizer(cfg, model, data.train, ddp, logger))
+        if cfg.decoder_steps:
+            meta.update(refine_decoder(model.tokenizer, tokenizer_frames(data.train.data), cfg.decoder_steps,
+                                       lr=cfg.decoder_lr, batch=cfg.tokenizer_batch, warmup=cfg.warmup,
+                                       seed=cfg.seed * 1000 + 7 + ddp.rank, device=ddp.device,
+                                       average_gradients=ddp.average_gradients, progress=cfg.progress and ddp.main))
         if ddp.main:
             save_checkpoint(model, tok_path, training={"phase": "tokenizer", **meta})
     ddp.barrier()
