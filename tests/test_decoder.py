@@ -68,7 +68,14 @@ def test_cli_refines_a_checkpoint_and_hands_its_decoder_on(tmp_path):
     from coco_rl.data.trajectories import make_trajectory, write_trajectories
     from coco_rl.models import CoCoWorldModel, WorldModelConfig
     from coco_rl.models.checkpoint import load_checkpoint, save_checkpoint
-    from coco_rl.training.decoder import main
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "refine_decoder", Path(__file__).resolve().parents[1] / "recipes" / "refine_decoder.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    main = recipe.main
 
     frames = _blocks(12)
     root = write_trajectories(tmp_path / "d", {"train": [make_trajectory(frames, torch.zeros(11, 4))],
@@ -87,3 +94,5 @@ def test_cli_refines_a_checkpoint_and_hands_its_decoder_on(tmp_path):
     # a second model of the same tokenizer takes the refined decoder without training
     moved = main(["--checkpoint", str(tmp_path / "m"), "--decoder-from", str(refined), "--out", str(tmp_path / "t")])
     assert torch.equal(load_checkpoint(moved).tokenizer.refine[-1].weight, b.tokenizer.refine[-1].weight)
+    with pytest.raises(SystemExit, match="--data"):
+        main(["--checkpoint", str(tmp_path / "m"), "--out", str(tmp_path / "u")])

@@ -5,21 +5,16 @@ so the decoder's reconstruction error enters every pixel metric and caps delta-f
 change smaller than that error is lost in it). The encoder fixes the codes; training only the
 decoder (and its refining convolutions) leaves every code, so every transformer target and
 every trained transformer, as it was, and sharpens the frames. Hence it can follow the
-tokenizer phase (``TrainConfig.decoder_steps``) or be applied to a finished world model:
-
-    python -m coco_rl.training.decoder --checkpoint outputs/train_worldmodel/checkpoint \\
-        --data data/metaworld_explore50 --steps 3000 --out outputs/refined/checkpoint
-
-Studies whose models share one tokenizer refine it once and hand the decoder on
-(``--decoder-from``, checked to come from the same encoder), so that their models stay paired.
+tokenizer phase (``TrainConfig.decoder_steps``) or be applied to a finished world model
+(``recipes/refine_decoder.py``). Studies whose models share one tokenizer refine it once and
+hand the decoder on (:func:`transplant_decoder`, checked to come from the same encoder), so
+that their models stay paired.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
-from pathlib import Path
 from typing import Callable, Iterable
 
 import torch
@@ -114,51 +109,3 @@ def transplant_decoder(target: VideoTokenizer, source: VideoTokenizer) -> None:
                          "the codes of the encoder it was trained with")
     target.decoder.load_state_dict(source.decoder.state_dict())
     target.refine.load_state_dict(source.refine.state_dict())
-
-
-def main(argv=None) -> Path:
-    from ..data.trajectories import TrajectoryDataset
-    from ..evaluation.delta import tokenizer_ceiling
-    from ..models.checkpoint import load_checkpoint, save_checkpoint
-    from .trainer import tokenizer_frames
-
-    parser = argparse.ArgumentParser(prog="python -m coco_rl.training.decoder",
-                                     description="Refine a world-model checkpoint's decoder on its frozen codes.")
-    parser.add_argument("--checkpoint", required=True, help="world-model checkpoint folder")
-    parser.add_argument("--out", required=True, help="where the refined checkpoint is written")
-    parser.add_argument("--data", default=None, help="trajectory dataset whose train frames it trains on")
-    parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--decoder-from", default=None,
-                        help="take the decoder of this checkpoint (same encoder) instead of training one")
-    parser.add_argument("--threads", type=int, default=0)
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--quiet", action="store_true")
-    args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    model = load_checkpoint(args.checkpoint, device=args.device)
-    info: dict = {"from": args.checkpoint}
-    if args.decoder_from:
-        transplant_decoder(model.tokenizer, load_checkpoint(args.decoder_from, device=args.device).tokenizer)
-        info["decoder_from"] = args.decoder_from
-    else:
-        if args.data is None:
-            raise SystemExit("--data is needed to train the decoder (or pass --decoder-from)")
-        train = TrajectoryDataset(args.data, "train")
-        info.update(refine_decoder(model.tokenizer, tokenizer_frames(train.data), args.steps, lr=args.lr,
-                                   batch=args.batch, seed=args.seed, device=args.device, progress=not args.quiet))
-        info["data"] = args.data
-        test = TrajectoryDataset(args.data, "test")
-        if len(test.clips(4)):
-            info["ceiling"] = tokenizer_ceiling(model.tokenizer, test, horizon=4)
-            print(f"tokenizer on {args.data}/test: {info['ceiling']}")
-    out = save_checkpoint(model, args.out, training={"phase": "decoder refinement", **info})
-    print(f"refined checkpoint: {out}")
-    return out
-
-
-if __name__ == "__main__":
-    main()
