@@ -148,6 +148,8 @@ def test_bad_options():
         parse_overrides(["preset=huge"])
     with pytest.raises(ValueError, match="key=value"):
         parse_overrides(["steps"])
+    with pytest.raises(ValueError, match="decoder_steps"):
+        parse_overrides(["decoder_steps=-1"])
 
 
 def _free_port():

@@ -198,4 +198,6 @@ def parse_overrides(argv: Sequence[str]) -> TrainConfig:
     cfg = apply_overrides(preset_config(pairs, PRESETS), pairs, skip=("preset",))
     if cfg.loss not in ("baseline", "msc2", "asc2", "coco"):
         raise ValueError(f"loss={cfg.loss!r}: choose baseline, msc2, asc2 or coco")
+    if cfg.decoder_steps < 0:
+        raise ValueError(f"decoder_steps={cfg.decoder_steps}: a number of steps >= 0")
     return cfg
