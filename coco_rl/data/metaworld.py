@@ -157,7 +157,7 @@ def collect_metaworld(
     Returns:
         ``root`` as a ``Path``.
     """
-    from ..envs.metaworld import MetaWorldExpertPolicy, MetaWorldPixelEnv
+    from ..envs.metaworld import MetaWorldExpertPolicy, MetaWorldPixelEnv, check_exploration
 
     tasks = [str(t) for t in tasks]
     if not tasks:
@@ -171,12 +171,7 @@ def collect_metaworld(
         raise ValueError(f"at most {_MAX_EPISODES} episodes per task and split")
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
-    if not 0.0 <= explore <= 1.0:
-        raise ValueError(f"explore is a probability in [0, 1], got {explore}")
-    if int(explore_hold) != explore_hold or explore_hold < 1:
-        raise ValueError(f"explore_hold is a whole number of steps >= 1, got {explore_hold}")
-    if not 0.0 < explore_scale <= 1.0:
-        raise ValueError(f"explore_scale must lie in (0, 1], got {explore_scale}")
+    check_exploration(explore, explore_hold, explore_scale)
     root = Path(root)
     if root.exists() and not overwrite:
         raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")

@@ -81,7 +81,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["MetaWorldPixelEnv", "MetaWorldExpertPolicy", "metaworld_task_names", "STATE_DIM", "ACTION_DIM"]
+__all__ = ["MetaWorldPixelEnv", "MetaWorldExpertPolicy", "check_exploration", "metaworld_task_names", "STATE_DIM", "ACTION_DIM"]
 
 STATE_DIM = 39
 ACTION_DIM = 4
@@ -455,6 +455,18 @@ class MetaWorldPixelEnv(EnvBase):
                 f"action_repeat={self.action_repeat})")
 
 
+def check_exploration(explore: float, explore_hold: int = 1, explore_scale: float = 1.0) -> None:
+    """Raise ``ValueError`` naming the first of :class:`MetaWorldExpertPolicy`'s exploration
+    options out of range (``explore`` in [0, 1], ``explore_hold`` a whole number >= 1,
+    ``explore_scale`` in (0, 1])."""
+    if not 0.0 <= explore <= 1.0:
+        raise ValueError(f"explore is a probability in [0, 1], got {explore}")
+    if int(explore_hold) != explore_hold or explore_hold < 1:
+        raise ValueError(f"explore_hold is a whole number of steps >= 1, got {explore_hold}")
+    if not 0.0 < explore_scale <= 1.0:
+        raise ValueError(f"explore_scale must lie in (0, 1], got {explore_scale}")
+
+
 class MetaWorldExpertPolicy(TensorDictModuleBase):
     """MetaWorld's scripted expert for a task as a TorchRL policy: reads ``state``, writes
     ``action``.
@@ -497,12 +509,7 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
             raise ValueError(f"MetaWorld has no scripted policy for {task!r}")
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
-        if not 0.0 <= explore <= 1.0:
-            raise ValueError(f"explore is a probability in [0, 1], got {explore}")
-        if int(explore_hold) != explore_hold or explore_hold < 1:
-            raise ValueError(f"explore_hold is a whole number of steps >= 1, got {explore_hold}")
-        if not 0.0 < explore_scale <= 1.0:
-            raise ValueError(f"explore_scale must lie in (0, 1], got {explore_scale}")
+        check_exploration(explore, explore_hold, explore_scale)
         self.task = name[: -len("-v3")]
         self.expert = policies.ENV_POLICY_MAP[name]()
         self.noise = float(noise)
