@@ -37,7 +37,9 @@ CoCo's training-step time to the baseline's measured on the same machine and thr
 steps; the runs' measured training seconds are reported beside the table.
 
 Resumable: a run whose ``metrics.json`` exists and whose recorded options equal the ones
-asked for is reused; other options stop with an error naming them. A run that this study
+asked for is reused; other options stop with an error naming them. A run saves its train
+state every ``SAVE_EVERY`` steps, so an interrupted one continues from its last save
+(``resume=true``: bit for bit the run that was never stopped) after the same check. A run that this study
 has not trained but another study under the same ``--out`` (so with the same tokenizer)
 has, with equal recorded options, is linked in from there instead of trained again. Writes
 ``<out>/<study>.json`` (rows with their full options), ``<out>/<study>.md`` and
@@ -213,7 +215,9 @@ STUDIES = {
         "baseline": {**_CTX2K2["baseline"], "decoder_steps": 2000},
         "coco, no mirror term": {**_LAG, "lambda_mir": 0.0, "decoder_steps": 2000}}),
 }
-LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume")
+LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume", "save_every")
+SAVE_EVERY = 250
+"""Training steps between a run's saved train states: an interrupted study loses at most these."""
 
 
 def run_options(args, options: dict) -> dict:
@@ -227,7 +231,7 @@ def run_options(args, options: dict) -> dict:
         opts.setdefault("steps", args.steps)
     if isinstance(opts.get("data"), str):
         opts["data"] = opts["data"].format(data_dir=args.data_dir)
-    opts.update(eval_every=0, final_eval_states=args.final_eval_states, progress=False)
+    opts.update(eval_every=0, final_eval_states=args.final_eval_states, progress=False, resume=True, save_every=SAVE_EVERY)
     return dataclasses.asdict(dataclasses.replace(TrainConfig.cpu(), **opts))
 
 
@@ -261,6 +265,21 @@ def _finished(metrics: Path, label: str, seed: int, want: dict, where: str) -> d
         raise SystemExit(f"{metrics}: run {label!r} seed {seed} was trained with other options: {detail}; "
                          f"delete it or pick another {where}")
     return done
+
+
+def unfinished_step(out: Path, label: str, seed: int, want: dict) -> int | None:
+    """The step of an interrupted run's saved train state under ``out`` (it resumes from
+    there), checked to be of ``want``'s options; ``None`` without one."""
+    state = out / "train_state" / "state.json"
+    if not state.exists():
+        return None
+    saved = read_json(state, error=SystemExit, what=f"run {label!r} seed {seed}'s train state")
+    diff = differing(saved["meta"]["config"], want)
+    if diff:
+        detail = ", ".join(f"{k}={old!r} (now {new!r})" for k, (old, new) in diff.items())
+        raise SystemExit(f"{state}: the unfinished run {label!r} seed {seed} was started with other options: "
+                         f"{detail}; delete {out} or pick another --out")
+    return int(saved["step"])
 
 
 def run_folder(root: str | Path, study: str, label: str, seed: int) -> Path:
@@ -297,6 +316,7 @@ def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) ->
         elif record is not None and not record.exists():
             write_json(record, done, indent=1)
         return done
+    unfinished = unfinished_step(out, label, seed, want)
     twin = None if out.exists() else same_run_elsewhere(args, seed, want)  # an unfinished run resumes
     if twin is not None:
         # another study of this --out (the same tokenizer) trained these very options: link
@@ -311,7 +331,7 @@ def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) ->
         pairs.append(f"tokenizer={tokenizer}")
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
     cmd = [sys.executable, str(ROOT / "recipes" / "train_worldmodel.py"), *pairs]
-    print(f"start {label!r} seed {seed}", flush=True)
+    print(f"start {label!r} seed {seed}" + (f" from its saved step {unfinished}" if unfinished else ""), flush=True)
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if res.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-3000:]}")

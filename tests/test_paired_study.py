@@ -103,6 +103,32 @@ def test_results_record_is_a_finished_run_and_gets_each_finished_run(tmp_path, m
     assert json.loads(copied.read_text())["final"] == {"x": 5}
 
 
+def test_an_unfinished_run_resumes_from_its_saved_state_and_only_with_its_options(tmp_path, monkeypatch):
+    """A run folder with a saved train state and no metrics.json: the recipe is started again
+    with resume=true and save_every (never linked to a twin), unless the state's options differ."""
+    a = args(out=str(tmp_path))
+    opts = study.run_options(a, {})
+    assert opts["resume"] is True and opts["save_every"] == study.SAVE_EVERY > 0
+    cut = tmp_path / "equal_compute" / "seed0" / "coco"
+    (cut / "train_state").mkdir(parents=True)
+    (cut / "train_state" / "state.json").write_text(
+        json.dumps({"step": 500, "history": [], "meta": {"config": {**opts, "seed": 0}}}))
+    started = []
+
+    def fake_recipe(cmd, **kw):
+        started.append(cmd)
+        (cut / "metrics.json").write_text(json.dumps({"meta": {"config": {**opts, "seed": 0}}, "final": {"x": 2}}))
+        return argparse.Namespace(returncode=0, stderr="")
+
+    monkeypatch.setattr(study.subprocess, "run", fake_recipe)
+    assert study.train(a, "coco", 0, opts, None)["final"] == {"x": 2}
+    assert "resume=True" in started[0] and f"save_every={study.SAVE_EVERY}" in started[0]
+    (cut / "metrics.json").unlink()
+    with pytest.raises(SystemExit, match=r"unfinished run 'coco' seed 0 was started with other options: lr=0\.001 \(now 0\.5\)"):
+        study.train(a, "coco", 0, {**opts, "lr": 0.5}, None)
+    assert len(started) == 1
+
+
 @pytest.mark.parametrize("name", list(study.STUDIES))
 def test_every_run_differs_from_its_control_after_the_defaults(name):
     """A run whose options only restate the main job's defaults would train the control

@@ -73,32 +73,40 @@ def _state_tensors(path):
             **{f"opt.{k}": v for k, v in load_file(str(path / "optimizer.safetensors")).items()}}
 
 
-def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(smoke, tmp_path, monkeypatch):
-    """Killed right after writing the step-4 train state, then resumed: the weights and every
-    optimiser tensor at step 8 are bit-identical to those of the run that was never stopped."""
+@pytest.mark.parametrize("saves", [["eval_every=4"], ["eval_every=0", "save_every=4"]], ids=["at_evals", "save_every"])
+def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(smoke, tmp_path, monkeypatch, saves):
+    """Killed right after writing the step-4 train state (saved at an evaluation, or by
+    ``save_every`` in a run without evaluations), then resumed: the weights and every optimiser
+    tensor at step 8 are bit-identical to those of the run that was never stopped, and the
+    resumed run's training time includes the time before the cut."""
     from coco_rl.training import trainer
 
     tmp, _ = smoke
     # cf_fraction < 1 and coco: the loss draws random sub-batches and counterfactual actions too
     base = ["preset=debug", f"data_dir={tmp / 'data'}", "progress=false", "loss=coco", "cf_fraction=0.5",
-            f"tokenizer={tmp / 'out' / 'tokenizer'}", "steps=8", "eval_every=4", "eval_states=8",
+            f"tokenizer={tmp / 'out' / 'tokenizer'}", "steps=8", *saves, "eval_states=8",
             "final_eval_states=8", "grid_states=1"]
     run(parse_overrides(base + [f"out={tmp_path / 'whole'}"]))
 
     real_save = trainer._save_state
 
-    def save_then_die(path, model, opt, step, history, meta):
-        real_save(path, model, opt, step, history, meta)
+    saved = []
+
+    def save_then_die(path, model, opt, step, history, meta, seconds=0.0):
+        real_save(path, model, opt, step, history, meta, seconds)
+        saved.append(step)
         if step == 4:
             raise _Killed
 
     monkeypatch.setattr(trainer, "_save_state", save_then_die)
     with pytest.raises(_Killed):
         run(parse_overrides(base + [f"out={tmp_path / 'cut'}"]))
-    assert _load_state_probe(tmp_path / "cut" / "train_state")[0] == 4
+    assert saved == [4] and _load_state_probe(tmp_path / "cut" / "train_state")[0] == 4
+    before = json.loads((tmp_path / "cut" / "train_state" / "state.json").read_text())["train_seconds"]
+    assert before > 0
     monkeypatch.setattr(trainer, "_save_state", real_save)
     resumed = run(parse_overrides(base + [f"out={tmp_path / 'cut'}", "resume=true"]))
-    assert resumed["meta"]["resumed_from"] == 4
+    assert resumed["meta"]["resumed_from"] == 4 and resumed["meta"]["train_seconds"] > before
 
     whole = _state_tensors(tmp_path / "whole" / "train_state")
     cut = _state_tensors(tmp_path / "cut" / "train_state")

@@ -120,6 +120,8 @@ class TrainConfig:
     device: str = "cpu"
     resume: bool = False
     """Continue from ``<out>/train_state`` after an interruption."""
+    save_every: int = 0
+    """Steps between saves of ``<out>/train_state`` besides those at each evaluation (0: none), so that a run without curves can resume."""
     progress: bool = True
     """tqdm progress bars."""
 

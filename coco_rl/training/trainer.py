@@ -283,19 +283,26 @@ def tokenize_stream(model: CoCoWorldModel, ds: MiniSSMB, device, progress: bool,
 
 
 # ------------------------------------------------------------------ phase 3: world model
-def _save_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer, step: int, history: list, meta: dict) -> None:
+def _save_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer, step: int, history: list, meta: dict,
+                seconds: float = 0.0) -> None:
+    """``seconds``: the training time up to ``step``, summed over the run's resumes."""
     with atomic_directory(path, overwrite=True) as tmp:
         save_tensors(model.state_dict(), tmp / "model.safetensors")
         save_optimizer(opt, tmp, "optimizer")
-        write_json(tmp / "state.json", {"step": step, "history": history, "meta": meta,
+        write_json(tmp / "state.json", {"step": step, "history": history, "meta": meta, "train_seconds": seconds,
                                         "model_config": model.config.to_dict()})
 
 
-def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -> tuple[int, list, dict]:
+def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -> tuple[int, list, dict, float]:
     state = read_json(path / "state.json", what="train state")
     model.load_state_dict(load_tensors(path / "model.safetensors", next(model.parameters()).device))
     load_optimizer(opt, path, "optimizer")
-    return state["step"], state["history"], state.get("meta", {})
+    return state["step"], state["history"], state.get("meta", {}), float(state.get("train_seconds", 0.0))
+
+
+def _saves_at(cfg: TrainConfig, step: int) -> bool:
+    """Whether the train state is saved after ``step`` steps (not the last: that one always is)."""
+    return any(every > 0 and step % every == 0 for every in (cfg.eval_every, cfg.save_every))
 
 
 def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream: TensorDict, ddp: Distributed,
@@ -309,9 +316,9 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
     params = [p for p in model.transformer.parameters()]
     opt = torch.optim.AdamW(decay_param_groups(model.transformer, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
     state_path = Path(cfg.out) / "train_state"
-    start, history, info = 0, [], {}
+    start, history, info, before = 0, [], {}, 0.0
     if cfg.resume and (state_path / "state.json").exists():
-        start, history, _ = _load_state(state_path, model, opt)
+        start, history, _, before = _load_state(state_path, model, opt)
         info["resumed_from"] = start
 
     def evaluate(step):
@@ -345,11 +352,12 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
             bar.set_postfix(loss=f"{float(total.detach()):.3f}", acc=f"{scalars['token_acc_ref']:.3f}")
             for k, v in scalars.items():
                 logger.log_scalar(f"train/{k}", v, step=step)
-        if ddp.main and cfg.eval_every > 0 and (step + 1) % cfg.eval_every == 0:
-            _save_state(state_path, model, opt, step + 1, history, meta)
-    info["train_seconds"] = time.perf_counter() - t_train
+        if ddp.main and step + 1 < cfg.steps and _saves_at(cfg, step + 1):
+            _save_state(state_path, model, opt, step + 1, history, meta, before + time.perf_counter() - t_train)
+    # the whole run's training time: a resumed run adds what it had trained before
+    info["train_seconds"] = before + time.perf_counter() - t_train
     if ddp.main:
-        _save_state(state_path, model, opt, cfg.steps, history, meta)
+        _save_state(state_path, model, opt, cfg.steps, history, meta, info["train_seconds"])
     info["history"] = history
     return info
 
