@@ -25,7 +25,25 @@ from tqdm.auto import tqdm
 from ..models.tokenizer import VideoTokenizer
 from ..objectives import TokenizerLoss
 
-__all__ = ["decoder_parameters", "refine_decoder", "transplant_decoder", "same_encoder"]
+__all__ = ["decoder_parameters", "frames_step", "refine_decoder", "transplant_decoder", "same_encoder"]
+
+
+def frames_step(loss_fn: TokenizerLoss, opt: torch.optim.Optimizer, params: list[nn.Parameter], frames: torch.Tensor,
+                batch: int, gen: torch.Generator, device: torch.device | str,
+                average_gradients: Callable[[Iterable[nn.Parameter]], None] | None = None) -> TensorDict:
+    """One optimiser step of the tokenizer's loss on ``batch`` frames drawn from ``frames``
+    ``[N, 3, H, W]`` with ``gen``; ``params`` are what ``opt`` trains (their gradients are
+    averaged across ranks first when ``average_gradients`` is given). Returns the loss's
+    output (``loss_*`` and ``psnr``). Both the tokenizer phase and decoder refinement step so."""
+    idx = torch.randint(0, len(frames), (batch,), generator=gen)
+    out = loss_fn(TensorDict(pixels=frames[idx].to(device), batch_size=[batch]))
+    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if average_gradients is not None:
+        average_gradients(params)
+    opt.step()
+    return out
 
 
 def decoder_parameters(tokenizer: VideoTokenizer) -> list[nn.Parameter]:
@@ -75,14 +93,7 @@ def refine_decoder(tokenizer: VideoTokenizer, frames: torch.Tensor, steps: int, 
         scale = min(1.0, (step + 1) / max(warmup, 1)) * 0.5 * (1 + math.cos(math.pi * step / steps))
         for g in opt.param_groups:
             g["lr"] = lr * scale
-        idx = torch.randint(0, len(frames), (batch,), generator=gen)
-        out = loss_fn(TensorDict(pixels=frames[idx].to(device), batch_size=[batch]))
-        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if average_gradients is not None:
-            average_gradients(params)
-        opt.step()
+        out = frames_step(loss_fn, opt, params, frames, batch, gen, device, average_gradients)
         if step == 0:
             first = out["psnr"]
         last = out["psnr"]

@@ -45,7 +45,7 @@ from ..io import atomic_directory, read_json, write_json
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import TrainConfig
-from .decoder import refine_decoder
+from .decoder import frames_step, refine_decoder
 from ..evaluation import branch, delta, save_curves, spread_indices
 from .optim import decay_param_groups
 from .state import load_optimizer, load_tensors, save_optimizer, save_tensors
@@ -184,11 +184,12 @@ def tokenizer_frames(data) -> torch.Tensor:
     return torch.cat([frames, last[ends].contiguous()]) if len(ends) else frames
 
 
-def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, ddp: Distributed, logger) -> dict:
+def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, frames: torch.Tensor, ddp: Distributed, logger) -> dict:
+    """``cfg.tokenizer_steps`` steps of the whole tokenizer on ``frames`` ``[N, 3, H, W]``."""
     tok = model.tokenizer.train()
     loss_fn = TokenizerLoss(tok)
-    opt = torch.optim.AdamW(tok.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
-    frames = tokenizer_frames(train.data)  # uint8 in memory: random access is cheap
+    params = list(tok.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.tokenizer_lr, weight_decay=0.0)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + ddp.rank)
     start = time.perf_counter()
     bar = tqdm(range(cfg.tokenizer_steps), desc="tokenizer", disable=not (cfg.progress and ddp.main))
@@ -196,13 +197,7 @@ def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, train: MiniSSMB, dd
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg.tokenizer_steps, cfg.tokenizer_lr, cfg.warmup)
-        idx = torch.randint(0, len(frames), (cfg.tokenizer_batch,), generator=gen)
-        out = loss_fn(TensorDict(pixels=frames[idx].to(ddp.device), batch_size=[len(idx)]))
-        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        ddp.average_gradients(tok.parameters())
-        opt.step()
+        out = frames_step(loss_fn, opt, params, frames, cfg.tokenizer_batch, gen, ddp.device, ddp.average_gradients)
         if step % 50 == 0 or step == cfg.tokenizer_steps - 1:
             psnr = float(out["psnr"])  # one host sync per 50 steps
             bar.set_postfix(psnr=f"{psnr:.1f}")
@@ -246,9 +241,10 @@ def fit_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, ddp: Dis
         model.tokenizer.load_state_dict(load_checkpoint(tok_path).tokenizer.state_dict())
         meta["tokenizer"] = "reused"
     else:
-        meta.update(train_tokenizer(cfg, model, data.train, ddp, logger))
+        frames = tokenizer_frames(data.train.data)  # uint8 in memory: random access is cheap
+        meta.update(train_tokenizer(cfg, model, frames, ddp, logger))
         if cfg.decoder_steps:
-            meta.update(refine_decoder(model.tokenizer, tokenizer_frames(data.train.data), cfg.decoder_steps,
+            meta.update(refine_decoder(model.tokenizer, frames, cfg.decoder_steps,
                                        lr=cfg.decoder_lr, batch=cfg.tokenizer_batch, warmup=cfg.warmup,
                                        seed=cfg.seed * 1000 + 7 + ddp.rank, device=ddp.device,
                                        average_gradients=ddp.average_gradients, progress=cfg.progress and ddp.main))
