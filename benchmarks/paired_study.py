@@ -43,7 +43,9 @@ state every ``SAVE_EVERY`` steps, so an interrupted one continues from its last 
 has not trained but another study under the same ``--out`` (so with the same tokenizer)
 has, with equal recorded options, is linked in from there instead of trained again. Writes
 ``<out>/<study>.json`` (rows with their full options), ``<out>/<study>.md`` and
-``<out>/<study>.png`` (the paired differences with their intervals).
+``<out>/<study>.png`` (the paired differences with their intervals). ``--report --evaluation
+eval_readout_mean.json`` makes the same tables from another evaluation of each finished run,
+the file of that name beside its ``metrics.json`` (``<out>/<study>_eval_readout_mean.*``).
 
 ``--results DIR`` keeps a record of the finished runs outside ``--out``: each run's
 ``metrics.json`` is copied to ``DIR/<study>/seed<k>/<run>/`` when it finishes, and a run
@@ -384,6 +386,21 @@ def row(label: str, seed: int, done: dict) -> dict:
             "train_seconds": done["meta"]["train_seconds"], "options": done["meta"]["config"]}
 
 
+def evaluation_row(args, label: str, seed: int, done: dict, name: str) -> dict | None:
+    """``row`` with the metrics of the evaluation file ``name`` beside the run's ``metrics.json``
+    (under ``--out``, else under ``--results``), e.g. ``eval_readout_mean.json`` (the
+    ``metrics.json`` of ``recipes/eval_worldmodel.py``); ``None`` where neither has it."""
+    roots = [args.out] + ([args.results] if args.results else [])
+    for root in roots:
+        path = run_folder(root, args.study, label, seed) / name
+        if path.exists():
+            table = read_json(path, error=SystemExit, what=f"run {label!r} seed {seed}'s {name}")
+            if "metrics" not in table:
+                raise SystemExit(f"{path}: not an evaluation's metrics.json (no 'metrics' entry)")
+            return row(label, seed, {**done, "final": table["metrics"]})
+    return None
+
+
 def report(study: str, rows: list[dict]) -> str:
     control, runs = STUDIES[study]
     # per-action ARC exists on Mini-SSMB only (the delta form has ARC_ref / ARC_inv)
@@ -453,7 +470,12 @@ def main() -> None:
                         "benchmarks/results/paired): runs recorded there are done, runs finished here are copied there")
     parser.add_argument("--report", action="store_true", help="tables from the finished runs only")
     parser.add_argument("--runs", nargs="+", default=None, metavar="LABEL", help="only these runs of the study (the control always)")
+    parser.add_argument("--evaluation", default=None, metavar="FILE",
+                        help="with --report: the tables of each run's FILE beside its metrics.json (e.g. "
+                             "eval_readout_mean.json) instead of the run's own final evaluation; written as <study>_<FILE stem>.*")
     args = parser.parse_args()
+    if args.evaluation and not args.report:
+        raise SystemExit("--evaluation reads finished runs: give --report too")
     control, runs = STUDIES[args.study]
     if args.runs:
         unknown = set(args.runs) - set(runs)
@@ -467,7 +489,13 @@ def main() -> None:
     if args.report:
         for label, seed, opts in todo:
             done = finished_run(args, label, seed, {**opts, "seed": seed})
-            if done is not None:
+            if done is not None and args.evaluation:
+                r = evaluation_row(args, label, seed, done, args.evaluation)
+                if r is None:
+                    print(f"run {label!r} seed {seed}: finished, but no {args.evaluation} beside it", flush=True)
+                else:
+                    rows.append(r)
+            elif done is not None:
                 rows.append(row(label, seed, done))
     else:
         if not (tokenizer / "config.json").exists():
@@ -479,11 +507,15 @@ def main() -> None:
             rows += [row(label, seed, f.result()) for label, seed, f in futures]
     rows.sort(key=lambda r: (r["seed"], list(runs).index(r["label"])))
     text = report(args.study, rows)
+    if args.evaluation:
+        text = text.replace(f"### {args.study}", f"### {args.study}, {args.evaluation}", 1)
     print(text)
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.study}.json").write_text(json.dumps({"study": args.study, "control": control, "rows": rows}, indent=2))
-    (out / f"{args.study}.md").write_text(text)
-    print(f"plot: {plot(args.study, rows, out / f'{args.study}.png')}")
+    stem = args.study + (f"_{Path(args.evaluation).stem}" if args.evaluation else "")
+    (out / f"{stem}.json").write_text(json.dumps({"study": args.study, "control": control, "rows": rows,
+                                                  "evaluation": args.evaluation}, indent=2))
+    (out / f"{stem}.md").write_text(text)
+    print(f"plot: {plot(args.study, rows, out / f'{stem}.png')}")
 
 
 if __name__ == "__main__":

@@ -129,6 +129,44 @@ def test_an_unfinished_run_resumes_from_its_saved_state_and_only_with_its_option
     assert len(started) == 1
 
 
+def test_report_of_another_evaluation_reads_the_file_beside_each_run(tmp_path, monkeypatch, capsys):
+    """--report --evaluation FILE: the paired table of each run's FILE (here the mean-readout
+    evaluation), not of its metrics.json; a run without the file is named and left out."""
+    name = "metaworld_local50_ctx2k2_zero_dec"
+    a = args(study=name, steps=7000, out=str(tmp_path / "out"), results=str(tmp_path / "results"))
+    control, runs = study.STUDIES[name]
+    # ARC_ref of the evaluation file: baseline 0.50, 0.51, 0.52; CoCo 0.52, 0.54, 0.56 -> differences
+    # 0.02, 0.03, 0.04: mean 0.03, sd 0.01, half-width 4.303 * 0.01 / sqrt(3)
+    for seed in range(3):
+        for i, (label, opts) in enumerate(runs.items()):
+            folder = study.run_folder(a.results, name, label, seed)
+            folder.mkdir(parents=True)
+            final = {"ARC_ref": 0.1, "ARC_inv": 0.1, "DE": 1.0, "PSNR": 20.0}
+            meta = {"config": {**study.run_options(a, opts), "seed": seed}, "steps": 7000, "train_seconds": 1.0}
+            (folder / "metrics.json").write_text(json.dumps({"meta": meta, "final": final}))
+            if seed < 2 or i == 0:
+                ev = {"ARC_ref": 0.5 + 0.01 * seed + i * (0.02 + 0.01 * seed), "ARC_inv": -0.4, "DE": 0.7 - 0.1 * i,
+                      "PSNR": 26.0}
+                (folder / "eval_readout_mean.json").write_text(json.dumps({"metrics": ev}))
+    coco_seed2 = study.run_folder(a.results, name, "coco, no mirror term", 2) / "eval_readout_mean.json"
+    argv = ["paired_study.py", "--study", name, "--steps", "7000", "--seeds", "0", "1", "2", "--report",
+            "--out", a.out, "--results", a.results, "--evaluation", "eval_readout_mean.json"]
+    monkeypatch.setattr(study.sys, "argv", argv)
+    study.main()
+    printed = capsys.readouterr().out
+    assert "'coco, no mirror term' seed 2: finished, but no eval_readout_mean.json" in printed
+    coco_seed2.write_text(json.dumps({"metrics": {"ARC_ref": 0.56, "ARC_inv": -0.4, "DE": 0.6, "PSNR": 26.0}}))
+    study.main()
+    text = (tmp_path / "out" / f"{name}_eval_readout_mean.md").read_text()
+    half = 4.303 * 0.01 / 3 ** 0.5
+    assert f"+0.030 [{0.03 - half:+.3f}, {0.03 + half:+.3f}]" in text
+    assert "-0.100 [-0.100, -0.100]" in text  # DE: the same difference on every seed
+    assert "| baseline | 0,1,2 | 7000 | 1 | 0.510 | -0.400 | 0.700 | 26.000 |" in text  # not metrics.json's 0.1
+    monkeypatch.setattr(study.sys, "argv", [x for x in argv if x != "--report"])
+    with pytest.raises(SystemExit, match="give --report"):
+        study.main()
+
+
 @pytest.mark.parametrize("name", list(study.STUDIES))
 def test_every_run_differs_from_its_control_after_the_defaults(name):
     """A run whose options only restate the main job's defaults would train the control
