@@ -158,6 +158,8 @@ def test_bad_options():
         parse_overrides(["steps"])
     with pytest.raises(ValueError, match="decoder_steps"):
         parse_overrides(["decoder_steps=-1"])
+    with pytest.raises(ValueError, match="save_every=-5"):
+        parse_overrides(["save_every=-5"])
 
 
 def _free_port():

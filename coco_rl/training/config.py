@@ -202,4 +202,6 @@ def parse_overrides(argv: Sequence[str]) -> TrainConfig:
         raise ValueError(f"loss={cfg.loss!r}: choose baseline, msc2, asc2 or coco")
     if cfg.decoder_steps < 0:
         raise ValueError(f"decoder_steps={cfg.decoder_steps}: a number of steps >= 0")
+    if cfg.save_every < 0:
+        raise ValueError(f"save_every={cfg.save_every}: a number of steps >= 0 (0: save at evaluations only)")
     return cfg
