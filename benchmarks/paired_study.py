@@ -238,7 +238,15 @@ def run_options(args, options: dict) -> dict:
 
 
 def differing(a: dict, b: dict) -> dict:
-    return differing_options(a, b, ignore=LOCATION_KEYS, defaults=dataclasses.asdict(TrainConfig()))
+    return differing_options(_located(a), _located(b), ignore=LOCATION_KEYS, defaults=dataclasses.asdict(TrainConfig()))
+
+
+def _located(options: dict) -> dict:
+    """``options`` with a dataset path read as its folder name: a study's ``data`` is
+    ``{data_dir}/<name>``, and ``--data-dir`` is a location (one run may be recorded from
+    ``data``, another from ``/abs/data``), not an option."""
+    data = options.get("data")
+    return {**options, "data": Path(data).name} if isinstance(data, str) and "/" in data else options
 
 
 def same_run_elsewhere(args, seed: int, want: dict) -> Path | None:

@@ -64,6 +64,23 @@ def test_a_finished_run_with_other_options_is_refused(tmp_path):
         study.train(a, "coco", 0, {**opts, "tokenizer_grid": 16}, None)
 
 
+def test_a_run_recorded_from_another_data_dir_is_the_same_run(tmp_path):
+    """--data-dir is a location: a run trained on /abs/data/<name> stands for one asked on
+    data/<name>; another dataset name does not."""
+    a = args(out=str(tmp_path), study="metaworld_local50_ctx2k2_zero_dec", steps=7000)
+    control, runs = study.STUDIES[a.study]
+    opts = study.run_options(a, runs[control])
+    assert opts["data"] == "data/metaworld_explore50"
+    done = tmp_path / a.study / "seed1" / "baseline"
+    done.mkdir(parents=True)
+    elsewhere = {**opts, "seed": 1, "data": "/work/main/data/metaworld_explore50", "data_dir": "/work/main/data"}
+    (done / "metrics.json").write_text(json.dumps({"meta": {"config": elsewhere}, "final": {"x": 4}}))
+    assert study.train(a, "baseline", 1, opts, None)["final"] == {"x": 4}
+    (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**elsewhere, "data": "/d/metaworld_r2n01"}}}))
+    with pytest.raises(SystemExit, match="data='metaworld_r2n01' \\(now 'metaworld_explore50'\\)"):
+        study.train(a, "baseline", 1, opts, None)
+
+
 def test_a_run_of_another_study_under_the_same_out_is_linked_in(tmp_path):
     a = args(out=str(tmp_path), study="metaworld_local50_ctx2k2_nozero")
     opts = study.run_options(a, {"lr": 0.002})
