@@ -266,15 +266,20 @@ def same_run_elsewhere(args, seed: int, want: dict) -> Path | None:
     return None
 
 
-def _finished(metrics: Path, label: str, seed: int, want: dict, where: str) -> dict:
-    """A finished run's ``metrics.json``, checked to have been trained with ``want``."""
-    done = read_json(metrics, error=SystemExit, what=f"run {label!r} seed {seed}")
-    diff = differing(done["meta"]["config"], want)
+def _read_checked(path: Path, want: dict, what: str, refusal: str) -> dict:
+    """``path``'s JSON (a run's ``metrics.json`` or saved train state), its ``meta.config``
+    checked to equal ``want``: other options stop with ``"<path>: <what> <those options>; <refusal>"``."""
+    saved = read_json(path, error=SystemExit, what=what)
+    diff = differing(saved["meta"]["config"], want)
     if diff:
         detail = ", ".join(f"{k}={old!r} (now {new!r})" for k, (old, new) in diff.items())
-        raise SystemExit(f"{metrics}: run {label!r} seed {seed} was trained with other options: {detail}; "
-                         f"delete it or pick another {where}")
-    return done
+        raise SystemExit(f"{path}: {what} with other options: {detail}; {refusal}")
+    return saved
+
+
+def _finished(metrics: Path, label: str, seed: int, want: dict, where: str) -> dict:
+    """A finished run's ``metrics.json``, checked to have been trained with ``want``."""
+    return _read_checked(metrics, want, f"run {label!r} seed {seed} was trained", f"delete it or pick another {where}")
 
 
 def unfinished_step(out: Path, label: str, seed: int, want: dict) -> int | None:
@@ -283,12 +288,8 @@ def unfinished_step(out: Path, label: str, seed: int, want: dict) -> int | None:
     state = out / "train_state" / "state.json"
     if not state.exists():
         return None
-    saved = read_json(state, error=SystemExit, what=f"run {label!r} seed {seed}'s train state")
-    diff = differing(saved["meta"]["config"], want)
-    if diff:
-        detail = ", ".join(f"{k}={old!r} (now {new!r})" for k, (old, new) in diff.items())
-        raise SystemExit(f"{state}: the unfinished run {label!r} seed {seed} was started with other options: "
-                         f"{detail}; delete {out} or pick another --out")
+    saved = _read_checked(state, want, f"the unfinished run {label!r} seed {seed} was started",
+                          f"delete {out} or pick another --out")
     return int(saved["step"])
 
 
