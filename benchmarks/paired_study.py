@@ -410,12 +410,13 @@ def evaluation_row(args, label: str, seed: int, done: dict, name: str) -> dict |
     return None
 
 
-def report(study: str, rows: list[dict]) -> str:
+def report(study: str, rows: list[dict], title: str | None = None) -> str:
+    """The study's tables under ``### <title>`` (default: the study's name)."""
     control, runs = STUDIES[study]
     # per-action ARC exists on Mini-SSMB only (the delta form has ARC_ref / ARC_inv)
     metrics = [k for k in METRICS if rows and all(k in r for r in rows)]
     by = {label: {r["seed"]: r for r in rows if r["label"] == label} for label in runs}
-    lines = [f"### {study}", "", "| run | seeds | steps | train s | " + " | ".join(metrics) + " |",
+    lines = [f"### {title or study}", "", "| run | seeds | steps | train s | " + " | ".join(metrics) + " |",
              "|" + "---|" * (len(metrics) + 4)]
     for label, seeds in by.items():
         if not seeds:
@@ -498,14 +499,13 @@ def main() -> None:
     if args.report:
         for label, seed, opts in todo:
             done = finished_run(args, label, seed, {**opts, "seed": seed})
-            if done is not None and args.evaluation:
-                r = evaluation_row(args, label, seed, done, args.evaluation)
-                if r is None:
-                    print(f"run {label!r} seed {seed}: finished, but no {args.evaluation} beside it", flush=True)
-                else:
-                    rows.append(r)
-            elif done is not None:
-                rows.append(row(label, seed, done))
+            if done is None:
+                continue
+            r = evaluation_row(args, label, seed, done, args.evaluation) if args.evaluation else row(label, seed, done)
+            if r is None:
+                print(f"run {label!r} seed {seed}: finished, but no {args.evaluation} beside it", flush=True)
+            else:
+                rows.append(r)
     else:
         if not (tokenizer / "config.json").exists():
             train_shared_tokenizer(args, todo[0][1], todo[0][2], tokenizer)
@@ -515,9 +515,7 @@ def main() -> None:
             futures = [(label, seed, pool.submit(train, args, label, seed, opts, tokenizer)) for label, seed, opts in todo]
             rows += [row(label, seed, f.result()) for label, seed, f in futures]
     rows.sort(key=lambda r: (r["seed"], list(runs).index(r["label"])))
-    text = report(args.study, rows)
-    if args.evaluation:
-        text = text.replace(f"### {args.study}", f"### {args.study}, {args.evaluation}", 1)
+    text = report(args.study, rows, f"{args.study}, {args.evaluation}" if args.evaluation else None)
     print(text)
     out.mkdir(parents=True, exist_ok=True)
     stem = args.study + (f"_{Path(args.evaluation).stem}" if args.evaluation else "")
