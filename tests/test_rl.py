@@ -406,6 +406,40 @@ def test_world_model_init_from_a_checkpoint(tmp_path):
                                           "reward_head": "linear"}))
 
 
+
+def test_world_model_takes_the_metaworld_recipe_tokenizer_and_copy_logit(tmp_path):
+    """MBPO can build (and start from) the main job's MetaWorld recipe: per-patch tokenizer
+    (1x1 residual convolutions, per-position norm), the copy logit, two context frames."""
+    from coco_rl.models import CoCoWorldModel, save_checkpoint
+    from coco_rl.rl.mbpo import world_model_config
+
+    real = make_storage(50)
+    EpisodeWriter(real).add_episodes(toy_episode(8, batch=1, size=64))
+    recipe = {"context_frames": 2, "clip_horizon": 2, "tokenizer_norm": "channel", "tokenizer_kernel": 1,
+              "copy_logit": 6.0}
+    cfg = MBPOConfig(**{**MBPOConfig.debug().to_dict(), **recipe})
+    learner = WorldModelLearner(real, cfg, seed=0)
+    encoder_kernels = {m.kernel_size for m in learner.model.tokenizer.encoder.modules()
+                       if isinstance(m, torch.nn.Conv2d) and m.in_channels == m.out_channels}
+    assert encoder_kernels == {(1, 1)}, encoder_kernels
+    default_kernels = {m.kernel_size for m in WorldModelLearner(real, MBPOConfig.debug(), seed=0).model.tokenizer.encoder.modules()
+                       if isinstance(m, torch.nn.Conv2d) and m.in_channels == m.out_channels}
+    assert default_kernels == {(3, 3)}, default_kernels
+    from coco_rl.models.tokenizer import ChannelNorm
+    assert any(isinstance(m, ChannelNorm) for m in learner.model.tokenizer.encoder.modules())
+    assert learner.model.config.transformer.copy_logit == 6.0
+    assert learner.clips.sample()["pixels"].shape[1] == 2 - 1 + 2  # clips of ctx 2 + 2 steps
+    learner.update_transformer()
+    path = save_checkpoint(CoCoWorldModel(world_model_config(cfg)), tmp_path / "recipe")
+    WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path)}))
+    with pytest.raises(ValueError, match="the tokenizer options, copy_logit"):
+        WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path), "copy_logit": 0.0}))
+    with pytest.raises(ValueError, match="tokenizer_kernel must be 1 or 3, got 5"):
+        MBPOConfig(tokenizer_kernel=5)
+    with pytest.raises(ValueError, match="tokenizer_norm='batch'"):
+        MBPOConfig(tokenizer_norm="batch")
+
+
 def test_imagined_reward_clamped_to_the_trained_range():
     real = make_storage(50)
     EpisodeWriter(real).add_episodes(toy_episode(8, batch=1, size=64))  # rewards 0..7

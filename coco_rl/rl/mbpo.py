@@ -108,6 +108,13 @@ class MBPOConfig:
     """Future frames per training clip and in the world model's window (0: ``horizon``). Shorter
     clips make each transformer update cheaper (attention over fewer frames); imagination still
     runs ``horizon`` steps, the window dropping its oldest frame once full."""
+    tokenizer_norm: str = "group"
+    """The tokenizer encoder's normalisation: ``"group"`` or ``"channel"`` (per position; with
+    ``tokenizer_kernel=1`` the per-patch tokenizer of the main job's MetaWorld recipe)."""
+    tokenizer_kernel: int = 3
+    """The tokenizer encoder's residual convolution kernel: 3, or 1 (a token changes only where its own patch does)."""
+    copy_logit: float = 0.0
+    """The starting bonus on the logit of each slot's current token (0: none; the MetaWorld recipe's is 6)."""
     pretrain_updates: int = 1_000
     """World-model updates (tokenizer and transformer each) once the seed frames are in."""
     rollout_every: int = 200
@@ -162,6 +169,10 @@ class MBPOConfig:
                      "wm_batch", "tokenizer_batch", "imagined_capacity"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.tokenizer_norm not in ("group", "channel"):
+            raise ValueError(f"tokenizer_norm={self.tokenizer_norm!r}: choose 'group' or 'channel'")
+        if self.tokenizer_kernel not in (1, 3):
+            raise ValueError(f"tokenizer_kernel must be 1 or 3, got {self.tokenizer_kernel}")
         if self.clip_horizon < 0:
             raise ValueError(f"clip_horizon must be >= 0 (0: horizon), got {self.clip_horizon}")
         if not 0.0 <= self.imagined_fraction < 1.0:
@@ -215,7 +226,8 @@ def world_model_config(cfg: MBPOConfig) -> WorldModelConfig:
     """
     return WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
                                    horizon=cfg.train_horizon, detach_heads=cfg.detach_heads,
-                                   reward_head=cfg.reward_head)
+                                   reward_head=cfg.reward_head, tokenizer_norm=cfg.tokenizer_norm,
+                                   tokenizer_kernel=cfg.tokenizer_kernel, copy_logit=cfg.copy_logit)
 
 
 def model_weights(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -257,7 +269,7 @@ class WorldModelLearner:
             init = load_checkpoint(cfg.wm_init, device=self.device)
             if init.config != self.model.config:
                 raise ValueError(f"wm_init={cfg.wm_init}: its world-model config {init.config} differs from this run's "
-                                 f"{self.model.config} (wm_size, context_frames, horizon, detach_heads, reward_head and the metaworld actions must match)")
+                                 f"{self.model.config} (wm_size, context_frames, horizon, detach_heads, reward_head, the tokenizer options, copy_logit and the metaworld actions must match)")
             self.model.load_state_dict(init.state_dict())
         self.loss = make_loss(cfg.world_model, self.model, cfg.train_horizon, **cfg.loss_options())
         self.tokenizer_loss = TokenizerLoss(self.model.tokenizer)
