@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 import socket
@@ -340,3 +341,79 @@ def test_recipe_options_of_the_metaworld_fix(tmp_path):
     assert (tf.detach_heads, tf.reward_head, tf.readout) == (True, "slots", "mean")
     logged = tmp_path / "out" / "logs" / "scalars" / "train"
     assert (logged / "loss_pix.csv").is_file() and (logged / "pix_mse.csv").is_file()
+
+
+# ---------------------------------------------------------------- preset=metaworld
+_LOCATION = ("out", "tokenizer", "progress", "data", "preset")
+
+
+def test_metaworld_preset_is_the_recorded_recipe():
+    """``preset=metaworld`` trains what issue 11's three-seed study recorded (its runs' own
+    configs, written by the recipe into the committed record): the baseline as it is, CoCo with
+    ``loss=coco``. Only places, the preset's name and the greedy readout differ."""
+    from coco_rl.training.trainer import _dataset_root
+
+    record = ROOT / "benchmarks" / "results" / "paired" / "metaworld_local50_ctx2k2_zero_dec" / "seed0"
+    for run_name, extra in (("baseline", []), ("coco__no_mirror_term", ["loss=coco"])):
+        recorded = json.loads((record / run_name / "metrics.json").read_text())["meta"]["config"]
+        cfg = parse_overrides(["preset=metaworld", *extra])
+        mine = dataclasses.asdict(cfg)
+        differ = {k for k in recorded if k not in _LOCATION and recorded[k] != mine[k]}
+        if run_name == "baseline":
+            differ.discard("lambda_mir")  # the plain loss reads no mirror weight
+        assert differ == {"readout"}, {k: (recorded[k], mine[k]) for k in differ}
+        assert (recorded["readout"], cfg.readout) == ("argmax", "mean")
+        assert _dataset_root(cfg) == Path(recorded["data"])  # data/metaworld_explore50
+
+
+def test_data_metaworld_is_collected_once_and_trains_with_the_preset(tmp_path, monkeypatch):
+    from coco_rl.data import metaworld as metaworld_data
+    from coco_rl.data.trajectories import write_trajectories
+
+    calls = []
+
+    def fake_collect(root, **kwargs):  # the simulator is not needed to test the hook
+        calls.append((Path(root), kwargs))
+        return write_trajectories(root, {"train": _square_trajectories(6, 10, 0), "test": _square_trajectories(2, 10, 1)},
+                                  source="metaworld", algebra="metaworld")
+
+    monkeypatch.setattr(metaworld_data, "collect_metaworld", fake_collect)
+    small = ["preset=metaworld", f"data_dir={tmp_path / 'data'}", "progress=false", "steps=3", "tokenizer_steps=3",
+             "decoder_steps=2", "batch=4", "tokenizer_batch=8", "eval_horizon=3", "grid_states=2"]
+    res = run(parse_overrides([*small, f"out={tmp_path / 'a'}"]))
+    # the collection of the docs' command: 50 + 2 episodes per task, action repeat 4, half the steps random
+    assert calls == [(tmp_path / "data" / "metaworld_explore50",
+                      {"episodes_per_task": 50, "test_episodes_per_task": 2, "noise": 0.1, "action_repeat": 4,
+                       "explore": 0.5, "seed": 0, "progress": False})]
+    tf = load_checkpoint_config(res["checkpoint"])
+    assert (tf["context_frames"], tf["transformer"]["readout"], tf["transformer"]["copy_logit"]) == (2, "mean", 6.0)
+    assert res["final"]["horizon"] == 3
+    run(parse_overrides([*small, f"out={tmp_path / 'b'}", "loss=coco"]))
+    assert len(calls) == 1  # present now: not collected again
+
+
+def load_checkpoint_config(path):
+    from coco_rl.models.checkpoint import load_checkpoint
+
+    return load_checkpoint(path).config.to_dict()
+
+
+def test_readout_is_decoding_only_the_weights_do_not_depend_on_it(tmp_path):
+    """Without the cycle term no training step decodes greedily, so a model trained with
+    ``readout=mean`` has the weights of one trained with ``argmax``: the recorded argmax models
+    evaluated with the mean readout are what ``preset=metaworld`` trains."""
+    from coco_rl.data.trajectories import write_trajectories
+    from coco_rl.models.checkpoint import load_checkpoint
+
+    root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
+                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                             algebra="metaworld")
+    states = {}
+    for readout in ("argmax", "mean"):
+        res = run(parse_overrides(["preset=debug", f"data={root}", f"out={tmp_path / readout}", "progress=false",
+                                   "loss=coco", "lambda_mir=0", "context_frames=2", "horizon=2", "eval_horizon=3",
+                                   "steps=4", "eval_every=2", f"readout={readout}"]))
+        states[readout] = load_checkpoint(res["checkpoint"]).state_dict()
+    assert states["argmax"].keys() == states["mean"].keys()
+    for key, value in states["argmax"].items():
+        assert torch.equal(value, states["mean"][key]), key

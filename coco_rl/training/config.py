@@ -19,7 +19,14 @@ import typing
 from dataclasses import dataclass
 from typing import Sequence
 
-__all__ = ["TrainConfig", "parse_overrides", "PRESETS"]
+__all__ = ["TrainConfig", "parse_overrides", "PRESETS", "METAWORLD_COLLECTION"]
+
+METAWORLD_COLLECTION = {"episodes_per_task": 50, "test_episodes_per_task": 2, "noise": 0.1, "action_repeat": 4,
+                        "explore": 0.5, "seed": 0}
+"""``data=metaworld``: the ``collect_metaworld`` options of ``<data_dir>/metaworld_explore50`` (the 6 paper
+tasks, 50 train and 2 test episodes each, the noisy expert with half its steps uniform random, 4 simulator
+steps per recorded step), the collection of issue 11's MetaWorld studies:
+``python -m coco_rl.data.metaworld --root data/metaworld_explore50 --episodes 50 --action-repeat 4 --explore 0.5``."""
 
 
 @dataclass
@@ -47,9 +54,9 @@ class TrainConfig:
     copy_logit: float = 0.0
     """Frame decoding: starting value of a learned bonus on each slot's current-token logit (0: none; see docs/world_model.md)."""
     data: str = "small"
-    """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k) or the path of a dataset (Mini-SSMB or trajectories)."""
+    """Mini-SSMB size (``tiny`` | ``small`` | ``full`` = 30k/3k), ``metaworld`` (the library's MetaWorld collection, ``METAWORLD_COLLECTION``) or the path of a dataset (Mini-SSMB or trajectories)."""
     data_dir: str = "data"
-    """Where generated datasets live (``<data_dir>/mini_ssmb_<data>``)."""
+    """Where generated datasets live (``<data_dir>/mini_ssmb_<data>``, ``<data_dir>/metaworld_explore50``)."""
     algebra: str = "auto"
     """Action algebra (``minigrid``, ``metaworld``, ``bair``, ``robonet``); ``auto`` reads it from the dataset."""
     policy: str = "state"
@@ -138,13 +145,27 @@ class TrainConfig:
         return cls()
 
     @classmethod
+    def metaworld(cls) -> "TrainConfig":
+        """Issue 11's MetaWorld recipe (docs/evaluation.md, "MetaWorld in brief"): the library's
+        MetaWorld collection with half its steps random (``data=metaworld``, collected when
+        missing), the per-patch tokenizer and a decoder refined on its codes, two context frames,
+        two-step windows, the heads detached, the copy logit, the mean readout; 7,000 steps,
+        about an hour from nothing on 2 CPU cores. The plain loss: CoCo (``loss=coco``, its zero
+        term only here) tied it over 3 seeds and takes 1.2-1.5x the time."""
+        return cls(preset="metaworld", data="metaworld", loss="baseline", lambda_mir=0.0, steps=7000,
+                   tokenizer_steps=2000, decoder_steps=2000, tokenizer_norm="channel", tokenizer_kernel=1,
+                   copy_logit=6.0, detach_heads=True, context_frames=2, horizon=2, eval_horizon=4,
+                   eval_every=0, readout="mean", out="outputs/train_worldmodel_metaworld")
+
+    @classmethod
     def full(cls) -> "TrainConfig":
         """The paper's budget: 30k/3k states, 50k steps of batch 16 (a GPU job)."""
         return cls(preset="full", data="full", size="small", steps=50_000, tokenizer_steps=20_000, lr=3e-4,
                    eval_every=2_500, eval_states=1_000, device="cuda", out="outputs/train_worldmodel_full")
 
 
-PRESETS = {"debug": TrainConfig.debug, "cpu": TrainConfig.cpu, "full": TrainConfig.full}
+PRESETS = {"debug": TrainConfig.debug, "cpu": TrainConfig.cpu, "metaworld": TrainConfig.metaworld,
+           "full": TrainConfig.full}
 
 
 def _convert(name: str, raw: str, kind) -> object:

@@ -44,7 +44,7 @@ from ..data.storage import slice_replay_buffer
 from ..io import atomic_directory, read_json, write_json
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
-from .config import TrainConfig
+from .config import METAWORLD_COLLECTION, TrainConfig
 from .decoder import frames_step, refine_decoder
 from ..evaluation import branch, delta, save_curves, spread_indices
 from .optim import decay_param_groups
@@ -99,14 +99,23 @@ def _dataset_root(cfg: TrainConfig) -> Path:
     if cfg.data in ("tiny", "small", "full"):
         suffix = "" if cfg.policy == "state" else f"_{cfg.policy}"  # a different policy is a different dataset
         return Path(cfg.data_dir) / f"mini_ssmb_{cfg.data}{suffix}"
+    if cfg.data == "metaworld":
+        return Path(cfg.data_dir) / "metaworld_explore50"
     return Path(cfg.data)
 
 
 def prepare_data(cfg: TrainConfig, ddp: Distributed) -> Path:
+    """The dataset's folder; a named dataset (Mini-SSMB's sizes, ``metaworld``) is generated
+    there first when missing."""
     root = _dataset_root(cfg)
     if cfg.data in ("tiny", "small", "full") and ddp.main and not (root / "metadata.json").exists():
         sizes = {"tiny": MiniSSMBConfig.tiny(), "small": MiniSSMBConfig.small(), "full": MiniSSMBConfig.paper()}[cfg.data]
         make_mini_ssmb(root, sizes.n_train, sizes.n_test, seed=0, policy=cfg.policy, progress=cfg.progress)
+    if cfg.data == "metaworld" and ddp.main and not (root / "metadata.json").exists():
+        # imported here: the simulator is the optional ``metaworld`` extra (its ImportError names it)
+        from ..data import metaworld as metaworld_data
+
+        metaworld_data.collect_metaworld(root, progress=cfg.progress, **METAWORLD_COLLECTION)
     ddp.barrier()
     return root
 
@@ -466,7 +475,7 @@ def describe_objective(cfg: TrainConfig) -> str:
         if kw.get("cf_warmup", 0) > 0:
             terms += f"; ramp over {kw['cf_warmup']} steps"
     protocol = f"fine-tuned from {cfg.init}" if cfg.init else "from scratch"
-    return f"objective: {cfg.loss} ({terms}); protocol: {protocol}, {cfg.steps} steps of batch {cfg.batch}, {cfg.decoding} decoding"
+    return f"objective: {cfg.loss} ({terms}); protocol: {protocol}, {cfg.steps} steps of batch {cfg.batch}, {cfg.decoding} decoding, {cfg.readout} readout"
 
 
 def format_table(final: dict, columns=branch.COLUMNS) -> str:
