@@ -5,7 +5,8 @@
     python recipes/train_worldmodel.py preset=debug             # seconds: every code path
     python recipes/train_worldmodel.py preset=full device=cuda  # the paper's 30k/3k states, 50k steps
     python recipes/train_worldmodel.py resume=true              # continue after an interruption
-    python recipes/train_worldmodel.py data=data/metaworld eval_horizon=4   # MetaWorld (continuous actions)
+    python recipes/train_worldmodel.py preset=metaworld         # MetaWorld: collects its data, about an hour on 2 cores
+    python recipes/train_worldmodel.py data=data/metaworld eval_horizon=4   # any trajectory dataset (continuous actions)
     python recipes/train_worldmodel.py loss=coco init=outputs/base/checkpoint  # fine-tune a pretrained model
     torchrun --nproc_per_node 2 recipes/train_worldmodel.py     # data-parallel
 
