@@ -440,6 +440,23 @@ def test_world_model_takes_the_metaworld_recipe_tokenizer_and_copy_logit(tmp_pat
         MBPOConfig(tokenizer_norm="batch")
 
 
+
+def test_the_documented_pretraining_command_gives_mbpo_s_world_model():
+    """docs/rl.md's pretraining command (``preset=metaworld ... reward_head=slots readout=argmax``)
+    trains the world model that MBPO with the recipe's options builds, so ``wm_init=`` takes it."""
+    from coco_rl.rl.mbpo import world_model_config as mbpo_world_model
+    from coco_rl.training import parse_overrides as train_overrides
+    from coco_rl.training.trainer import world_model_config as trained_world_model
+
+    pretrained = trained_world_model(train_overrides(["preset=metaworld", "data=data/metaworld_r2explore50",
+                                                      "reward_head=slots", "readout=argmax"]), "metaworld")
+    mbpo = parse_overrides(["algo=mbpo", "demos=5", "context_frames=2", "clip_horizon=2", "tokenizer_norm=channel",
+                            "tokenizer_kernel=1", "copy_logit=6"]).mbpo
+    assert pretrained == mbpo_world_model(mbpo)
+    # the preset's own readout and reward head are another model for wm_init
+    assert trained_world_model(train_overrides(["preset=metaworld"]), "metaworld") != mbpo_world_model(mbpo)
+
+
 def test_imagined_reward_clamped_to_the_trained_range():
     real = make_storage(50)
     EpisodeWriter(real).add_episodes(toy_episode(8, batch=1, size=64))  # rewards 0..7

@@ -216,16 +216,27 @@ def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, frames: torch.Tenso
     return {"tokenizer_steps": cfg.tokenizer_steps, "tokenizer_seconds": time.perf_counter() - start}
 
 
+def world_model_config(cfg: TrainConfig, algebra: str) -> WorldModelConfig:
+    """The world model ``cfg`` trains for an ``algebra``'s actions (what its checkpoint's config holds).
+
+    Examples:
+        >>> from coco_rl.training import parse_overrides
+        >>> c = world_model_config(parse_overrides(["preset=metaworld"]), "metaworld")
+        >>> c.context_frames, c.transformer.max_frames, c.tokenizer.encoder_kernel, c.transformer.readout
+        (2, 4, 1, 'mean')
+    """
+    return WorldModelConfig.preset(cfg.size, algebra=algebra, context_frames=cfg.context_frames,
+                                   horizon=max(cfg.horizon, 1), decoding=cfg.decoding,
+                                   grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid,
+                                   copy_logit=cfg.copy_logit, tokenizer_norm=cfg.tokenizer_norm,
+                                   tokenizer_kernel=cfg.tokenizer_kernel, factored_head=cfg.factored_head,
+                                   readout=cfg.readout, detach_heads=cfg.detach_heads,
+                                   reward_head=cfg.reward_head)
+
+
 def build_model(cfg: TrainConfig, data: _Data, ddp: Distributed) -> tuple[CoCoWorldModel, dict]:
     """The world model of ``cfg`` for ``data``'s algebra, warm-started from ``cfg.init`` when given."""
-    wm_cfg = WorldModelConfig.preset(cfg.size, algebra=data.algebra, context_frames=cfg.context_frames,
-                                     horizon=max(cfg.horizon, 1), decoding=cfg.decoding,
-                                     grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid,
-                                     copy_logit=cfg.copy_logit, tokenizer_norm=cfg.tokenizer_norm,
-                                     tokenizer_kernel=cfg.tokenizer_kernel, factored_head=cfg.factored_head,
-                                     readout=cfg.readout, detach_heads=cfg.detach_heads,
-                                     reward_head=cfg.reward_head)
-    model = CoCoWorldModel(wm_cfg, device=ddp.device)
+    model = CoCoWorldModel(world_model_config(cfg, data.algebra), device=ddp.device)
     meta = {}
     if cfg.init:
         init = load_checkpoint(cfg.init)
