@@ -369,6 +369,7 @@ def test_metaworld_preset_is_the_recorded_recipe():
 def test_data_metaworld_is_collected_once_and_trains_with_the_preset(tmp_path, monkeypatch):
     from coco_rl.data import metaworld as metaworld_data
     from coco_rl.data.trajectories import write_trajectories
+    from coco_rl.models.checkpoint import load_checkpoint
 
     calls = []
 
@@ -385,17 +386,11 @@ def test_data_metaworld_is_collected_once_and_trains_with_the_preset(tmp_path, m
     assert calls == [(tmp_path / "data" / "metaworld_explore50",
                       {"episodes_per_task": 50, "test_episodes_per_task": 2, "noise": 0.1, "action_repeat": 4,
                        "explore": 0.5, "seed": 0, "progress": False})]
-    tf = load_checkpoint_config(res["checkpoint"])
-    assert (tf["context_frames"], tf["transformer"]["readout"], tf["transformer"]["copy_logit"]) == (2, "mean", 6.0)
+    trained = load_checkpoint(res["checkpoint"]).config
+    assert (trained.context_frames, trained.transformer.readout, trained.transformer.copy_logit) == (2, "mean", 6.0)
     assert res["final"]["horizon"] == 3
     run(parse_overrides([*small, f"out={tmp_path / 'b'}", "loss=coco"]))
     assert len(calls) == 1  # present now: not collected again
-
-
-def load_checkpoint_config(path):
-    from coco_rl.models.checkpoint import load_checkpoint
-
-    return load_checkpoint(path).config.to_dict()
 
 
 def test_readout_is_decoding_only_the_weights_do_not_depend_on_it(tmp_path):

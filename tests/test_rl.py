@@ -406,11 +406,17 @@ def test_world_model_init_from_a_checkpoint(tmp_path):
                                           "reward_head": "linear"}))
 
 
+def _encoder_residual_kernels(learner):
+    """The kernel sizes of the tokenizer encoder's residual convolutions (width in = width out)."""
+    return {m.kernel_size for m in learner.model.tokenizer.encoder.modules()
+            if isinstance(m, torch.nn.Conv2d) and m.in_channels == m.out_channels}
+
 
 def test_world_model_takes_the_metaworld_recipe_tokenizer_and_copy_logit(tmp_path):
     """MBPO can build (and start from) the main job's MetaWorld recipe: per-patch tokenizer
     (1x1 residual convolutions, per-position norm), the copy logit, two context frames."""
     from coco_rl.models import CoCoWorldModel, save_checkpoint
+    from coco_rl.models.tokenizer import ChannelNorm
     from coco_rl.rl.mbpo import world_model_config
 
     real = make_storage(50)
@@ -419,13 +425,8 @@ def test_world_model_takes_the_metaworld_recipe_tokenizer_and_copy_logit(tmp_pat
               "copy_logit": 6.0}
     cfg = MBPOConfig(**{**MBPOConfig.debug().to_dict(), **recipe})
     learner = WorldModelLearner(real, cfg, seed=0)
-    encoder_kernels = {m.kernel_size for m in learner.model.tokenizer.encoder.modules()
-                       if isinstance(m, torch.nn.Conv2d) and m.in_channels == m.out_channels}
-    assert encoder_kernels == {(1, 1)}, encoder_kernels
-    default_kernels = {m.kernel_size for m in WorldModelLearner(real, MBPOConfig.debug(), seed=0).model.tokenizer.encoder.modules()
-                       if isinstance(m, torch.nn.Conv2d) and m.in_channels == m.out_channels}
-    assert default_kernels == {(3, 3)}, default_kernels
-    from coco_rl.models.tokenizer import ChannelNorm
+    assert _encoder_residual_kernels(learner) == {(1, 1)}
+    assert _encoder_residual_kernels(WorldModelLearner(real, MBPOConfig.debug(), seed=0)) == {(3, 3)}
     assert any(isinstance(m, ChannelNorm) for m in learner.model.tokenizer.encoder.modules())
     assert learner.model.config.transformer.copy_logit == 6.0
     assert learner.clips.sample()["pixels"].shape[1] == 2 - 1 + 2  # clips of ctx 2 + 2 steps
@@ -438,7 +439,6 @@ def test_world_model_takes_the_metaworld_recipe_tokenizer_and_copy_logit(tmp_pat
         MBPOConfig(tokenizer_kernel=5)
     with pytest.raises(ValueError, match="tokenizer_norm='batch'"):
         MBPOConfig(tokenizer_norm="batch")
-
 
 
 def test_the_documented_pretraining_command_gives_mbpo_s_world_model():

@@ -46,6 +46,12 @@ from ..frames import to_float
 __all__ = ["TokenizerConfig", "FSQ", "VideoTokenizer"]
 
 
+ENCODER_NORMS = ("group", "channel")
+"""The encoder normalisations ``TokenizerConfig.encoder_norm`` takes."""
+ENCODER_KERNELS = (1, 3)
+"""The residual-convolution kernels ``TokenizerConfig.encoder_kernel`` takes."""
+
+
 @dataclass
 class TokenizerConfig:
     """Tokenizer architecture."""
@@ -87,9 +93,9 @@ class TokenizerConfig:
         self.levels = tuple(int(x) for x in self.levels)
         if any(level < 2 for level in self.levels):
             raise ValueError(f"FSQ levels must be >= 2, got {self.levels}")
-        if self.encoder_kernel not in (1, 3):
+        if self.encoder_kernel not in ENCODER_KERNELS:
             raise ValueError(f"encoder_kernel must be 1 or 3, got {self.encoder_kernel}")
-        if self.encoder_norm not in ("group", "channel"):
+        if self.encoder_norm not in ENCODER_NORMS:
             raise ValueError(f"encoder_norm must be 'group' or 'channel', got {self.encoder_norm!r}")
 
     @property

@@ -57,6 +57,7 @@ from torchrl.envs import ExplorationType, TransformedEnv, set_exploration_type
 
 from ..envs.world_model_env import CoCoWorldModelEnv
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint
+from ..models.tokenizer import ENCODER_KERNELS, ENCODER_NORMS
 from ..models.world_model import PRESETS as WM_SIZES
 from ..objectives import TokenizerLoss, make_loss
 from ..training.optim import decay_param_groups
@@ -169,9 +170,10 @@ class MBPOConfig:
                      "wm_batch", "tokenizer_batch", "imagined_capacity"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.tokenizer_norm not in ("group", "channel"):
+        # checked here too, so that the error names MBPO's option rather than the tokenizer's field
+        if self.tokenizer_norm not in ENCODER_NORMS:
             raise ValueError(f"tokenizer_norm={self.tokenizer_norm!r}: choose 'group' or 'channel'")
-        if self.tokenizer_kernel not in (1, 3):
+        if self.tokenizer_kernel not in ENCODER_KERNELS:
             raise ValueError(f"tokenizer_kernel must be 1 or 3, got {self.tokenizer_kernel}")
         if self.clip_horizon < 0:
             raise ValueError(f"clip_horizon must be >= 0 (0: horizon), got {self.clip_horizon}")
