@@ -28,6 +28,15 @@ far, committed), so that the 18-cell study builds up across machines whose outpu
     MUJOCO_GL=egl python benchmarks/mbpo.py --set demos=5 checkpoint_every=2000 --threads 1 \
         --results benchmarks/results/mbpo --out outputs/bench_mbpo_detach
 
+``--results DIR OTHER ...`` also draws on other studies' records: a run recorded in a later
+folder counts when it is the same run (``config_differences``: an option the method never
+reads, such as a world-model option for ``drqv2``, does not count); cells of other options
+there are passed over. New runs are recorded in the first folder only. So MBPO studies that
+change only the world model pair with the DrQ-v2 cells recorded once::
+
+    python benchmarks/mbpo.py --report --set demos=5 context_frames=2 ... --methods drqv2 mbpo-baseline mbpo-coco \
+        --results benchmarks/results/mbpo_recipe benchmarks/results/mbpo
+
 ``--throughput`` times TorchRL ``Collector``s with ``num_collectors`` = 1, 2, 4 (processes
 on this machine; uniform random actions unless ``--with-policy``, which acts with the
 DrQ-v2 policy of the preset) for ``--steps`` agent steps after a warm-up batch and
@@ -71,24 +80,31 @@ def run_config(args, task: str, method: str, seed: int):
 
 
 def recorded(args, task: str, method: str, seed: int) -> dict | None:
-    """The ``metrics.json`` of this run under ``--results`` when it reached ``--frames`` with
-    the options asked for; ``None`` when there is none; stops, naming them, on other options."""
+    """The ``metrics.json`` of this run when it is recorded with ``--frames`` reached and the
+    options asked for: under the first ``--results`` folder (a record there of other options
+    stops the benchmark, naming them), else under a later one (whose records of other options
+    are other studies' cells and are passed over); ``None`` when there is none."""
     if not args.results:
         return None
     from coco_rl.io import read_json
     from coco_rl.rl.runner import config_differences
 
-    path = run_dir(Path(args.results), task, method, seed) / "metrics.json"
-    if not path.is_file():
-        return None
-    done = read_json(path, error=SystemExit, what="recorded run")
-    if "config" not in done or "frames" not in done:
-        raise SystemExit(f"{path} is not a finished run's metrics.json (no 'config' or 'frames')")
-    diff = config_differences(done["config"], run_config(args, task, method, seed))
-    if diff:
-        raise SystemExit(f"{path} records a run of other options ({diff}): pass the same --set / --preset, "
-                         "or another --results")
-    return done if done["frames"] >= args.frames else None
+    for i, root in enumerate(args.results):
+        path = run_dir(Path(root), task, method, seed) / "metrics.json"
+        if not path.is_file():
+            continue
+        done = read_json(path, error=SystemExit, what="recorded run")
+        if "config" not in done or "frames" not in done:
+            raise SystemExit(f"{path} is not a finished run's metrics.json (no 'config' or 'frames')")
+        diff = config_differences(done["config"], run_config(args, task, method, seed))
+        if diff and i == 0:
+            raise SystemExit(f"{path} records a run of other options ({diff}): pass the same --set / --preset, "
+                             "or another --results")
+        if not diff and done["frames"] >= args.frames:
+            return {**done, "recorded_in": str(path)}
+        if i == 0:
+            return None  # this study's own cell, short of --frames: run it (it continues under --out)
+    return None
 
 
 def record(args, task: str, method: str, seed: int) -> None:
@@ -98,18 +114,18 @@ def record(args, task: str, method: str, seed: int) -> None:
     metrics = run_dir(Path(args.out), task, method, seed) / "metrics.json"
     done = json.loads(metrics.read_text())
     if done["frames"] >= args.frames:
-        target = run_dir(Path(args.results), task, method, seed) / "metrics.json"
+        target = run_dir(Path(args.results[0]), task, method, seed) / "metrics.json"
         target.parent.mkdir(parents=True, exist_ok=True)
         write_json(target, done, indent=1)
         print(f"    recorded in {target}", flush=True)
 
 
 def _metrics_path(args, task: str, method: str, seed: int) -> Path | None:
-    """The run's ``metrics.json`` under ``--out``, else under ``--results``, else ``None``."""
-    for root in (args.out, args.results):
-        if root and (path := run_dir(Path(root), task, method, seed) / "metrics.json").is_file():
-            return path
-    return None
+    """The run's ``metrics.json`` under ``--out``, else its record (``recorded``), else ``None``."""
+    if (path := run_dir(Path(args.out), task, method, seed) / "metrics.json").is_file():
+        return path
+    done = recorded(args, task, method, seed)
+    return Path(done["recorded_in"]) if done else None
 
 
 def run_all(args) -> None:
@@ -125,7 +141,7 @@ def run_all(args) -> None:
         if status == "done" and args.results and kept is None:
             record(args, task, method, seed)  # finished under --out before --results was given
         elif status != "done" and kept is not None:
-            status = f"done (recorded in {args.results})"
+            status = f"done (recorded in {Path(kept['recorded_in']).parents[3]})"
         print(f"[{i + 1}/{len(jobs)}] {task} {method} seed {seed}: {status}", flush=True)
         if status.startswith("done"):
             continue
@@ -306,8 +322,9 @@ def main(argv=None):
     p.add_argument("--set", nargs="*", default=[], help="more key=value options of every run")
     p.add_argument("--threads", type=int, default=2, help="torch threads per run")
     p.add_argument("--out", default="outputs/bench_mbpo")
-    p.add_argument("--results", default=None, help="a record of finished runs' metrics.json (e.g. benchmarks/results/mbpo): "
-                   "runs recorded there are done, runs finished here are copied there")
+    p.add_argument("--results", nargs="+", default=None,
+                   help="records of finished runs' metrics.json (e.g. benchmarks/results/mbpo): runs recorded there "
+                   "with these options are done; runs finished here are copied into the first")
     p.add_argument("--report", action="store_true", help="only the table and curves of what has run")
     p.add_argument("--throughput", action="store_true", help="only the collector throughput")
     p.add_argument("--workers", nargs="+", type=int, default=[1, 2, 4])

@@ -96,3 +96,30 @@ def test_results_record_of_other_options_stops_naming_them(tmp_path, monkeypatch
     monkeypatch.setattr(bench.subprocess, "run", lambda *a, **k: pytest.fail("a run was started"))
     with pytest.raises(SystemExit, match=r"other options \(demos=5 there, 0 here\)"):
         bench.main([*ARGS, "--out", str(tmp_path / "out"), "--results", str(results)])
+
+
+def test_later_results_folders_lend_the_same_runs_and_pass_over_others(tmp_path, monkeypatch):
+    """A cell recorded in a later --results folder with the options asked for is done; one of
+    other options there is another study's and is run (and recorded in the first folder)."""
+    out, mine, other = tmp_path / "out", tmp_path / "mine", tmp_path / "other"
+    # DrQ-v2 reads no world-model option: a world-model --set leaves its recorded run the same run
+    _cell(other, _config())
+    monkeypatch.setattr(bench.subprocess, "run", lambda *a, **k: pytest.fail("a recorded run was started"))
+    args = [*ARGS, "--out", str(out), "--set", "copy_logit=6", "--results", str(mine), str(other)]
+    summary = bench.main(args)
+    assert summary["table"][0]["mean"] == 0.75
+    assert not (mine / TASK).exists()
+
+    started = []
+
+    def finish(cmd, env):
+        started.append(cmd)
+        folder = Path(next(c for c in cmd if c.startswith("out=")).removeprefix("out="))
+        _cell(folder.parents[2], _config())
+        return bench.subprocess.CompletedProcess(cmd, 0)
+
+    (other / TASK / "drqv2" / "seed0" / "metrics.json").write_text(
+        json.dumps({"frames": 20_000, "history": [{"frames": 20_000, "success_rate": 0.1}], "config": _config("demos=5")}))
+    monkeypatch.setattr(bench.subprocess, "run", finish)
+    bench.main([*ARGS, "--out", str(out), "--results", str(mine), str(other)])
+    assert len(started) == 1 and (mine / TASK / "drqv2" / "seed0" / "metrics.json").is_file()
