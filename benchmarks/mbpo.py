@@ -79,32 +79,45 @@ def run_config(args, task: str, method: str, seed: int):
                             f"total_frames={args.frames}", *args.set])
 
 
-def recorded(args, task: str, method: str, seed: int) -> dict | None:
-    """The ``metrics.json`` of this run when it is recorded with ``--frames`` reached and the
-    options asked for: under the first ``--results`` folder (a record there of other options
-    stops the benchmark, naming them), else under a later one (whose records of other options
-    are other studies' cells and are passed over); ``None`` when there is none."""
-    if not args.results:
-        return None
+def _read_record(args, path: Path, task: str, method: str, seed: int) -> tuple[dict, str]:
+    """A recorded ``metrics.json`` and the options that make it another run than this one's
+    (``config_differences``; ``""`` when it is the same run)."""
     from coco_rl.io import read_json
     from coco_rl.rl.runner import config_differences
 
-    for i, root in enumerate(args.results):
+    done = read_json(path, error=SystemExit, what="recorded run")
+    if "config" not in done or "frames" not in done:
+        raise SystemExit(f"{path} is not a finished run's metrics.json (no 'config' or 'frames')")
+    return done, config_differences(done["config"], run_config(args, task, method, seed))
+
+
+def _lent(args, task: str, method: str, seed: int) -> Path | None:
+    """This run's ``metrics.json`` in a later ``--results`` folder: the first recorded there
+    with the options asked for and ``--frames`` reached (other studies' cells are passed over)."""
+    for root in (args.results or [])[1:]:
         path = run_dir(Path(root), task, method, seed) / "metrics.json"
-        if not path.is_file():
-            continue
-        done = read_json(path, error=SystemExit, what="recorded run")
-        if "config" not in done or "frames" not in done:
-            raise SystemExit(f"{path} is not a finished run's metrics.json (no 'config' or 'frames')")
-        diff = config_differences(done["config"], run_config(args, task, method, seed))
-        if diff and i == 0:
-            raise SystemExit(f"{path} records a run of other options ({diff}): pass the same --set / --preset, "
-                             "or another --results")
-        if not diff and done["frames"] >= args.frames:
-            return {**done, "recorded_in": str(path)}
-        if i == 0:
-            return None  # this study's own cell, short of --frames: run it (it continues under --out)
+        if path.is_file():
+            done, diff = _read_record(args, path, task, method, seed)
+            if not diff and done["frames"] >= args.frames:
+                return path
     return None
+
+
+def recorded(args, task: str, method: str, seed: int) -> Path | None:
+    """The ``metrics.json`` that records this run with ``--frames`` reached: the first
+    ``--results`` folder's (a record there of other options stops the benchmark, naming
+    them; one short of ``--frames`` is this study's cell still to run), else one lent by a
+    later folder (``_lent``); ``None`` when there is none."""
+    if not args.results:
+        return None
+    path = run_dir(Path(args.results[0]), task, method, seed) / "metrics.json"
+    if not path.is_file():
+        return _lent(args, task, method, seed)
+    done, diff = _read_record(args, path, task, method, seed)
+    if diff:
+        raise SystemExit(f"{path} records a run of other options ({diff}): pass the same --set / --preset, "
+                         "or another --results")
+    return path if done["frames"] >= args.frames else None
 
 
 def record(args, task: str, method: str, seed: int) -> None:
@@ -121,11 +134,12 @@ def record(args, task: str, method: str, seed: int) -> None:
 
 
 def _metrics_path(args, task: str, method: str, seed: int) -> Path | None:
-    """The run's ``metrics.json`` under ``--out``, else its record (``recorded``), else ``None``."""
-    if (path := run_dir(Path(args.out), task, method, seed) / "metrics.json").is_file():
-        return path
-    done = recorded(args, task, method, seed)
-    return Path(done["recorded_in"]) if done else None
+    """The run's ``metrics.json`` under ``--out``, else under the first ``--results`` folder,
+    else one lent by a later folder (``_lent``), else ``None``."""
+    for root in (args.out, *(args.results or [])[:1]):
+        if (path := run_dir(Path(root), task, method, seed) / "metrics.json").is_file():
+            return path
+    return _lent(args, task, method, seed)
 
 
 def run_all(args) -> None:
@@ -141,7 +155,7 @@ def run_all(args) -> None:
         if status == "done" and args.results and kept is None:
             record(args, task, method, seed)  # finished under --out before --results was given
         elif status != "done" and kept is not None:
-            status = f"done (recorded in {Path(kept['recorded_in']).parents[3]})"
+            status = f"done (recorded in {kept})"
         print(f"[{i + 1}/{len(jobs)}] {task} {method} seed {seed}: {status}", flush=True)
         if status.startswith("done"):
             continue

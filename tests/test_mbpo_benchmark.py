@@ -123,3 +123,15 @@ def test_later_results_folders_lend_the_same_runs_and_pass_over_others(tmp_path,
     monkeypatch.setattr(bench.subprocess, "run", finish)
     bench.main([*ARGS, "--out", str(out), "--results", str(mine), str(other)])
     assert len(started) == 1 and (mine / TASK / "drqv2" / "seed0" / "metrics.json").is_file()
+
+
+def test_report_reads_the_first_results_folder_as_recorded(tmp_path):
+    """--report draws no runs, so it reads the study's own record whatever --set it is given
+    (docs/rl.md's report commands pass none); only lent cells must be the same run."""
+    results = tmp_path / "results"
+    _cell(results, _config("demos=5"))
+    summary = bench.main([*ARGS, "--report", "--out", str(tmp_path / "out"), "--results", str(results)])
+    assert summary["table"][0]["mean"] == 0.75
+    summary = bench.main([*ARGS, "--report", "--out", str(tmp_path / "out2"), "--results", str(tmp_path / "none"),
+                          str(results)])
+    assert summary["table"] == []
