@@ -37,6 +37,15 @@ change only the world model pair with the DrQ-v2 cells recorded once::
     python benchmarks/mbpo.py --report --set demos=5 context_frames=2 ... --methods drqv2 mbpo-baseline mbpo-coco \
         --results benchmarks/results/mbpo_recipe benchmarks/results/mbpo
 
+``--versus DIR`` (with the report) sets this study against another of other options: each
+method's cells recorded in ``DIR`` (read as recorded, like ``--report`` reads its first
+folder) join the table and the curves as ``<method> @ <DIR's name>``, and each method is paired
+with its own cells there, seed by seed (``<method> - <method> @ <name>``). So a change of one
+option (a shorter exploration schedule, say) is measured against the cells it changes::
+
+    python benchmarks/mbpo.py --report --set demos=5 std_frames=5000 --methods drqv2 \
+        --results benchmarks/results/mbpo_drq_std5k --versus benchmarks/results/mbpo
+
 ``--throughput`` times TorchRL ``Collector``s with ``num_collectors`` = 1, 2, 4 (processes
 on this machine; uniform random actions unless ``--with-policy``, which acts with the
 DrQ-v2 policy of the preset) for ``--steps`` agent steps after a warm-up batch and
@@ -184,11 +193,17 @@ def report(args) -> dict:
     out = Path(args.out)
     at = args.at or [args.frames]
     table, curves, paired = {}, {}, {}
+    versus = Path(args.versus) if args.versus else None
+    methods = [*args.methods, *([f"{m} @ {versus.name}" for m in args.methods] if versus else [])]
     for task in args.tasks:
-        for method in args.methods:
+        for method in methods:
             histories = {}
             for seed in args.seeds:
-                path = _metrics_path(args, task, method, seed)
+                if " @ " in method:  # the other study's cell, as recorded there
+                    path = run_dir(versus, task, method.split(" @ ")[0], seed) / "metrics.json"
+                    path = path if path.is_file() else None
+                else:
+                    path = _metrics_path(args, task, method, seed)
                 if path is not None:
                     histories[seed] = json.loads(path.read_text())["history"]
             if not histories:
@@ -198,7 +213,9 @@ def report(args) -> dict:
                 values = {s: v for s, h in histories.items() if (v := _at(h, frames)) is not None and h[-1]["frames"] >= frames}
                 if values:
                     table[(task, method, frames)] = {**mean_interval(list(values.values())), "per_seed": values}
-        for a, b in (("mbpo-coco", "mbpo-baseline"), ("mbpo-coco", "drqv2"), ("mbpo-baseline", "drqv2")):
+        pairs = [("mbpo-coco", "mbpo-baseline"), ("mbpo-coco", "drqv2"), ("mbpo-baseline", "drqv2")]
+        pairs += [(m, f"{m} @ {versus.name}") for m in args.methods] if versus else []
+        for a, b in pairs:
             for frames in at:
                 x, y = table.get((task, a, frames)), table.get((task, b, frames))
                 if x and y:
@@ -209,7 +226,7 @@ def report(args) -> dict:
     lines = ["| task | method | " + " | ".join(f"success @ {f:,} frames" for f in at) + " |",
              "|---|---|" + "---|" * len(at)]
     for task in args.tasks:
-        for method in args.methods:
+        for method in methods:
             cells = []
             for frames in at:
                 r = table.get((task, method, frames))
@@ -236,7 +253,7 @@ def report(args) -> dict:
                "paired": [{"task": t, "a": a, "b": b, "frames": f, **r} for (t, a, b, f), r in paired.items()]}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     if curves:
-        _plot(curves, args.tasks, args.methods, out / "curves.png")
+        _plot(curves, args.tasks, methods, out / "curves.png")
     return summary
 
 
@@ -256,7 +273,7 @@ def _plot(curves: dict, tasks, methods, path: Path) -> None:
             stats = [mean_interval([v for hist in histories.values() if hist[-1]["frames"] >= f
                                 and (v := _at(hist, f)) is not None] or [float("nan")]) for f in grid]
             mean = [s["mean"] for s in stats]
-            ax.plot(grid, mean, label=method)
+            ax.plot(grid, mean, label=method, linestyle="--" if " @ " in method else "-")
             if all(s["n"] >= 2 for s in stats):
                 ax.fill_between(grid, [s["low"] for s in stats], [s["high"] for s in stats], alpha=0.2)
         ax.set_title(task, fontsize=9)
@@ -340,6 +357,8 @@ def main(argv=None):
                    help="records of finished runs' metrics.json (e.g. benchmarks/results/mbpo): runs recorded there "
                    "with these options are done; runs finished here are copied into the first")
     p.add_argument("--report", action="store_true", help="only the table and curves of what has run")
+    p.add_argument("--versus", default=None, help="another study's record (other options): its cells join the "
+                   "report as '<method> @ <name>', each method paired with its own cells there")
     p.add_argument("--throughput", action="store_true", help="only the collector throughput")
     p.add_argument("--workers", nargs="+", type=int, default=[1, 2, 4])
     p.add_argument("--steps", type=int, default=400, help="--throughput: agent steps timed per worker count")

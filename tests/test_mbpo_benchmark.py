@@ -135,3 +135,24 @@ def test_report_reads_the_first_results_folder_as_recorded(tmp_path):
     summary = bench.main([*ARGS, "--report", "--out", str(tmp_path / "out2"), "--results", str(tmp_path / "none"),
                           str(results)])
     assert summary["table"] == []
+
+
+def test_versus_pairs_each_method_with_its_cells_in_another_study(tmp_path):
+    """--versus: the other study's cells join the table as '<method> @ <name>' and each method is
+    paired with them seed by seed; expected values by hand."""
+    new, old = tmp_path / "new", tmp_path / "old"
+    for seed, (a, b) in enumerate([((0.5, 0.9), (0.0, 0.3)), ((0.4, 0.7), (0.1, 0.7)), ((0.6, 1.0), (0.0, 0.2))]):
+        _run(new, "drqv2", seed, list(a))
+        _run(old, "drqv2", seed, list(b))
+    summary = bench.main(["--report", "--out", str(tmp_path / "out"), "--tasks", TASK, "--methods", "drqv2",
+                          "--at", "10000", "20000", "--results", str(new), "--versus", str(old)])
+    rows = {(r["method"], r["frames"]): r["mean"] for r in summary["table"]}
+    assert rows[("drqv2 @ old", 20_000)] == pytest.approx(1.2 / 3)
+    assert rows[("drqv2", 10_000)] == pytest.approx(0.5)
+    paired = {(r["a"], r["b"], r["frames"]): r for r in summary["paired"]}
+    assert set(paired) == {("drqv2", "drqv2 @ old", 10_000), ("drqv2", "drqv2 @ old", 20_000)}
+    # differences 0.6, 0.0, 0.8 at 20k: mean 0.467, sd 0.416, t(2) = 4.303
+    r = paired[("drqv2", "drqv2 @ old", 20_000)]
+    assert r["mean"] == pytest.approx(1.4 / 3)
+    assert r["high"] - r["mean"] == pytest.approx(4.3027 * 0.41633 / 3 ** 0.5, abs=2e-3)
+    assert "drqv2 - drqv2 @ old" in (tmp_path / "out" / "summary.md").read_text()
