@@ -366,6 +366,8 @@ def main(argv=None):
     p.add_argument("--keep-going", action="store_true", help="go on after a failed run")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
+    if args.versus and not Path(args.versus).is_dir():
+        raise SystemExit(f"--versus {args.versus}: no such folder (another study's --results record)")
     if args.throughput:
         return throughput(args)
     if not args.report:

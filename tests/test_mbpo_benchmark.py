@@ -156,3 +156,5 @@ def test_versus_pairs_each_method_with_its_cells_in_another_study(tmp_path):
     assert r["mean"] == pytest.approx(1.4 / 3)
     assert r["high"] - r["mean"] == pytest.approx(4.3027 * 0.41633 / 3 ** 0.5, abs=2e-3)
     assert "drqv2 - drqv2 @ old" in (tmp_path / "out" / "summary.md").read_text()
+    with pytest.raises(SystemExit, match="--versus .*no such folder"):
+        bench.main(["--report", "--out", str(tmp_path / "out"), "--versus", str(tmp_path / "missing")])
