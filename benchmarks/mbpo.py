@@ -46,6 +46,9 @@ option (a shorter exploration schedule, say) is measured against the cells it ch
     python benchmarks/mbpo.py --report --set demos=5 std_frames=5000 --methods drqv2 \
         --results benchmarks/results/mbpo_drq_std5k --versus benchmarks/results/mbpo
 
+``--mean-from F`` adds a column (and its paired differences): each run's mean success over
+its evaluations from ``F`` frames to ``--frames``, steadier than one evaluation of 10 episodes.
+
 ``--throughput`` times TorchRL ``Collector``s with ``num_collectors`` = 1, 2, 4 (processes
 on this machine; uniform random actions unless ``--with-policy``, which acts with the
 DrQ-v2 policy of the preset) for ``--steps`` agent steps after a warm-up batch and
@@ -187,11 +190,29 @@ def _at(history: list[dict], frames: int) -> float | None:
     return rows[-1]["success_rate"] if rows else None
 
 
+def _value(history: list[dict], column: int | str, args) -> float | None:
+    """A run's success at a frame count (the last evaluation at or before it, once the run got
+    there), or for the ``--mean-from`` column the mean over its evaluations from that frame count
+    to ``--frames`` (only for a run that reached ``--frames``)."""
+    if isinstance(column, int):
+        return _at(history, column) if history[-1]["frames"] >= column else None
+    if history[-1]["frames"] < args.frames:
+        return None
+    values = [h["success_rate"] for h in history if args.mean_from <= h["frames"] <= args.frames]
+    return sum(values) / len(values) if values else None
+
+
+def _column(column: int | str) -> str:
+    return f"success @ {column:,} frames" if isinstance(column, int) else f"success, {column} frames"
+
+
 def report(args) -> dict:
     from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
 
     out = Path(args.out)
-    at = args.at or [args.frames]
+    at = list(args.at or [args.frames])
+    if args.mean_from is not None:  # a steadier figure than one evaluation of 10 episodes
+        at.append(f"mean {args.mean_from:,}-{args.frames:,}")
     table, curves, paired = {}, {}, {}
     versus = Path(args.versus) if args.versus else None
     methods = [*args.methods, *([f"{m} @ {versus.name}" for m in args.methods] if versus else [])]
@@ -210,7 +231,7 @@ def report(args) -> dict:
                 continue
             curves[(task, method)] = histories
             for frames in at:
-                values = {s: v for s, h in histories.items() if (v := _at(h, frames)) is not None and h[-1]["frames"] >= frames}
+                values = {s: v for s, h in histories.items() if (v := _value(h, frames, args)) is not None}
                 if values:
                     table[(task, method, frames)] = {**mean_interval(list(values.values())), "per_seed": values}
         pairs = [("mbpo-coco", "mbpo-baseline"), ("mbpo-coco", "drqv2"), ("mbpo-baseline", "drqv2")]
@@ -223,7 +244,7 @@ def report(args) -> dict:
                     if len(seeds) >= 2:
                         paired[(task, a, b, frames)] = paired_difference([x["per_seed"][s] for s in seeds],
                                                                          [y["per_seed"][s] for s in seeds])
-    lines = ["| task | method | " + " | ".join(f"success @ {f:,} frames" for f in at) + " |",
+    lines = ["| task | method | " + " | ".join(_column(f) for f in at) + " |",
              "|---|---|" + "---|" * len(at)]
     for task in args.tasks:
         for method in methods:
@@ -244,7 +265,8 @@ def report(args) -> dict:
     if paired:
         lines += ["", "| task | paired difference | frames | mean [95% CI] |", "|---|---|---|---|"]
         for (task, a, b, frames), r in paired.items():
-            lines.append(f"| {task} | {a} - {b} | {frames:,} | {format_difference(r)} |")
+            lines.append(f"| {task} | {a} - {b} | {frames if isinstance(frames, str) else f'{frames:,}'} | "
+                         f"{format_difference(r)} |")
     text = "\n".join(lines)
     print(text)
     out.mkdir(parents=True, exist_ok=True)
@@ -275,7 +297,8 @@ def _plot(curves: dict, tasks, methods, path: Path) -> None:
             mean = [s["mean"] for s in stats]
             ax.plot(grid, mean, label=method, linestyle="--" if " @ " in method else "-")
             if all(s["n"] >= 2 for s in stats):
-                ax.fill_between(grid, [s["low"] for s in stats], [s["high"] for s in stats], alpha=0.2)
+                ax.fill_between(grid, [max(0.0, s["low"]) for s in stats], [min(1.0, s["high"]) for s in stats],
+                                alpha=0.2)  # a success rate's interval, clipped to [0, 1] as in the table
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("frames")
         ax.set_ylabel("success rate")
@@ -357,6 +380,8 @@ def main(argv=None):
                    help="records of finished runs' metrics.json (e.g. benchmarks/results/mbpo): runs recorded there "
                    "with these options are done; runs finished here are copied into the first")
     p.add_argument("--report", action="store_true", help="only the table and curves of what has run")
+    p.add_argument("--mean-from", type=int, default=None, help="also the mean success over each run's evaluations "
+                   "from this frame count to --frames (steadier than one evaluation)")
     p.add_argument("--versus", default=None, help="another study's record (other options): its cells join the "
                    "report as '<method> @ <name>', each method paired with its own cells there")
     p.add_argument("--throughput", action="store_true", help="only the collector throughput")

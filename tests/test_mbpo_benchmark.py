@@ -158,3 +158,24 @@ def test_versus_pairs_each_method_with_its_cells_in_another_study(tmp_path):
     assert "drqv2 - drqv2 @ old" in (tmp_path / "out" / "summary.md").read_text()
     with pytest.raises(SystemExit, match="--versus .*no such folder"):
         bench.main(["--report", "--out", str(tmp_path / "out"), "--versus", str(tmp_path / "missing")])
+
+
+def test_mean_from_averages_each_run_over_its_later_evaluations(tmp_path):
+    """--mean-from: each run's mean over its evaluations from that frame count on, in the table and
+    paired; a run that did not reach --frames has none. Expected values by hand."""
+    new, old = tmp_path / "new", tmp_path / "old"
+    for seed, (a, b) in enumerate([((0.0, 0.5, 0.9), (0.0, 0.0, 0.3)), ((0.0, 0.4, 0.7), (0.0, 0.1, 0.7)),
+                                   ((0.0, 0.6, 1.0), (0.0, 0.0, 0.2))]):
+        _run(new, "drqv2", seed, list(a))
+        _run(old, "drqv2", seed, list(b))
+    _run(new, "drqv2", 3, [0.0, 1.0])  # stopped at 20k of 30k: no mean, no pair
+    summary = bench.main(["--report", "--out", str(tmp_path / "out"), "--tasks", TASK, "--methods", "drqv2",
+                          "--seeds", "0", "1", "2", "3", "--at", "30000", "--frames", "30000", "--mean-from", "20000",
+                          "--results", str(new), "--versus", str(old)])
+    column = "mean 20,000-30,000"
+    rows = {(r["method"], r["frames"]): r for r in summary["table"]}
+    assert rows[("drqv2", column)]["per_seed"] == pytest.approx({0: 0.7, 1: 0.55, 2: 0.8})
+    assert rows[("drqv2 @ old", column)]["mean"] == pytest.approx((0.15 + 0.4 + 0.1) / 3)
+    paired = {(r["a"], r["b"], r["frames"]): r for r in summary["paired"]}
+    assert paired[("drqv2", "drqv2 @ old", column)]["mean"] == pytest.approx((0.55 + 0.15 + 0.7) / 3)
+    assert "success, mean 20,000-30,000 frames" in (tmp_path / "out" / "summary.md").read_text()
