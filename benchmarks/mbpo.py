@@ -190,20 +190,30 @@ def _at(history: list[dict], frames: int) -> float | None:
     return rows[-1]["success_rate"] if rows else None
 
 
+def _reached(history: list[dict], frames: int) -> float | None:
+    """``_at`` for a run that got to ``frames`` (``None`` for one stopped short of them)."""
+    return _at(history, frames) if history[-1]["frames"] >= frames else None
+
+
 def _value(history: list[dict], column: int | str, args) -> float | None:
-    """A run's success at a frame count (the last evaluation at or before it, once the run got
-    there), or for the ``--mean-from`` column the mean over its evaluations from that frame count
-    to ``--frames`` (only for a run that reached ``--frames``)."""
+    """A run's success at a frame count (``_reached``), or for the ``--mean-from`` column the
+    mean over its evaluations from that frame count to ``--frames`` (only for a run that
+    reached ``--frames``)."""
     if isinstance(column, int):
-        return _at(history, column) if history[-1]["frames"] >= column else None
+        return _reached(history, column)
     if history[-1]["frames"] < args.frames:
         return None
     values = [h["success_rate"] for h in history if args.mean_from <= h["frames"] <= args.frames]
     return sum(values) / len(values) if values else None
 
 
+def _frames(column: int | str) -> str:
+    """A column's frames as printed: ``20,000``, or the ``--mean-from`` column's own label."""
+    return f"{column:,}" if isinstance(column, int) else column
+
+
 def _column(column: int | str) -> str:
-    return f"success @ {column:,} frames" if isinstance(column, int) else f"success, {column} frames"
+    return f"success @ {_frames(column)} frames" if isinstance(column, int) else f"success, {column} frames"
 
 
 def report(args) -> dict:
@@ -215,13 +225,15 @@ def report(args) -> dict:
         at.append(f"mean {args.mean_from:,}-{args.frames:,}")
     table, curves, paired = {}, {}, {}
     versus = Path(args.versus) if args.versus else None
-    methods = [*args.methods, *([f"{m} @ {versus.name}" for m in args.methods] if versus else [])]
+    # the other study's cells, by label: '<method> @ <name>' -> method
+    theirs = {f"{m} @ {versus.name}": m for m in args.methods} if versus else {}
+    methods = [*args.methods, *theirs]
     for task in args.tasks:
         for method in methods:
             histories = {}
             for seed in args.seeds:
-                if " @ " in method:  # the other study's cell, as recorded there
-                    path = run_dir(versus, task, method.split(" @ ")[0], seed) / "metrics.json"
+                if method in theirs:  # the other study's cell, as recorded there
+                    path = run_dir(versus, task, theirs[method], seed) / "metrics.json"
                     path = path if path.is_file() else None
                 else:
                     path = _metrics_path(args, task, method, seed)
@@ -235,7 +247,7 @@ def report(args) -> dict:
                 if values:
                     table[(task, method, frames)] = {**mean_interval(list(values.values())), "per_seed": values}
         pairs = [("mbpo-coco", "mbpo-baseline"), ("mbpo-coco", "drqv2"), ("mbpo-baseline", "drqv2")]
-        pairs += [(m, f"{m} @ {versus.name}") for m in args.methods] if versus else []
+        pairs += [(m, label) for label, m in theirs.items()]
         for a, b in pairs:
             for frames in at:
                 x, y = table.get((task, a, frames)), table.get((task, b, frames))
@@ -265,8 +277,7 @@ def report(args) -> dict:
     if paired:
         lines += ["", "| task | paired difference | frames | mean [95% CI] |", "|---|---|---|---|"]
         for (task, a, b, frames), r in paired.items():
-            lines.append(f"| {task} | {a} - {b} | {frames if isinstance(frames, str) else f'{frames:,}'} | "
-                         f"{format_difference(r)} |")
+            lines.append(f"| {task} | {a} - {b} | {_frames(frames)} | {format_difference(r)} |")
     text = "\n".join(lines)
     print(text)
     out.mkdir(parents=True, exist_ok=True)
@@ -275,11 +286,11 @@ def report(args) -> dict:
                "paired": [{"task": t, "a": a, "b": b, "frames": f, **r} for (t, a, b, f), r in paired.items()]}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     if curves:
-        _plot(curves, args.tasks, methods, out / "curves.png")
+        _plot(curves, args.tasks, methods, out / "curves.png", dashed=set(theirs))
     return summary
 
 
-def _plot(curves: dict, tasks, methods, path: Path) -> None:
+def _plot(curves: dict, tasks, methods, path: Path, dashed: set = frozenset()) -> None:
     from coco_rl.evaluation.stats import mean_interval
     from coco_rl.viz import _pyplot
 
@@ -292,10 +303,10 @@ def _plot(curves: dict, tasks, methods, path: Path) -> None:
             if not histories:
                 continue
             grid = sorted({h["frames"] for hist in histories.values() for h in hist})
-            stats = [mean_interval([v for hist in histories.values() if hist[-1]["frames"] >= f
-                                and (v := _at(hist, f)) is not None] or [float("nan")]) for f in grid]
+            stats = [mean_interval([v for hist in histories.values() if (v := _reached(hist, f)) is not None]
+                                   or [float("nan")]) for f in grid]
             mean = [s["mean"] for s in stats]
-            ax.plot(grid, mean, label=method, linestyle="--" if " @ " in method else "-")
+            ax.plot(grid, mean, label=method, linestyle="--" if method in dashed else "-")
             if all(s["n"] >= 2 for s in stats):
                 ax.fill_between(grid, [max(0.0, s["low"]) for s in stats], [min(1.0, s["high"]) for s in stats],
                                 alpha=0.2)  # a success rate's interval, clipped to [0, 1] as in the table
@@ -393,6 +404,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.versus and not Path(args.versus).is_dir():
         raise SystemExit(f"--versus {args.versus}: no such folder (another study's --results record)")
+    if args.mean_from is not None and not 0 <= args.mean_from <= args.frames:
+        raise SystemExit(f"--mean-from {args.mean_from}: must lie in [0, --frames={args.frames}]")
     if args.throughput:
         return throughput(args)
     if not args.report:

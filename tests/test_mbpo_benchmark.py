@@ -179,3 +179,5 @@ def test_mean_from_averages_each_run_over_its_later_evaluations(tmp_path):
     paired = {(r["a"], r["b"], r["frames"]): r for r in summary["paired"]}
     assert paired[("drqv2", "drqv2 @ old", column)]["mean"] == pytest.approx((0.55 + 0.15 + 0.7) / 3)
     assert "success, mean 20,000-30,000 frames" in (tmp_path / "out" / "summary.md").read_text()
+    with pytest.raises(SystemExit, match="--mean-from 40000: must lie in"):
+        bench.main(["--report", "--out", str(tmp_path / "out"), "--mean-from", "40000"])
