@@ -1,0 +1,299 @@
+"""The recipes a study cell runs, as the study runner (``benchmarks/study.py``) sees them.
+
+A recipe is a script under ``recipes/`` that takes ``key=value`` options and writes a
+``metrics.json`` into its ``out=`` folder. For each, :class:`Recipe` says what the runner
+needs and nothing more: the full config those options build (to tell whether a finished run
+is the run asked for), where a finished run's ``metrics.json`` and an interrupted run's
+saved state lie, the options that resume one, and the values a report reads from a
+finished run.
+
+Option names are data: a recorded run's config is flattened to dotted names
+(``{"model": {"size": "tiny"}}`` reads ``model.size``) and its old names are mapped by the
+recipe's :attr:`Recipe.aliases` (old name -> current name) before it is compared, so a run
+recorded under an option's former name still counts as done.
+
+Examples:
+    >>> flat_config({"model": {"size": "tiny", "transformer": {"copy_logit": 6.0}}, "steps": 10})
+    {'model.size': 'tiny', 'model.transformer.copy_logit': 6.0, 'steps': 10}
+    >>> translate({"copy_logit": 6.0, "steps": 10}, {"copy_logit": "model.transformer.copy_logit"})
+    {'model.transformer.copy_logit': 6.0, 'steps': 10}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Mapping
+
+from coco_rl.io import differing_options, read_json
+
+__all__ = ["Recipe", "TrainWorldModel", "MBPOMetaWorld", "RECIPES", "flat_config", "translate"]
+
+
+def flat_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config as one level of dotted names."""
+    out: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, Mapping):
+            out.update(flat_config(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def translate(config: Mapping[str, Any], aliases: Mapping[str, str]) -> dict[str, Any]:
+    """``config`` (flat) with each old option name of ``aliases`` renamed to its current name;
+    a config holding both names of one option is an error naming them."""
+    out = {}
+    for key, value in config.items():
+        name = aliases.get(key, key)
+        if name in out:
+            raise ValueError(f"the recorded config sets {name!r} twice (as {key!r} and under its current name)")
+        out[name] = value
+    return out
+
+
+def _text(value: Any) -> str:
+    """A study option as the recipes' ``key=value`` parser reads it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return ",".join(_text(v) for v in value)
+    return str(value)
+
+
+def option_pairs(options: Mapping[str, Any]) -> list[str]:
+    """``{"steps": 800, "detach_heads": True}`` -> ``["steps=800", "detach_heads=true"]``."""
+    return [f"{k}={_text(v)}" for k, v in options.items()]
+
+
+class Recipe:
+    """One recipe's interface to the runner; subclasses fill it in."""
+
+    name = ""
+    script = ""
+    aliases: Mapping[str, str] = {}
+    """Old option name -> current name, for configs recorded before a rename."""
+    bounds: tuple[float, float] | None = None
+    """The range of the report's values (a rate's interval is printed clipped to it)."""
+
+    def want(self, pairs: list[str]) -> Any:
+        """What the recipe builds from ``pairs`` (compared with a recorded config)."""
+        raise NotImplementedError
+
+    def differences(self, recorded: Mapping[str, Any], want: Any) -> str:
+        """``""`` when a run recorded with config ``recorded`` is the run ``want`` asks for,
+        else the options that differ, as ``key=old (now new)`` joined by commas."""
+        raise NotImplementedError
+
+    def config_of(self, metrics: Mapping[str, Any]) -> Mapping[str, Any]:
+        """The config a finished run's ``metrics.json`` records."""
+        raise NotImplementedError
+
+    def complete(self, metrics: Mapping[str, Any], want: Any) -> bool:
+        """Whether the run got as far as ``want`` asks (a run stopped short is resumed)."""
+        return True
+
+    def state(self, folder: Path) -> Path:
+        """Where an interrupted run under ``folder`` keeps its saved state."""
+        raise NotImplementedError
+
+    def state_config(self, state: Mapping[str, Any]) -> Mapping[str, Any] | None:
+        """The config a saved state records (``None``: the recipe checks it on resume)."""
+        return None
+
+    LOCATIONS: tuple[str, ...] = ("out",)
+    """The runner's locations (``out``, ``data_dir``, ``tokenizer``, ``init``) the recipe takes."""
+
+    def location_pairs(self, locations: Mapping[str, str]) -> list[str]:
+        """Where the run writes and reads, as options (and no progress bars: the runner shows its own)."""
+        return [f"{k}={v}" for k, v in locations.items() if k in self.LOCATIONS and v] + ["progress=false"]
+
+    def resume_pairs(self, resuming: bool) -> list[str]:
+        """Options that make the recipe continue from its saved state."""
+        return ["resume=true"] if resuming else []
+
+    def prepare(self, runner, cells: list) -> dict[str, str]:
+        """Work shared by the cells about to run, done once first; returns locations they all take."""
+        return {}
+
+    def values(self, metrics: Mapping[str, Any], want: Any, report: Mapping[str, Any]) -> dict[str, float | None]:
+        """A finished run's values, by report column (``None``: the run has none)."""
+        raise NotImplementedError
+
+
+class TrainWorldModel(Recipe):
+    """``recipes/train_worldmodel.py``: the main job's defaults (the ``cpu`` preset) plus a cell's options."""
+
+    name, script = "train_worldmodel", "recipes/train_worldmodel.py"
+    aliases: Mapping[str, str] = {}
+    # options that say where files live or how a run is shown, not what is trained
+    LOCATION = ("out", "data_dir", "tokenizer", "init", "progress", "resume", "save_every")
+    METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
+    SAVE_EVERY = 250
+    """Training steps between a run's saved train states: an interrupted cell loses at most these."""
+
+    def want(self, pairs: list[str]) -> dict:
+        from coco_rl.training import parse_overrides
+
+        return _as_dict(parse_overrides(pairs))
+
+    def differences(self, recorded, want) -> str:
+        from coco_rl.training import TrainConfig
+
+        old, new = (_located(translate(flat_config(c), self.aliases)) for c in (recorded, want))
+        diff = differing_options(old, new, ignore=self.LOCATION, defaults=flat_config(_as_dict(TrainConfig())))
+        return ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
+
+    def config_of(self, metrics):
+        return metrics["meta"]["config"]
+
+    def state(self, folder: Path) -> Path:
+        return folder / "train_state" / "state.json"
+
+    def state_config(self, state):
+        return state["meta"]["config"]
+
+    LOCATIONS = ("out", "data_dir", "tokenizer", "init")
+
+    def resume_pairs(self, resuming: bool) -> list[str]:
+        # every run saves its state, so that an interrupted one continues from its last save
+        return ["resume=true", f"save_every={self.SAVE_EVERY}"]
+
+    def prepare(self, runner, cells: list) -> dict[str, str]:
+        """The study's shared tokenizer (``shared_tokenizer = true``): ``<out>/tokenizer``,
+        trained first and alone from the first from-scratch cell's options, checked to be of
+        every cell's architecture."""
+        fresh = [c for c in cells if c.start_from is None]
+        if not runner.study.shared_tokenizer or not fresh:
+            return {}
+        tokenizer = Path(runner.out) / "tokenizer"
+        if not (tokenizer / "config.json").is_file():
+            train_shared_tokenizer(runner, option_pairs(fresh[0].options), tokenizer)
+        for cell in fresh:
+            check_shared_tokenizer(tokenizer, option_pairs(cell.options))
+        return {"tokenizer": str(tokenizer)}
+
+    def values(self, metrics, want, report) -> dict[str, float | None]:
+        final = metrics["final"]
+        if report.get("evaluation") is not None:
+            final = report["evaluation"]
+        per = {f"ARC_{a}": v for a, v in final.get("ARC_per_action", {}).items()}
+        values = {k: final.get(k, per.get(k)) for k in self.METRICS}
+        values = {k: v for k, v in values.items() if v is not None}
+        return {**values, "train_seconds": metrics["meta"]["train_seconds"]}
+
+
+class MBPOMetaWorld(Recipe):
+    """``recipes/mbpo_metaworld.py``: DrQ-v2 or MBPO on one MetaWorld task; its report reads the
+    success rate at frame counts (``at``) and, with ``mean_from``, its mean over the later evaluations."""
+
+    name, script = "mbpo_metaworld", "recipes/mbpo_metaworld.py"
+    aliases: Mapping[str, str] = {}
+    bounds = (0.0, 1.0)  # success rates
+
+    def want(self, pairs: list[str]):
+        from coco_rl.rl.config import parse_overrides
+
+        return parse_overrides(pairs)
+
+    def differences(self, recorded, want) -> str:
+        from coco_rl.rl.runner import config_differences
+
+        return config_differences(_nest(translate(flat_config(recorded), self.aliases)), want)
+
+    def config_of(self, metrics):
+        if "config" not in metrics or "frames" not in metrics:
+            raise ValueError("not a finished run's metrics.json (no 'config' or 'frames')")
+        return metrics["config"]
+
+    def complete(self, metrics, want) -> bool:
+        return metrics["frames"] >= want.total_frames
+
+    def state(self, folder: Path) -> Path:
+        return folder / "state" / "state.json"
+
+    def values(self, metrics, want, report) -> dict[str, float | None]:
+        history, frames = metrics["history"], want.total_frames
+        reached = history[-1]["frames"]
+        out = {}
+        for at in report.get("at") or [frames]:
+            rows = [h for h in history if h["frames"] <= at]
+            out[f"success @ {at:,}"] = rows[-1]["success_rate"] if rows and reached >= at else None
+        start = report.get("mean_from")
+        if start is not None:
+            later = [h["success_rate"] for h in history if start <= h["frames"] <= frames]
+            out[f"success, mean {start:,}-{frames:,}"] = sum(later) / len(later) if later and reached >= frames else None
+        return out
+
+
+def train_shared_tokenizer(runner, pairs: list[str], tokenizer: Path) -> None:
+    """Train ``pairs``' tokenizer alone (with every thread the jobs will use) into ``tokenizer``."""
+    import shutil
+
+    import torch
+
+    from coco_rl.training import parse_overrides
+    from coco_rl.training.trainer import train_tokenizer_only
+
+    job = Path(runner.out) / ".tokenizer_job"
+    shutil.rmtree(job, ignore_errors=True)
+    cfg = parse_overrides([*pairs, f"out={job}", f"data_dir={runner.data_dir}", "progress=true"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, runner.threads * runner.jobs))
+    try:
+        trained = train_tokenizer_only(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    tokenizer.parent.mkdir(parents=True, exist_ok=True)
+    trained.replace(tokenizer)  # the same file system: complete, then visible under its name
+    shutil.rmtree(job, ignore_errors=True)
+
+
+def check_shared_tokenizer(tokenizer: Path, pairs: list[str]) -> None:
+    """Stop, naming both, when ``tokenizer`` is of another architecture than ``pairs``' runs
+    (another study's tokenizer under the same ``--out``)."""
+    from coco_rl.models import TokenizerConfig
+    from coco_rl.training import parse_overrides
+    from coco_rl.training.trainer import world_model_config
+
+    # a tokenizer saved before a field existed was built as its default is
+    have = {**dataclasses.asdict(TokenizerConfig()),
+            **read_json(tokenizer / "config.json", error=SystemExit, what="a tokenizer")["model"]["tokenizer"]}
+    want = dataclasses.asdict(world_model_config(parse_overrides(pairs), "minigrid").tokenizer)
+    have["levels"], want["levels"] = list(have["levels"]), list(want["levels"])
+    if have != want:
+        raise SystemExit(f"{tokenizer} is a tokenizer {have}, the runs of this study need {want}: "
+                         "give the study its own --out")
+
+
+def _as_dict(cfg) -> dict:
+    return cfg.to_dict() if hasattr(cfg, "to_dict") else dataclasses.asdict(cfg)
+
+
+def _nest(flat: Mapping[str, Any]) -> dict:
+    """Dotted names back to a nested dict (``config_differences`` reads the recorded layout)."""
+    out: dict = {}
+    for key, value in flat.items():
+        *parents, leaf = key.split(".")
+        node = out
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def _located(options: dict) -> dict:
+    """``options`` with a dataset path read as its folder name: a study's ``data`` is
+    ``{data_dir}/<name>``, and the data folder is a location (one run may be recorded from
+    ``data``, another from ``/abs/data``), not an option."""
+    data = options.get("data")
+    return {**options, "data": Path(data).name} if isinstance(data, str) and "/" in data else options
+
+
+RECIPES: dict[str, Recipe] = {r.name: r for r in (TrainWorldModel(), MBPOMetaWorld())}
+
+
+def read_metrics(path: Path) -> dict:
+    """A recipe's ``metrics.json`` (``SystemExit`` naming a corrupt one)."""
+    return read_json(path, error=SystemExit, what="a finished run's metrics.json")
