@@ -41,13 +41,14 @@ import subprocess
 import sys
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # the runner's sibling modules, also when imported
+# this checkout's library and the runner's sibling modules, also when imported from elsewhere
+sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parent)]
 
 from study_recipes import RECIPES, Recipe, option_pairs, read_metrics  # noqa: E402
 
@@ -55,10 +56,10 @@ from coco_rl.io import label_slug, read_json, write_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFINITIONS = ROOT / "benchmarks" / "studies"
-RECORD, LEGACY = "record.json", "metrics.json"
+RECORD = "record.json"
 FORMAT = "coco_rl.study/1"
 _KEYS = {"recipe", "question", "runs", "options", "control", "pairs", "seeds", "tasks", "results", "layout",
-         "shared_tokenizer", "versus", "report"}
+         "shared_tokenizer", "versus", "report", "vars"}
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,8 @@ class Study:
     shared_tokenizer: bool = False
     versus: str | None = None
     report: dict = field(default_factory=dict)
+    vars: dict = field(default_factory=dict)
+    """Defaults of the ``{name}`` placeholders its options may hold (``--var name=value`` sets them)."""
 
     def comparisons(self) -> list[tuple[str, str]]:
         """``(run, reference)`` pairs of the paired table: ``pairs``, else every run against ``control``."""
@@ -138,9 +141,10 @@ def folder_of(study: Study, label: str, seed: int, task: str | None) -> str:
 
 
 def cells(study: Study, seeds=None, tasks=None, sets: dict | None = None, ratio: float | None = None,
-          data_dir: str = "data", labels=None) -> list[Cell]:
+          data_dir: str = "data", labels=None, variables: dict | None = None) -> list[Cell]:
     """The study's cells for ``seeds`` (default: the study's) and ``tasks``; ``labels`` keeps
-    those runs (and what they pair with or start from)."""
+    those runs (and what they pair with or start from); ``variables`` fill the options'
+    ``{name}`` placeholders (over the study's ``vars``; ``{data_dir}`` and ``{seed}`` always)."""
     runs = dict(study.runs)
     if labels:
         unknown = set(labels) - set(runs)
@@ -152,7 +156,8 @@ def cells(study: Study, seeds=None, tasks=None, sets: dict | None = None, ratio:
     for task in (tasks or study.tasks or (None,)):
         for seed in (seeds if seeds is not None else study.seeds):
             for label, own in runs.items():
-                opts = resolve_options(study, own, sets or {}, ratio, data_dir)
+                fill = {**study.vars, **(variables or {}), "data_dir": data_dir, "seed": seed}
+                opts = resolve_options(study, own, sets or {}, ratio, fill)
                 start = opts.pop("from", None)
                 opts.update({"task": task} if task else {})
                 opts["seed"] = seed
@@ -160,8 +165,9 @@ def cells(study: Study, seeds=None, tasks=None, sets: dict | None = None, ratio:
     return out
 
 
-def resolve_options(study: Study, own: dict, sets: dict, ratio: float | None, data_dir: str) -> dict:
-    """A run's options: the study's, then ``sets``, then its own (``steps = "ratio"`` and ``{data_dir}`` resolved)."""
+def resolve_options(study: Study, own: dict, sets: dict, ratio: float | None, fill: dict) -> dict:
+    """A run's options: the study's, then ``sets``, then its own (``steps = "ratio"`` and the
+    ``{name}`` placeholders of ``fill`` resolved)."""
     opts = {**study.options, **sets, **own}
     if opts.get("steps") == "ratio":
         if ratio is None:
@@ -172,7 +178,10 @@ def resolve_options(study: Study, own: dict, sets: dict, ratio: float | None, da
 
             base = TrainConfig.cpu().steps
         opts["steps"] = round(ratio * int(base))
-    return {k: v.format(data_dir=data_dir) if isinstance(v, str) else v for k, v in opts.items()}
+    try:
+        return {k: v.format(**fill) if isinstance(v, str) else v for k, v in opts.items()}
+    except KeyError as err:
+        raise SystemExit(f"study {study.name!r}: an option needs --var {err.args[0]}=...; given {sorted(fill)}") from err
 
 
 # ------------------------------------------------------------------------------ records
@@ -200,8 +209,8 @@ def make_record(cell: Cell, command: list[str], metrics: dict) -> dict:
             "machine": machine(), "metrics": metrics}
 
 
-def read_record(folder: Path) -> dict | None:
-    """The record in ``folder``: its ``record.json``, else a recipe's ``metrics.json`` (a run
+def read_record(folder: Path, recipe: Recipe) -> dict | None:
+    """The record in ``folder``: its ``record.json``, else the recipe's ``metrics.json`` (a run
     finished under ``--out``, or recorded before this runner), read as a record without its
     command, commit and machine; ``None`` when there is neither."""
     path = folder / RECORD
@@ -210,7 +219,7 @@ def read_record(folder: Path) -> dict | None:
         if record.get("format") != FORMAT or "metrics" not in record:
             raise SystemExit(f"{path}: not a study record (format {record.get('format')!r}, want {FORMAT!r})")
         return {**record, "path": str(path)}
-    path = folder / LEGACY
+    path = folder / recipe.metrics_file
     if path.is_file():
         return {"format": "legacy", "metrics": read_metrics(path), "path": str(path)}
     return None
@@ -245,15 +254,24 @@ class Runner:
         return RECIPES[self.study.recipe]
 
     def want(self, cell: Cell):
-        return self.recipe.want(option_pairs(cell.options))
+        """What the recipe builds from the cell's options (``SystemExit`` naming a bad one)."""
+        try:
+            return self.recipe.want(option_pairs(cell.options))
+        except (ValueError, FileNotFoundError) as err:
+            raise SystemExit(f"run {cell.label!r} seed {cell.seed}: {err}") from err
+
+    def out_folder(self, cell: Cell) -> Path:
+        """The cell's outputs: ``<out>/<layout>``, under the study's name where the layout has none
+        (studies of one ``--out`` never share a folder)."""
+        return self.out / cell.folder if "{study}" in self.study.layout else self.out / self.study.name / cell.folder
 
     def done(self, cell: Cell) -> dict | None:
         """The cell's finished record: under ``out``, else the first ``results`` folder (either
         of other options stops, naming them), else a later folder's of equal options."""
         want = self.want(cell)
-        where = [(self.out, "--out"), *((Path(r), "--results") for r in self.results[:1])]
-        for root, flag in where:
-            record = read_record(root / cell.folder)
+        where = [(self.out_folder(cell), "--out"), *((Path(r) / cell.folder, "--results") for r in self.results[:1])]
+        for folder, flag in where:
+            record = read_record(folder, self.recipe)
             if record is None:
                 continue
             diff = mismatch(self.recipe, record, cell, want)
@@ -263,7 +281,7 @@ class Runner:
             if self.recipe.complete(record["metrics"], want):
                 return record
         for root in self.results[1:]:
-            record = read_record(Path(root) / cell.folder)
+            record = read_record(Path(root) / cell.folder, self.recipe)
             if record and not mismatch(self.recipe, record, cell, want) and self.recipe.complete(record["metrics"], want):
                 return record
         return None
@@ -272,7 +290,7 @@ class Runner:
         """Write ``record`` to the first ``results`` folder unless it is there already."""
         if self.results:
             target = Path(self.results[0]) / cell.folder
-            if not (target / RECORD).is_file() and not (target / LEGACY).is_file():
+            if not (target / RECORD).is_file() and not (target / self.recipe.metrics_file).is_file():
                 write_json(target / RECORD, {k: v for k, v in record.items() if k != "path"}, indent=1)
         return record
 
@@ -287,7 +305,7 @@ class Runner:
         for path in sorted(self.out.glob(pattern)):
             if path.is_symlink() or path.relative_to(self.out).parts[0] == own:
                 continue
-            record = read_record(path)
+            record = read_record(path, self.recipe)
             if record and not mismatch(self.recipe, record, cell, want):
                 return path
         return None
@@ -298,7 +316,7 @@ class Runner:
         done = self.done(cell)
         if done is not None:
             return self.keep(cell, done)
-        out, recipe = self.out / cell.folder, self.recipe
+        out, recipe = self.out_folder(cell), self.recipe
         state = recipe.state(out)
         resuming = state.is_file()
         if resuming:
@@ -310,10 +328,11 @@ class Runner:
         elif not out.exists() and (twin := self.twin(cell)) is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
             out.symlink_to(os.path.relpath(twin, out.parent), target_is_directory=True)
-            return self.keep(cell, read_record(out))
+            return self.keep(cell, read_record(out, recipe))
         locations = {"out": str(out), "data_dir": self.data_dir, **(shared or {})}
         if cell.start_from:
-            parent = self.out / folder_of(self.study, cell.start_from, cell.seed, cell.task) / "checkpoint"
+            parent = self.out_folder(replace(cell, folder=folder_of(self.study, cell.start_from, cell.seed, cell.task)))
+            parent = parent / "checkpoint"
             if not parent.is_dir():
                 raise SystemExit(f"run {cell.label!r} seed {cell.seed} starts from {cell.start_from!r}, whose "
                                  f"checkpoint {parent} is not under this --out: run it here first")
@@ -328,8 +347,8 @@ class Runner:
         (out / "runner.log").write_text(res.stdout + res.stderr)
         if res.returncode:
             raise RuntimeError(f"{' '.join(command)} failed (exit {res.returncode}):\n{res.stderr[-3000:]}")
-        metrics = read_metrics(out / LEGACY)
-        record = make_record(cell, [Path(command[0]).name, *command[1:]], metrics)
+        metrics = read_metrics(out / recipe.metrics_file)
+        record = make_record(cell, ["python", recipe.script, *command[2:]], metrics)
         write_json(out / RECORD, record, indent=1)
         return self.keep(cell, {**record, "path": str(out / RECORD)})
 
@@ -337,19 +356,25 @@ class Runner:
         """Every cell of ``todo``, ``jobs`` at a time; a warm-started cell after the one it starts from."""
         left = [c for c in todo if self.done(c) is None]
         shared = self.recipe.prepare(self, left)
-        records: dict[Cell, dict] = {}
+        key = {(c.label, c.seed, c.task): i for i, c in enumerate(todo)}
+        records: dict[int, dict] = {}
         with tqdm(total=len(todo), desc=self.study.name, unit="cell") as bar:
             while len(records) < len(todo):
-                ready = [c for c in todo if c not in records and (
-                    c.start_from is None or any(d in records and d.label == c.start_from and d.seed == c.seed
-                                                and d.task == c.task for d in todo))]
-                if not ready:
-                    raise SystemExit(f"runs start from runs not in this selection: {[c.label for c in todo if c not in records]}")
+                # a cell whose start is not in this selection needs its checkpoint under --out (run() checks)
+                ready = [i for i, c in enumerate(todo) if i not in records
+                         and key.get((c.start_from, c.seed, c.task), -1) in (-1, *records)]
                 with ThreadPoolExecutor(self.jobs) as pool:
-                    for cell, record in zip(ready, pool.map(lambda c: self.run(c, shared), ready)):
-                        records[cell] = record
+                    for i, record in zip(ready, pool.map(lambda i: self.run(todo[i], shared), ready)):
+                        records[i] = record
                         bar.update()
-        return [records[c] for c in todo]
+        return [records[i] for i in range(len(todo))]
+
+
+def _pairs(items: list[str], flag: str) -> dict[str, str]:
+    bad = [item for item in items if "=" not in item]
+    if bad:
+        raise SystemExit(f"{flag} takes key=value, got {bad}")
+    return dict(item.split("=", 1) for item in items)
 
 
 def main(argv=None) -> dict | None:
@@ -367,6 +392,8 @@ def main(argv=None) -> dict | None:
                         help="record folders (default: the study's): the first is written, later ones lend equal cells")
     parser.add_argument("--out", default=None, help="outputs and the report (default: outputs/study)")
     parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--var", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="the study's {NAME} placeholders (e.g. models=outputs/study/equal_compute)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--evaluation", default=None, metavar="FILE",
@@ -384,12 +411,10 @@ def main(argv=None) -> dict | None:
     study = load_study(args.study)
     if args.evaluation and args.command != "report":
         raise SystemExit("--evaluation reads finished runs: use the report command")
-    sets = dict(pair.split("=", 1) if "=" in pair else (pair, None) for pair in args.set)
-    if None in sets.values():
-        raise SystemExit(f"--set takes key=value, got {[k for k, v in sets.items() if v is None]}")
+    sets, variables = _pairs(args.set, "--set"), _pairs(args.var, "--var")
     runner = Runner(study, Path(args.out or "outputs/study"), tuple(args.results or study.results), args.data_dir,
                     args.threads, args.jobs)
-    todo = cells(study, args.seeds, args.tasks, sets, args.ratio, args.data_dir, args.runs)
+    todo = cells(study, args.seeds, args.tasks, sets, args.ratio, args.data_dir, args.runs, variables)
     if args.command == "run":
         runner.run_all(todo)
     return report(runner, todo, args)

@@ -27,7 +27,7 @@ from typing import Any, Mapping
 
 from coco_rl.io import differing_options, read_json
 
-__all__ = ["Recipe", "TrainWorldModel", "MBPOMetaWorld", "RECIPES", "flat_config", "translate"]
+__all__ = ["Recipe", "TrainWorldModel", "MBPOMetaWorld", "PlanWorldModel", "RECIPES", "flat_config", "translate"]
 
 
 def flat_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -72,6 +72,8 @@ class Recipe:
 
     name = ""
     script = ""
+    metrics_file = "metrics.json"
+    """What the recipe writes into ``out=`` when it finishes."""
     aliases: Mapping[str, str] = {}
     """Old option name -> current name, for configs recorded before a rename."""
     bounds: tuple[float, float] | None = None
@@ -267,6 +269,44 @@ def check_shared_tokenizer(tokenizer: Path, pairs: list[str]) -> None:
                          "give the study its own --out")
 
 
+class PlanWorldModel(Recipe):
+    """``recipes/plan_worldmodel.py``: goal-image planning with a checkpoint, the true simulator
+    (``checkpoint=simulator``, MiniGrid) or a random policy (``checkpoint=random``)."""
+
+    name, script, metrics_file = "plan_worldmodel", "recipes/plan_worldmodel.py", "results.json"
+    aliases: Mapping[str, str] = {}
+    bounds = (0.0, 1.0)  # success rates
+    # options that place or show a cell, not what it plans
+    IGNORED = ("out", "progress", "strips", "threads", "device")
+    # options a task never reads: a cell run when their defaults were other values is still the same cell
+    UNREAD = {"minigrid": ("max_steps", "expert_steps"),
+              "metaworld": ("min_distance", "max_distance", "step_limit", "data", "train_seeds")}
+
+    def want(self, pairs: list[str]) -> dict:
+        from coco_rl.planning.recipe import parse_plan_args
+
+        return _as_dict(parse_plan_args(pairs))
+
+    def differences(self, recorded, want) -> str:
+        from coco_rl.planning.recipe import PlanConfig
+
+        unread = self.UNREAD["minigrid" if want["task"] == "minigrid" else "metaworld"]
+        old, new = (translate(flat_config(c), self.aliases) for c in (recorded, want))
+        diff = differing_options(old, new, ignore=self.IGNORED + unread, defaults=_as_dict(PlanConfig()))
+        return ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
+
+    def config_of(self, metrics):
+        return metrics["config"]
+
+    def state(self, folder: Path) -> Path:
+        return folder / "state.json"  # a planning cell is not resumable: it runs again whole
+
+    def values(self, metrics, want, report) -> dict[str, float | None]:
+        s = metrics["summary"]
+        return {"success_rate": s["success_rate"], "goal_error_ratio": s.get("goal_error_ratio"),
+                "seconds_per_decision": s["seconds_per_decision"]}
+
+
 def _as_dict(cfg) -> dict:
     return cfg.to_dict() if hasattr(cfg, "to_dict") else dataclasses.asdict(cfg)
 
@@ -291,9 +331,9 @@ def _located(options: dict) -> dict:
     return {**options, "data": Path(data).name} if isinstance(data, str) and "/" in data else options
 
 
-RECIPES: dict[str, Recipe] = {r.name: r for r in (TrainWorldModel(), MBPOMetaWorld())}
+RECIPES: dict[str, Recipe] = {r.name: r for r in (TrainWorldModel(), MBPOMetaWorld(), PlanWorldModel())}
 
 
 def read_metrics(path: Path) -> dict:
     """A recipe's ``metrics.json`` (``SystemExit`` naming a corrupt one)."""
-    return read_json(path, error=SystemExit, what="a finished run's metrics.json")
+    return read_json(path, error=SystemExit, what=f"a finished run's {path.name}")

@@ -25,8 +25,8 @@ __all__ = ["collect", "summarise", "tables", "plot", "report"]
 def _evaluation(runner, cell, name: str) -> dict | None:
     """The ``metrics`` of the evaluation file ``name`` beside the cell's record (under
     ``--out``, else a ``--results`` folder), e.g. ``recipes/eval_worldmodel.py``'s ``metrics.json``."""
-    for root in (runner.out, *map(Path, runner.results)):
-        path = Path(root) / cell.folder / name
+    for folder in (runner.out_folder(cell), *(Path(root) / cell.folder for root in runner.results)):
+        path = folder / name
         if path.is_file():
             table = read_json(path, error=SystemExit, what=f"run {cell.label!r} seed {cell.seed}'s {name}")
             if "metrics" not in table:
@@ -39,6 +39,11 @@ def collect(runner, todo, spec: dict, suffix: str = "") -> list[dict]:
     """A row per finished cell of ``todo``: ``task``, ``label`` (plus ``suffix``), ``seed``, ``values``."""
     rows = []
     for cell in todo:
+        try:
+            runner.want(cell)
+        except SystemExit as err:  # e.g. a model not trained yet: nothing of it to report
+            print(f"{err}: left out")
+            continue
         record = runner.done(cell)
         if record is None:
             continue
@@ -66,11 +71,13 @@ def _by(rows: list[dict]) -> dict[tuple, dict[int, dict]]:
     return out
 
 
-def summarise(rows: list[dict], comparisons: list[tuple[str, str]]) -> dict:
+def summarise(rows: list[dict], comparisons: list[tuple[str, str]], normalise: str | None = None) -> dict:
     """``table``: per (task, run, column) the mean and 95% t-interval over seeds;
-    ``paired``: per (task, run, reference, column) the paired difference (two seeds at least)."""
+    ``paired``: per (task, run, reference, column) the paired difference (two seeds at least);
+    ``normalised``: with ``normalise`` (a run's label), per (task, run) the ratio of the first
+    column's means over the seeds both ran (a per-seed ratio breaks at 0)."""
     columns, by = _columns(rows), _by(rows)
-    table, paired = [], []
+    table, paired, normalised = [], [], []
     for (task, label), seeds in by.items():
         for col in columns:
             per = {s: v[col] for s, v in sorted(seeds.items()) if v[col] is not None}
@@ -87,7 +94,14 @@ def summarise(rows: list[dict], comparisons: list[tuple[str, str]]) -> dict:
                     d = paired_difference([x[s][col] for s in common], [y[s][col] for s in common])
                     paired.append({"task": task, "a": a, "b": b, "column": col, "seeds": common, **d,
                                    "per_seed": {s: x[s][col] - y[s][col] for s in common}})
-    return {"columns": columns, "table": table, "paired": paired}
+        ref = by.get((task, normalise), {})
+        for (t, label), seeds in by.items():
+            common = sorted(set(seeds) & set(ref)) if t == task and columns else []
+            base = sum(ref[s][columns[0]] for s in common) if common else 0
+            if base:
+                normalised.append({"task": task, "label": label, "column": columns[0], "by": normalise, "seeds": common,
+                                   "ratio": sum(seeds[s][columns[0]] for s in common) / base})
+    return {"columns": columns, "table": table, "paired": paired, "normalised": normalised}
 
 
 def _interval(r: dict, bounds) -> str:
@@ -107,7 +121,9 @@ def tables(title: str, summary: dict, bounds=None) -> str:
     cells = {(r["task"], r["label"], r["column"]): r for r in summary["table"]}
     lines = [f"### {title}", "", "Per run, mean over seeds [95% t-interval]:", "",
              lead + "| run | seeds | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 2 + bool(multi))]
-    for task, label in dict.fromkeys((r["task"], r["label"]) for r in summary["table"]):
+    keys = list(dict.fromkeys((r["task"], r["label"]) for r in summary["table"]))
+    tasks = list(dict.fromkeys(task for task, _ in keys))
+    for task, label in sorted(keys, key=lambda k: tasks.index(k[0])):  # task by task, runs in their order
         got = [cells.get((task, label, c)) for c in cols]
         seeds = sorted({s for r in got if r for s in r["per_seed"]})
         lines.append((f"| {task} " if multi else "") + f"| {label} | {','.join(map(str, seeds))} | "
@@ -122,6 +138,12 @@ def tables(title: str, summary: dict, bounds=None) -> str:
         seeds = sorted({s for r in got.values() for s in r["seeds"]})
         lines.append((f"| {task} " if multi else "") + f"| {a} − {b} | {','.join(map(str, seeds))} | "
                      + " | ".join(format_difference(got[c]) if c in got else "" for c in cols) + " |")
+    if summary.get("normalised"):
+        first = summary["normalised"][0]
+        lines += ["", f"{first['column']} relative to the {first['by']}'s (ratio of the means over the seeds both ran):", "",
+                  lead + "| run | seeds | ratio |", "|" + "---|" * (3 + bool(multi))]
+        lines += [(f"| {r['task']} " if multi else "") + f"| {r['label']} | {','.join(map(str, r['seeds']))} | "
+                  f"{r['ratio']:.3f} |" for r in summary["normalised"]]
     return "\n".join(lines) + "\n"
 
 
@@ -175,7 +197,7 @@ def report(runner, todo, args) -> dict:
         rows += collect(theirs, cells(other, sorted({c.seed for c in todo}), sorted({c.task for c in todo if c.task})
                                       or None, labels=labels, data_dir=runner.data_dir), spec, suffix)
         comparisons = comparisons + [(lb, lb + suffix) for lb in labels]
-    summary = summarise(rows, comparisons)
+    summary = summarise(rows, comparisons, study.report.get("normalise"))
     stem = study.name + (f"_{Path(args.evaluation).stem}" if args.evaluation else "")
     title = study.name + (f", {args.evaluation}" if args.evaluation else "")
     text = tables(title, summary, getattr(runner.recipe, "bounds", None))
