@@ -287,7 +287,10 @@ class Runner:
         return None
 
     def keep(self, cell: Cell, record: dict) -> dict:
-        """Write ``record`` to the first ``results`` folder unless it is there already."""
+        """Write ``record`` to the first ``results`` folder unless it is there already (a
+        recipe's ``metrics.json`` found under ``--out`` is recorded with no command)."""
+        if record["format"] == "legacy" and Path(record["path"]).is_relative_to(self.out):
+            record = {**make_record(cell, None, record["metrics"]), "path": record["path"]}
         if self.results:
             target = Path(self.results[0]) / cell.folder
             if not (target / RECORD).is_file() and not (target / self.recipe.metrics_file).is_file():
@@ -342,7 +345,7 @@ class Runner:
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
         env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH", "")]))
-        res = subprocess.run(command, env=env, capture_output=True, text=True)
+        res = launch(command, env)
         out.mkdir(parents=True, exist_ok=True)
         (out / "runner.log").write_text(res.stdout + res.stderr)
         if res.returncode:
@@ -368,6 +371,11 @@ class Runner:
                         records[i] = record
                         bar.update()
         return [records[i] for i in range(len(todo))]
+
+
+def launch(command: list[str], env: dict) -> subprocess.CompletedProcess:
+    """Run a recipe in its own process, its output captured (the runner shows one progress bar)."""
+    return subprocess.run(command, env=env, capture_output=True, text=True)
 
 
 def _pairs(items: list[str], flag: str) -> dict[str, str]:

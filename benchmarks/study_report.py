@@ -13,7 +13,6 @@ Writes ``<out>/<stem>.md``, ``<stem>.json`` and ``<stem>.png``; the stem is the 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
@@ -151,7 +150,9 @@ def plot(title: str, summary: dict, path: Path, columns=None):
     """Each paired difference with its interval (one dot per seed; grey: not significant)."""
     from coco_rl.viz import _pyplot, save_figure
 
-    keys = [c for c in (columns or summary["columns"]) if any(r["column"] == c for r in summary["paired"])]
+    paired = {r["column"] for r in summary["paired"]}
+    # the definition's columns where this report has them, else every column
+    keys = [c for c in columns or () if c in paired] or [c for c in summary["columns"] if c in paired]
     rows = list(dict.fromkeys((r["task"], r["a"], r["b"]) for r in summary["paired"]))
     if not keys or not rows:
         return None
@@ -208,4 +209,4 @@ def report(runner, todo, args) -> dict:
     with atomic_file(out / f"{stem}.md") as tmp:
         tmp.write_text(text)
     print(f"plot: {plot(title, summary, out / f'{stem}.png', study.report.get('plot'))}")
-    return {"rows": rows, **json.loads(json.dumps(summary, default=float))}
+    return {"rows": rows, **summary}
