@@ -123,6 +123,10 @@ class Recipe:
         """A finished run's values, by report column (``None``: the run has none)."""
         raise NotImplementedError
 
+    def curve(self, metrics: Mapping[str, Any]) -> list[tuple[float, float]] | None:
+        """A finished run's learning curve, ``[(x, y), ...]`` (``None``: the recipe reports none)."""
+        return None
+
 
 class TrainWorldModel(Recipe):
     """``recipes/train_worldmodel.py``: the main job's defaults (the ``cpu`` preset) plus a cell's options."""
@@ -214,6 +218,9 @@ class MBPOMetaWorld(Recipe):
 
     def state(self, folder: Path) -> Path:
         return folder / "state" / "state.json"
+
+    def curve(self, metrics):
+        return [(h["frames"], h["success_rate"]) for h in metrics["history"]]
 
     def values(self, metrics, want, report) -> dict[str, float | None]:
         history, frames = metrics["history"], want.total_frames

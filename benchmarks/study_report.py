@@ -5,7 +5,8 @@ against its control, or the study's ``pairs``, or each run against its cells in 
 named by ``versus``): the mean paired difference over the seeds both ran (same seed: same
 data, initialisation and episodes) with its 95% t-interval, marked "not significant" where
 the interval holds 0 (:func:`coco_rl.evaluation.stats.paired_difference`). The plot shows
-each difference with its interval, one dot per seed, grey where not significant.
+each difference with its interval, one dot per seed, grey where not significant; a recipe
+with learning curves (MBPO's success over frames) also gets ``<stem>_curves.png``.
 
 Writes ``<out>/<stem>.md``, ``<stem>.json`` and ``<stem>.png``; the stem is the study's name
 (with ``_<evaluation file's stem>`` for ``--evaluation``).
@@ -18,7 +19,7 @@ from pathlib import Path
 from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
 from coco_rl.io import atomic_file, read_json, write_json
 
-__all__ = ["collect", "summarise", "tables", "plot", "report"]
+__all__ = ["collect", "summarise", "tables", "plot", "curves", "report"]
 
 
 def _evaluation(runner, cell, name: str) -> dict | None:
@@ -53,7 +54,8 @@ def collect(runner, todo, spec: dict, suffix: str = "") -> list[dict]:
                 print(f"run {cell.label!r} seed {cell.seed}: finished, but no {spec['evaluation_file']} beside it")
                 continue
         values = runner.recipe.values(record["metrics"], runner.want(cell), {**spec, "evaluation": table})
-        rows.append({"task": cell.task, "label": cell.label + suffix, "seed": cell.seed, "values": values})
+        rows.append({"task": cell.task, "label": cell.label + suffix, "seed": cell.seed, "values": values,
+                     "curve": runner.recipe.curve(record["metrics"])})
     return rows
 
 
@@ -171,9 +173,41 @@ def plot(title: str, summary: dict, path: Path, columns=None):
         ax.locator_params(axis="x", nbins=4)  # small ranges otherwise print overlapping 4-decimal ticks
         ax.tick_params(axis="x", labelsize=7)
         ax.set_title(f"Δ{key}", fontsize=9)
+    axes[0][0].invert_yaxis()  # the first comparison on top, as in the table
     axes[0][0].set_yticks(range(len(rows)))
     axes[0][0].set_yticklabels([(f"{t}: " if t else "") + f"{a} − {b}" for t, a, b in rows], fontsize=8)
     fig.suptitle(f"{title}: run minus reference, same seed (95% t-interval; grey: not significant)", fontsize=9)
+    return save_figure(fig, path)
+
+
+def curves(title: str, rows: list[dict], path: Path, ylabel: str = "success rate"):
+    """Each run's mean curve over seeds with its 95% t-interval (clipped to [0, 1]), a panel
+    per task; a run of another study (``<label> @ <study>``) dashed. At each x a seed counts
+    once it got there, with its last point at or before x."""
+    from coco_rl.viz import _pyplot, save_figure
+
+    rows = [r for r in rows if r.get("curve")]
+    if not rows:
+        return None
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for label in dict.fromkeys(r["label"] for r in rows if r["task"] == task):
+            runs = [r["curve"] for r in rows if r["task"] == task and r["label"] == label]
+            grid = sorted({x for run in runs for x, _ in run})
+            stats = [mean_interval([[y for x, y in run if x <= at][-1] for run in runs if run[-1][0] >= at]
+                                   or [float("nan")]) for at in grid]
+            ax.plot(grid, [s["mean"] for s in stats], label=label, linestyle="--" if " @ " in label else "-")
+            if all(s["n"] >= 2 for s in stats):
+                ax.fill_between(grid, [max(0.0, s["low"]) for s in stats], [min(1.0, s["high"]) for s in stats], alpha=0.2)
+        ax.set_title(task or title, fontsize=9)
+        ax.set_xlabel("frames")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
     return save_figure(fig, path)
 
 
@@ -209,4 +243,7 @@ def report(runner, todo, args) -> dict:
     with atomic_file(out / f"{stem}.md") as tmp:
         tmp.write_text(text)
     print(f"plot: {plot(title, summary, out / f'{stem}.png', study.report.get('plot'))}")
+    drawn = curves(title, rows, out / f"{stem}_curves.png")
+    if drawn:
+        print(f"curves: {drawn}")
     return {"rows": rows, **summary}

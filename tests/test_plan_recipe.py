@@ -1,11 +1,9 @@
 """Goal-image planning: the MiniGrid goal task, the true-simulator env, closed-loop MPC, the
-recipe ``recipes/plan_worldmodel.py`` and the table logic of ``benchmarks/planning.py``.
+recipe ``recipes/plan_worldmodel.py`` (the planning study's cells and report: tests/test_study.py).
 
 Expected values come from hand-made rooms and brute force, not from the code under test.
 """
 
-import argparse
-import importlib.util
 import itertools
 import json
 import os
@@ -318,69 +316,6 @@ def test_recipe_runs_one_tiny_metaworld_episode(tmp_path):
         parse_plan_args(["task=reach", "checkpoint=simulator"])
 
 
-# -------------------------------------------------------------------- the benchmark
-spec = importlib.util.spec_from_file_location("planning_bench", ROOT / "benchmarks" / "planning.py")
-bench = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(bench)
-
-
-def fake(label, seed, rate, seconds=0.5):
-    return {"label": label, "seed": seed, "success_rate": rate, "successes": int(rate * 10), "episodes": 10,
-            "seconds_per_decision": seconds, "max_seconds_per_decision": seconds * 2, "decisions": 20,
-            "mean_steps_success": 4.0, "checkpoint": "x"}
-
-
-def test_benchmark_summary_by_hand():
-    rows = [fake(bench.SIMULATOR, s, r) for s, r in enumerate([0.8, 0.6, 0.7])]
-    rows += [fake("baseline", s, r) for s, r in enumerate([0.2, 0.3, 0.4])]
-    rows += [fake("coco", s, r) for s, r in enumerate([0.4, 0.4, 0.6])]  # differences 0.2, 0.1, 0.2
-    summ = bench.summary(rows)
-    assert summ[bench.SIMULATOR]["normalised"] == pytest.approx(1.0)
-    assert summ["baseline"]["normalised"] == pytest.approx(0.3 / 0.7)
-    assert summ["coco"]["success"]["mean"] == pytest.approx(1.4 / 3)
-    d = summ["coco"]["minus_baseline"]
-    # mean 0.5/3, sd sqrt(((0.2-m)^2*2 + (0.1-m)^2)/2), half-width t_{.975,2} * sd / sqrt(3)
-    m = 0.5 / 3
-    sd = ((2 * (0.2 - m) ** 2 + (0.1 - m) ** 2) / 2) ** 0.5
-    assert d["mean"] == pytest.approx(m) and d["high"] - d["mean"] == pytest.approx(4.303 * sd / 3**0.5)
-    text = bench.report(argparse.Namespace(episodes=10, min_distance=3, max_distance=8, planner="cem", samples=64,
-                                           horizon=4, iterations=2, threads=1), summ)
-    assert "coco − baseline: +0.167" in text and "| baseline | 0,1,2 | 0.300" in text
-
-
-def test_benchmark_paired_root_and_resume_refusal(tmp_path):
-    root = tmp_path / "paired"
-    for seed in (0, 1):
-        for label in ("baseline", "coco"):
-            (root / f"seed{seed}" / label / "checkpoint").mkdir(parents=True)
-    a = argparse.Namespace(models=None, paired_root=str(root), seeds=[0, 1])
-    got = bench.planners(a)
-    assert list(got) == [bench.SIMULATOR, bench.RANDOM, "baseline", "coco"]
-    assert got["coco"][1] == str(root / "seed1" / "coco" / "checkpoint")
-    (root / "seed1" / "coco" / "checkpoint").rmdir()
-    with pytest.raises(SystemExit, match=r"model 'coco' has no checkpoint for seeds \[1\]"):
-        bench.planners(a)
-    # a finished cell asked for with other options
-    args = argparse.Namespace(
-        planner="cem", samples=64, iterations=2, elites=8, horizon=4, episodes=3, min_distance=3, max_distance=8,
-        data="", data_seed=0, train_seeds=6000, strips=0, threads=1, device="cpu", out=str(tmp_path / "bench"),
-        report=False)
-    cell = tmp_path / "bench" / "cells" / "true_simulator" / "seed0"
-    cell.mkdir(parents=True)
-    old = vars(bench.cell_config(args, "simulator", 0, cell))
-    (cell / "results.json").write_text(json.dumps({"config": {**old, "horizon": 5}, "summary": {}}))
-    with pytest.raises(SystemExit, match=r"horizon=5 \(now 4\)"):
-        bench.run_cell(args, bench.SIMULATOR, 0, "simulator")
-    # an option MiniGrid never reads (MetaWorld's step limit, whose default changed) is not a difference
-    (cell / "results.json").write_text(json.dumps({"config": {**old, "max_steps": 50}, "summary": {"x": 1}}))
-    assert bench.run_cell(args, bench.SIMULATOR, 0, "simulator")["summary"] == {"x": 1}
-    # --readout is a world model's option: the simulator's cell run without it stays the same cell
-    args.readout = "mean"
-    (cell / "results.json").write_text(json.dumps({"config": old, "summary": {"x": 2}}))
-    assert bench.run_cell(args, bench.SIMULATOR, 0, "simulator")["summary"] == {"x": 2}
-    assert bench.cell_config(args, str(root / "seed0" / "coco" / "checkpoint"), 0, tmp_path / "c").readout == "mean"
-
-
 def test_goal_error_and_its_summary_by_hand():
     from coco_rl.planning.recipe import goal_error, summarise
 
@@ -400,31 +335,6 @@ def test_goal_error_and_its_summary_by_hand():
     assert summ["expert_first_success_mean"] == pytest.approx(40.0) and summ["episodes_limit_below_expert"] == 1
 
 
-def test_benchmark_metaworld_tasks_have_no_simulator_and_nest_their_cells(tmp_path):
-    root = tmp_path / "paired"
-    for label in ("baseline", "coco", "coco__cycle"):
-        (root / "seed0" / label / "checkpoint").mkdir(parents=True)
-    a = argparse.Namespace(models=None, paired_root=str(root), seeds=[0], labels=["baseline", "coco"], out=str(tmp_path))
-    assert list(bench.planners(a, "plate-slide")) == [bench.RANDOM, "baseline", "coco"]
-    assert list(bench.planners(a))[0] == bench.SIMULATOR
-    assert bench.cell_dir(a, "plate-slide", "coco", 0) == tmp_path / "cells" / "plate_slide" / "coco" / "seed0"
-    assert bench.cell_dir(a, "minigrid", bench.SIMULATOR, 1) == tmp_path / "cells" / "true_simulator" / "seed1"
-    rows = [{**fake("baseline", s, 0.0), "goal_error_ratio": g} for s, g in enumerate([0.9, 0.8])]
-    rows += [{**fake("coco", s, 0.1), "goal_error_ratio": g} for s, g in enumerate([0.7, 0.7])]
-    rows += [{**fake(bench.RANDOM, s, 0.0), "goal_error_ratio": g} for s, g in enumerate([0.85, 0.95])]
-    summ = bench.summary(rows)
-    assert summ["coco"]["normalised"] != summ["coco"]["normalised"]  # nan: no simulator row
-    assert summ["coco"]["goal_error_minus_baseline"]["mean"] == pytest.approx(-0.15)
-    text = bench.report(argparse.Namespace(episodes=4, expert_steps=100, max_steps=40, action_repeat=2, planner="cem",
-                                           samples=64, horizon=5, iterations=2, threads=1), summ, "plate-slide")
-    assert "MetaWorld plate-slide" in text and "action repeat 2" in text and "| n/a |" in text
-    assert "coco − baseline: -0.150" in text
-    # against the random policy too, the baseline included: 0.7 - 0.85, 0.7 - 0.95 and 0.9 - 0.85, 0.8 - 0.95
-    assert summ["coco"]["goal_error_minus_random"]["mean"] == pytest.approx(-0.2)
-    assert summ["baseline"]["goal_error_minus_random"]["mean"] == pytest.approx(-0.05)
-    assert "baseline − random policy: -0.050" in text and "minus_random" not in summ[bench.RANDOM]
-
-
 def test_vp2_presets_carry_vp2s_planner_settings():
     # VP²'s settings as its paper and the issue state them: CEM 200 samples x 3 iterations with
     # 10 elites (5%), MPPI 200 samples x 1 iteration; planning horizon 10 for both
@@ -436,15 +346,3 @@ def test_vp2_presets_carry_vp2s_planner_settings():
         parse_plan_args(["preset=vp2_mppi"])  # MiniGrid's actions are discrete
     with pytest.raises(ValueError, match=r"unknown preset 'vp3'; presets are \['cpu', 'debug', 'vp2', 'vp2_mppi'\]"):
         parse_plan_args(["preset=vp3"])
-
-
-def test_benchmark_preset_fills_only_the_options_left_unset():
-    def given(**kw):
-        fields = dict(planner=None, samples=None, iterations=None, elites=None, horizon=None)
-        return argparse.Namespace(**{**fields, **kw})
-    # the CPU settings the benchmark documents (categorical CEM, 64 samples x horizon 4 x 2
-    # iterations, 8 elites), recorded as "cem" as before the option existed
-    cpu = bench.apply_preset(given(preset="cpu"))
-    assert (cpu.planner, cpu.samples, cpu.iterations, cpu.elites, cpu.horizon) == ("cem", 64, 2, 8, 4)
-    vp2 = bench.apply_preset(given(preset="vp2", horizon=5, samples=100))
-    assert (vp2.planner, vp2.samples, vp2.iterations, vp2.elites, vp2.horizon) == ("cem", 100, 3, 10, 5)

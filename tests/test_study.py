@@ -498,3 +498,15 @@ def test_the_committed_mbpo_records_give_the_old_scripts_numbers(tmp_path):
         "+0.289 [-0.386, +0.963] (not significant)"
     means = {(r["task"], r["label"], r["column"]): r["mean"] for r in summary["table"]}
     assert round(means[("plate-slide", "drqv2", "success @ 30,000")], 2) == 0.63
+
+
+def test_the_planning_study_runs_the_documented_cpu_planner():
+    """Categorical CEM, 64 samples x horizon 4 x 2 iterations, 8 elites (fits 2 CPU cores);
+    VP²'s settings with --set preset=vp2, another horizon with --set horizon=5."""
+    s = study.load_study("planning")
+    plan = study_recipes.RECIPES["plan_worldmodel"]
+    want = plan.want(study_recipes.option_pairs(cell_of(study.cells(s, seeds=[0]), "true simulator", 0, "minigrid").options))
+    assert (want["planner"], want["samples"], want["horizon"], want["iterations"], want["elites"]) == ("cem", 64, 4, 2, 8)
+    vp2 = cell_of(study.cells(s, seeds=[0], sets={"preset": "vp2", "horizon": "5"}), "random policy", 0, "minigrid")
+    want = plan.want(study_recipes.option_pairs(vp2.options))
+    assert (want["samples"], want["iterations"], want["elites"], want["horizon"]) == (200, 3, 10, 5)
