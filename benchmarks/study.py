@@ -150,7 +150,9 @@ def cells(study: Study, seeds=None, tasks=None, sets: dict | None = None, ratio:
         unknown = set(labels) - set(runs)
         if unknown:
             raise SystemExit(f"unknown runs {sorted(unknown)} of study {study.name!r}; its runs are {list(runs)}")
-        keep = set(labels) | {study.control} | {runs[lb].get("from") for lb in labels}
+        keep = set(labels) | {study.control} - {None}
+        while starts := {runs[lb]["from"] for lb in keep if "from" in runs[lb]} - keep:  # what they start from
+            keep |= starts
         runs = {lb: o for lb, o in runs.items() if lb in keep}
     out = []
     for task in (tasks or study.tasks or (None,)):
@@ -248,6 +250,8 @@ class Runner:
     data_dir: str = "data"
     threads: int = 1
     jobs: int = 1
+    keep_going: bool = False
+    """Go on after a cell that fails (it is named at the end, and a rerun resumes it)."""
 
     @property
     def recipe(self) -> Recipe:
@@ -360,17 +364,30 @@ class Runner:
         left = [c for c in todo if self.done(c) is None]
         shared = self.recipe.prepare(self, left)
         key = {(c.label, c.seed, c.task): i for i, c in enumerate(todo)}
-        records: dict[int, dict] = {}
+        records: dict[int, dict | None] = {}
+        failed: list[str] = []
         with tqdm(total=len(todo), desc=self.study.name, unit="cell") as bar:
             while len(records) < len(todo):
                 # a cell whose start is not in this selection needs its checkpoint under --out (run() checks)
                 ready = [i for i, c in enumerate(todo) if i not in records
                          and key.get((c.start_from, c.seed, c.task), -1) in (-1, *records)]
                 with ThreadPoolExecutor(self.jobs) as pool:
-                    for i, record in zip(ready, pool.map(lambda i: self.run(todo[i], shared), ready)):
+                    for i, record in zip(ready, pool.map(lambda i: self._attempt(todo[i], shared, failed), ready)):
                         records[i] = record
                         bar.update()
+        if failed:
+            raise SystemExit(f"{len(failed)} cell(s) failed (a rerun resumes them):\n" + "\n".join(failed))
         return [records[i] for i in range(len(todo))]
+
+    def _attempt(self, cell: Cell, shared: dict, failed: list[str]) -> dict | None:
+        """:meth:`run`; with ``keep_going`` a failure is noted in ``failed`` instead of stopping the study."""
+        try:
+            return self.run(cell, shared)
+        except RuntimeError as err:
+            if not self.keep_going:
+                raise
+            failed.append(f"{cell.label!r} seed {cell.seed}{f' {cell.task}' if cell.task else ''}: {err}")
+            return None
 
 
 def launch(command: list[str], env: dict) -> subprocess.CompletedProcess:
@@ -404,6 +421,7 @@ def main(argv=None) -> dict | None:
                         help="the study's {NAME} placeholders (e.g. models=outputs/study/equal_compute)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--keep-going", action="store_true", help="go on after a failed cell (named at the end)")
     parser.add_argument("--evaluation", default=None, metavar="FILE",
                         help="report: each run's FILE beside its record (e.g. eval_readout_mean.json) instead of its own final evaluation")
     parser.add_argument("--at", type=int, nargs="+", default=None, help="report (success studies): frame counts of the columns")
@@ -421,7 +439,7 @@ def main(argv=None) -> dict | None:
         raise SystemExit("--evaluation reads finished runs: use the report command")
     sets, variables = _pairs(args.set, "--set"), _pairs(args.var, "--var")
     runner = Runner(study, Path(args.out or "outputs/study"), tuple(args.results or study.results), args.data_dir,
-                    args.threads, args.jobs)
+                    args.threads, args.jobs, args.keep_going)
     todo = cells(study, args.seeds, args.tasks, sets, args.ratio, args.data_dir, args.runs, variables)
     if args.command == "run":
         runner.run_all(todo)

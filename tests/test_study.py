@@ -510,3 +510,33 @@ def test_the_planning_study_runs_the_documented_cpu_planner():
     vp2 = cell_of(study.cells(s, seeds=[0], sets={"preset": "vp2", "horizon": "5"}), "random policy", 0, "minigrid")
     want = plan.want(study_recipes.option_pairs(vp2.options))
     assert (want["samples"], want["iterations"], want["elites"], want["horizon"]) == (200, 3, 10, 5)
+
+
+def test_a_selection_keeps_what_its_runs_start_from_and_a_failed_cell_is_named(tmp_path, monkeypatch):
+    s = study.load_study("warmstart_strong")
+    labels = {c.label for c in study.cells(s, labels=["++ coco"])}
+    assert labels == {"++ coco", "+ baseline", "pretrain: baseline"}  # its start, and the start's start
+    monkeypatch.setattr(study, "launch", lambda cmd, env: argparse.Namespace(returncode=1, stdout="", stderr="boom"))
+    r = runner("mbpo", tmp_path, keep_going=True)
+    todo = study.cells(r.study, seeds=[0], tasks=[TASK], labels=["drqv2"])
+    with pytest.raises(SystemExit, match=r"(?s)1 cell\(s\) failed.*'drqv2' seed 0 button-press-topdown-wall:.*boom"):
+        r.run_all(todo)
+    r.keep_going = False
+    with pytest.raises(RuntimeError, match="failed \\(exit 1\\)"):
+        r.run_all(todo)
+
+
+def test_a_real_cell_runs_once_and_is_recorded(tmp_path, monkeypatch):
+    """The recipe itself (plan_worldmodel, the random policy, one debug episode): the record
+    holds its results and provenance, and a second run of the study finds the cell done."""
+    argv = ["run", "planning", "--runs", "random policy", "--seeds", "0", "--set", "preset=debug", "episodes=1",
+            "strips=0", "--out", str(tmp_path / "out"), "--results", str(tmp_path / "rec")]
+    study.main(argv)
+    record = json.loads((tmp_path / "rec" / "minigrid" / "random_policy" / "seed0" / "record.json").read_text())
+    assert record["metrics"]["summary"]["episodes"] == 1 and record["metrics"]["config"]["checkpoint"] == "random"
+    assert record["command"][:3] == ["python", "recipes/plan_worldmodel.py", "preset=debug"]
+    assert record["options"]["episodes"] == "1" and record["seed"] == 0 and record["machine"]["cpu_count"] >= 1
+    monkeypatch.setattr(study, "launch", lambda *a: pytest.fail("a recorded cell was run again"))
+    summary = study.main(argv)
+    assert [(r["label"], r["seed"]) for r in summary["rows"]] == [("random policy", 0)]
+    assert summary["rows"][0]["values"]["success_rate"] == record["metrics"]["summary"]["success_rate"]
