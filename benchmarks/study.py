@@ -103,8 +103,11 @@ def load_study(name: str, folder: Path = DEFINITIONS) -> Study:
         raise SystemExit(f"{path}: unknown keys {sorted(unknown)}; a study has {sorted(_KEYS)}")
     if raw.get("recipe") not in RECIPES:
         raise SystemExit(f"{path}: recipe={raw.get('recipe')!r}; the recipes are {sorted(RECIPES)}")
+    if not raw.get("runs"):
+        raise SystemExit(f"{path}: no [runs.<label>] tables: a study needs at least one run")
     results = raw.get("results", ())
-    study = Study(name=name, **{**raw, "results": (results,) if isinstance(results, str) else tuple(results),
+    results = [ROOT / r for r in ((results,) if isinstance(results, str) else results)]  # the checkout's record
+    study = Study(name=name, **{**raw, "results": tuple(map(str, results)),
                                 "seeds": tuple(raw.get("seeds", (0, 1, 2))), "tasks": tuple(raw.get("tasks", ())),
                                 "pairs": tuple(tuple(p) for p in raw.get("pairs", ()))})
     named = [l for p in study.comparisons() for l in p] + [o["from"] for o in study.runs.values() if "from" in o]

@@ -70,6 +70,9 @@ def test_a_bad_definition_names_its_problem(tmp_path):
     (folder / "bad.toml").write_text('recipe = "train_worldmodel"\nrunz = 1\n[runs.a]\n')
     with pytest.raises(SystemExit, match=r"unknown keys \['runz'\]"):
         study.load_study("bad", folder)
+    (folder / "bad.toml").write_text('recipe = "train_worldmodel"\n')
+    with pytest.raises(SystemExit, match="at least one run"):
+        study.load_study("bad", folder)
     (folder / "bad.toml").write_text('recipe = "nope"\n[runs.a]\n')
     with pytest.raises(SystemExit, match="recipe='nope'"):
         study.load_study("bad", folder)
@@ -466,7 +469,7 @@ def test_the_committed_paired_records_give_the_old_scripts_numbers(tmp_path):
     assert got == ["-0.001 [-0.015, +0.012] (not significant)", "+0.003 [-0.008, +0.013] (not significant)",
                    "-0.139 [-0.161, -0.117]", "+0.011 [-0.090, +0.111] (not significant)"]
     summary = _report("metaworld_local50_ctx2k2_zero", tmp_path, "--set", "steps=10000",
-                      "--results", "benchmarks/results/paired_10000")
+                      "--results", str(ROOT / "benchmarks" / "results" / "paired_10000"))
     assert [(r["label"], r["seed"]) for r in summary["rows"]] == [("baseline", 2)]
     assert round(summary["rows"][0]["values"]["DE"], 3) == 0.814
     with pytest.raises(SystemExit, match=r"steps=8000 \(now 10000\)"):  # the 8000-step records are other runs
