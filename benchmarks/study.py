@@ -146,14 +146,14 @@ def folder_of(study: Study, label: str, seed: int, task: str | None) -> str:
 def cells(study: Study, seeds=None, tasks=None, sets: dict | None = None, ratio: float | None = None,
           data_dir: str = "data", labels=None, variables: dict | None = None) -> list[Cell]:
     """The study's cells for ``seeds`` (default: the study's) and ``tasks``; ``labels`` keeps
-    those runs (and what they pair with or start from); ``variables`` fill the options'
+    those runs (and their references, and what they start from); ``variables`` fill the options'
     ``{name}`` placeholders (over the study's ``vars``; ``{data_dir}`` and ``{seed}`` always)."""
     runs = dict(study.runs)
     if labels:
         unknown = set(labels) - set(runs)
         if unknown:
             raise SystemExit(f"unknown runs {sorted(unknown)} of study {study.name!r}; its runs are {list(runs)}")
-        keep = set(labels) | {study.control} - {None}
+        keep = set(labels) | {b for a, b in study.comparisons() if a in labels}  # and their references
         while starts := {runs[lb]["from"] for lb in keep if "from" in runs[lb]} - keep:  # what they start from
             keep |= starts
         runs = {lb: o for lb, o in runs.items() if lb in keep}
@@ -446,7 +446,22 @@ def main(argv=None) -> dict | None:
     todo = cells(study, args.seeds, args.tasks, sets, args.ratio, args.data_dir, args.runs, variables)
     if args.command == "run":
         runner.run_all(todo)
-    return report(runner, todo, args)
+    return report(runner, todo, args, versus_of(runner, todo, args.versus or study.versus))
+
+
+def versus_of(runner: Runner, todo: list[Cell], name: str | None) -> tuple[Runner, list[Cell]] | None:
+    """The study ``name``'s runner and its cells of ``todo``'s labels, seeds and tasks, as
+    that study defines them (its options, its record folders); ``None`` without a name."""
+    if not name:
+        return None
+    other = load_study(name)
+    labels = [lb for lb in dict.fromkeys(c.label for c in todo) if lb in other.runs]
+    if not labels:
+        raise SystemExit(f"--versus {name}: none of its runs {list(other.runs)} is a run of {runner.study.name!r}")
+    tasks = sorted({c.task for c in todo if c.task}) or None
+    theirs = Runner(other, runner.out, other.results, runner.data_dir)
+    return theirs, [c for c in cells(other, sorted({c.seed for c in todo}), tasks, data_dir=runner.data_dir,
+                                     labels=labels) if c.label in labels]
 
 
 if __name__ == "__main__":

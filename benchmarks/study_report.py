@@ -211,10 +211,9 @@ def curves(title: str, rows: list[dict], path: Path, ylabel: str = "success rate
     return save_figure(fig, path)
 
 
-def report(runner, todo, args) -> dict:
-    """Collect the finished cells of ``todo`` (and of the ``versus`` study), print and write the report."""
-    from study import cells, load_study
-
+def report(runner, todo, args, versus=None) -> dict:
+    """Collect the finished cells of ``todo`` (and of ``versus``: another study's runner and
+    cells, each paired with the run of its label here), print and write the report."""
     study = runner.study
     spec = {"at": args.at or study.report.get("at"), "evaluation_file": args.evaluation,
             "mean_from": args.mean_from if args.mean_from is not None else study.report.get("mean_from")}
@@ -223,14 +222,11 @@ def report(runner, todo, args) -> dict:
         raise SystemExit(f"--mean-from {spec['mean_from']}: must lie in [0, total_frames={sorted(frames)}]")
     rows = collect(runner, todo, spec)
     comparisons = study.comparisons()
-    versus = args.versus or study.versus
     if versus:
-        other = load_study(versus)
-        labels = [lb for lb in dict.fromkeys(c.label for c in todo) if lb in other.runs]
-        theirs = type(runner)(other, runner.out, other.results, runner.data_dir)
-        suffix = f" @ {other.name}"
-        rows += collect(theirs, cells(other, sorted({c.seed for c in todo}), sorted({c.task for c in todo if c.task})
-                                      or None, labels=labels, data_dir=runner.data_dir), spec, suffix)
+        theirs, their_cells = versus
+        suffix = f" @ {theirs.study.name}"
+        rows += collect(theirs, their_cells, spec, suffix)
+        labels = dict.fromkeys(c.label for c in their_cells if c.label in study.runs)
         comparisons = comparisons + [(lb, lb + suffix) for lb in labels]
     summary = summarise(rows, comparisons, study.report.get("normalise"))
     stem = study.name + (f"_{Path(args.evaluation).stem}" if args.evaluation else "")

@@ -518,7 +518,8 @@ def test_the_planning_study_runs_the_documented_cpu_planner():
 def test_a_selection_keeps_what_its_runs_start_from_and_a_failed_cell_is_named(tmp_path, monkeypatch):
     s = study.load_study("warmstart_strong")
     labels = {c.label for c in study.cells(s, labels=["++ coco"])}
-    assert labels == {"++ coco", "+ baseline", "pretrain: baseline"}  # its start, and the start's start
+    # its reference, its start and the start's start
+    assert labels == {"++ coco", "++ baseline", "+ baseline", "pretrain: baseline"}
     monkeypatch.setattr(study, "launch", lambda cmd, env: argparse.Namespace(returncode=1, stdout="", stderr="boom"))
     r = runner("mbpo", tmp_path, keep_going=True)
     todo = study.cells(r.study, seeds=[0], tasks=[TASK], labels=["drqv2"])
