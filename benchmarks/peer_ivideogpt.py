@@ -9,6 +9,13 @@ embedding sequence of everything so far: the whole prefix is re-encoded for ever
 only the tokens within a frame use the KV cache. The new ``N`` ids are embedded with the
 model's input embedding to build the next frame's prefix.
 
+The MLP is matched in multiply-adds: ours is two matrices ``d x 4d`` (``8 d^2`` per token),
+Llama's is gated, three matrices ``d x I``, so the peer's ``I = round(8 d / 3)``
+(:func:`matched_intermediate_size`; 341 at width 128, 0.1% fewer). What still differs: our
+frame-decoding MLP adds a depthwise 3x3 convolution on its ``4d`` hidden channels (``36 d``
+per token, 3.5% of the MLP at width 128), our norms are LayerNorm and Llama's RMSNorm, our
+positions are learned and Llama's rotary.
+
 Needs ``transformers`` (``pip install -e ".[bench]"``); it is imported when a peer is built.
 
 Example::
@@ -25,7 +32,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-__all__ = ["IVideoGPTPeer", "import_transformers"]
+__all__ = ["IVideoGPTPeer", "import_transformers", "matched_intermediate_size"]
 
 INSTALL_HINT = 'the iVideoGPT peer needs Hugging Face transformers: pip install -e ".[bench]"'
 
@@ -39,10 +46,20 @@ def import_transformers():
     return transformers
 
 
+def matched_intermediate_size(d: int) -> int:
+    """Llama's MLP width whose three ``d x I`` matrices do our two ``d x 4d`` matrices' work.
+
+    Examples:
+        >>> matched_intermediate_size(128), matched_intermediate_size(768)
+        (341, 2048)
+    """
+    return round(8 * d / 3)
+
+
 class IVideoGPTPeer(nn.Module):
     """A random-init ``LlamaForCausalLM`` sized like ``tf_config``
-    (:class:`~coco_rl.models.transformer.TransformerConfig`), plus a start-of-frame vector and
-    an action embedding ``nn.Embedding(n_actions, d)``."""
+    (:class:`~coco_rl.models.transformer.TransformerConfig`; the MLP matched in multiply-adds),
+    plus a start-of-frame vector and an action embedding ``nn.Embedding(n_actions, d)``."""
 
     def __init__(self, tf_config, n_actions: int):
         super().__init__()
@@ -54,7 +71,7 @@ class IVideoGPTPeer(nn.Module):
         config = transformers.LlamaConfig(
             vocab_size=tf_config.vocab_size,
             hidden_size=d,
-            intermediate_size=4 * d,
+            intermediate_size=matched_intermediate_size(d),
             num_hidden_layers=tf_config.n_layer,
             num_attention_heads=tf_config.n_head,
             num_key_value_heads=tf_config.n_head,

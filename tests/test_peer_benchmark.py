@@ -102,10 +102,23 @@ def test_peer_samples_every_code_even_llamas_default_eos():
     assert bool((out == 2).all())
 
 
+def test_peer_mlp_does_our_mlps_multiply_adds():
+    """Closed form from the two real models: ours 2 x (d x 4d), Llama's 3 x (d x I) per layer."""
+    from coco_rl.models.transformer import WorldTransformer
+
+    cfg = TransformerConfig.tiny(vocab_size=V, tokens_per_frame=9, action_dim=A, max_frames=4)
+    ours = WorldTransformer(cfg).blocks[0].mlp
+    peer = peer_module.IVideoGPTPeer(cfg, A).llm.model.layers[0].mlp
+    ours_macs = sum(m.weight.numel() for m in ours if isinstance(m, torch.nn.Linear))
+    peer_macs = sum(m.weight.numel() for m in peer.modules() if isinstance(m, torch.nn.Linear))
+    assert ours_macs == 8 * 128**2
+    assert abs(peer_macs / ours_macs - 1) < 0.002  # 3 * 128 * 341 = 130,944 against 131,072
+
+
 def _child(*args):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
            "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, str(BENCH), "--size", "tiny", "--batch", "2", "--horizon", "2", "--repeats", "1",
+    cmd = [sys.executable, str(BENCH), "--size", "tiny", "--batch", "2", "--horizon", "2", "--repeats", "3",
            "--threads", "1", *args]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -113,34 +126,73 @@ def _child(*args):
 
 
 @pytest.mark.parametrize("what", [("peer",), ("tokens", "--mode", "full")])
-def test_benchmark_child_prints_json(what):
+def test_benchmark_child_times_its_repeats(what):
     res = _child("--what", *what, "--tokens-per-frame", "9")  # a 3x3 grid, as frame decoding needs
-    assert res["frames_per_s"] > 0 and res["seconds"] > 0 and res["peak_mb"] > 0
-    assert res["threads"] == 1 and res["params_m"] > 0
+    fps = res["frames_per_s"]
+    assert len(res["seconds"]) == 3 and all(t > 0 for t in res["seconds"])
+    # frames/s from the seconds, by hand: batch 2 x horizon 2 frames per call
+    assert fps["min"] == pytest.approx(4 / max(res["seconds"])) and fps["max"] == pytest.approx(4 / min(res["seconds"]))
+    assert fps["min"] <= fps["median"] <= fps["max"]
+    assert res["threads"] == 1 and res["params_m"] > 0 and res["peak_mb"] > 0
 
 
-def test_benchmark_table_and_json(tmp_path, monkeypatch, capsys):
+def _fake(fps: float) -> dict:
+    return {"frames_per_s": {"min": fps / 2, "median": fps, "max": fps * 2}, "seconds": [1.0], "peak_mb": 100.0,
+            "params_m": 1.0, "threads": 1}
+
+
+def test_benchmark_table_and_record(tmp_path, monkeypatch, capsys):
     bench = _load("imagination_throughput")
     calls = []
 
-    def fake_child(args, what, mode, batch, decoding=None):
+    def fake_child(args, what, mode, batch, decoding="frame"):
         calls.append((what, mode, batch, decoding))
         if decoding == "token":
-            return {"frames_per_s": 5.0, "seconds": 1.0, "peak_mb": 100.0, "params_m": 1.0, "threads": 1}
-        fps = {"peer": 10.0, "frame": 20.0}.get(what, {"frame": 20.0}.get(mode, 40.0))
-        return {"frames_per_s": fps, "seconds": 1.0, "peak_mb": 100.0, "params_m": 1.0, "threads": 1}
+            return _fake(5.0)
+        return _fake({"peer": 2.0, "env": 40.0}.get(what, {"frame": 20.0}.get(mode, 40.0)))
 
     monkeypatch.setattr(bench, "child", fake_child)
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # as when the script runs from its folder
-    out = tmp_path / "rows.json"
-    monkeypatch.setattr(sys, "argv", ["x", "--batches", "1", "2", "--peer", "--json", str(out)])
-    bench.main()
-    assert ("peer", None, 2, None) in calls and ("tokens", "full", 1, None) in calls and ("env", "nocache", 2, None) in calls
+    out = tmp_path / "record.json"
+    bench.main(["--batches", "1", "2", "--peer", "--json", str(out)])
+    assert ("peer", None, 2, "frame") in calls and ("tokens", "full", 1, "frame") in calls
+    assert ("env", "nocache", 2, "frame") in calls
     assert ("tokens", "full", 1, "token") in calls  # the token-decoded model beside ours
-    rows = json.loads(out.read_text())["rows"]
-    imagine = [r for r in rows if r["what"] == "imagine"]
+    record = json.loads(out.read_text())
+    assert record["command"] == f"python benchmarks/imagination_throughput.py --batches 1 2 --peer --json {out}"
+    assert record["repeats"] == 3 and record["machine"]["cpu_count"] == os.cpu_count()
+    assert len(record["commit"].split("-")[0]) == 40
+    assert record["peer_tokens_per_frame"] == 64 and record["ivideogpt_future_tokens"] == 16
+    imagine = [r for r in record["rows"] if r["what"] == "imagine"]
     assert [r["batch"] for r in imagine] == [1, 2]
-    assert imagine[0]["ours_over_peer"] == 4.0 and imagine[0]["ours_over_reencode"] == 2.0
-    assert imagine[0]["ours_over_token"] == 8.0
-    assert len([r for r in rows if r["what"] == "env"]) == 2
-    assert "4.00x" in capsys.readouterr().out
+    # medians' ratio, range from the extremes: ours 40 [20, 80], peer 2 [1, 4], token 5 [2.5, 10]
+    assert imagine[0]["ratios"]["ours_over_peer"] == {"min": 5.0, "median": 20.0, "max": 80.0}
+    assert imagine[0]["ratios"]["token_over_peer"] == {"min": 0.625, "median": 2.5, "max": 10.0}
+    assert imagine[0]["ratios"]["ours_over_token"]["median"] == 8.0
+    assert imagine[0]["ratios"]["ours_over_reencode"]["median"] == 2.0
+    assert len([r for r in record["rows"] if r["what"] == "env"]) == 2
+    text = capsys.readouterr().out
+    assert "20.00x [5.00, 80.00]" in text and "iVideoGPT's future frames have 16" in text
+
+
+def test_benchmark_end_to_end_tiny(tmp_path):
+    """Every child for real at the tiny preset, one batch, one future frame, three repeats."""
+    out = tmp_path / "tiny.json"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, str(BENCH), "--batches", "1", "--horizon", "1", "--threads", "1", "--top-k", "4",
+           "--no-env", "--peer", "--json", str(out)]
+    run = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    (row,) = json.loads(out.read_text())["rows"]
+    for part in ("ours", "reencode", "token_decoding", "peer", "pixels"):
+        assert len(row[part]["seconds"]) == 3, part
+    for key in ("ours_over_peer", "token_over_peer", "ours_over_token", "ours_over_reencode"):
+        r = row["ratios"][key]
+        assert 0 < r["min"] <= r["median"] <= r["max"], key
+    assert "record written to" in run.stdout
+
+
+def test_repeats_must_be_positive():
+    bench = _load("imagination_throughput")
+    with pytest.raises(SystemExit):
+        bench.parse(["--repeats", "0"])
