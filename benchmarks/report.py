@@ -157,7 +157,8 @@ def imagination_rows(root: Path) -> list[Row]:
         rows = [r for r in rec["rows"] if r["what"] == "imagine" and r["ratios"].get("ours_over_peer")]
         if not rows:
             continue
-        where = f"{rec['args']['size']} preset, {rec['machine']['summary']}, median [min, max] of {rec['repeats']} repeats"
+        where = (f"{rec['args']['size']} preset, horizon {rec['args']['horizon']}, {rec['machine']['summary']}, "
+                 f"median [min, max] of {rec['repeats']} repeats")
         command = f"`{rec['command']}`"
         out.append(Row(f"imagination frames/s, frame decoding with our KV cache / iVideoGPT's token-by-token loop "
                        f"(factorisation and cache; {where})", command,

@@ -94,11 +94,11 @@ def test_imagination_rows_say_what_they_compare(tmp_path):
             for b, r, t in ((1, 30.0, 1.8), (64, 18.0, 3.3))]
     rows.append({"what": "env", "batch": 1, "ratios": {}})
     _write(tmp_path / "imagination" / "tiny_cpu.json", {
-        "command": "python benchmarks/imagination_throughput.py --size tiny", "repeats": 3, "args": {"size": "tiny"},
+        "command": "python benchmarks/imagination_throughput.py --size tiny", "repeats": 3, "args": {"size": "tiny", "horizon": 10},
         "machine": {"summary": "2 CPU cores"}, "peer_tokens_per_frame": 64, "rows": rows})
     lines = report.render(tmp_path)
     assert len(lines) == 4
     assert lines[2].endswith("| 30.0x [29.0, 31.0] / 18.0x [17.0, 19.0] at batch 1 / 64 |")
-    assert "token-by-token" in lines[2] and "median [min, max] of 3 repeats" in lines[2]
+    assert "token-by-token" in lines[2] and "horizon 10, 2 CPU cores, median [min, max] of 3 repeats" in lines[2]
     assert lines[3].endswith("| 1.8x [1.3, 2.3] / 3.3x [2.8, 3.8] at batch 1 / 64 |")
     assert "one factorisation" in lines[3] and "16" in lines[3]
