@@ -50,7 +50,7 @@ from tqdm import tqdm
 # this checkout's library and the runner's sibling modules, also when imported from elsewhere
 sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parent)]
 
-from study_recipes import RECIPES, Recipe, option_pairs, read_metrics  # noqa: E402
+from study_recipes import RECIPES, Recipe, flat_config, option_pairs, read_metrics  # noqa: E402
 
 from coco_rl.io import label_slug, read_json, write_json  # noqa: E402
 
@@ -105,6 +105,9 @@ def load_study(name: str, folder: Path = DEFINITIONS) -> Study:
         raise SystemExit(f"{path}: recipe={raw.get('recipe')!r}; the recipes are {sorted(RECIPES)}")
     if not raw.get("runs"):
         raise SystemExit(f"{path}: no [runs.<label>] tables: a study needs at least one run")
+    # TOML reads a dotted key (loss.kind = "coco") as a nested table: options are dotted names
+    raw["options"] = flat_config(raw.get("options", {}))
+    raw["runs"] = {label: flat_config(opts) for label, opts in raw["runs"].items()}
     results = raw.get("results", ())
     results = [ROOT / r for r in ((results,) if isinstance(results, str) else results)]  # the checkout's record
     study = Study(name=name, **{**raw, "results": tuple(map(str, results)),

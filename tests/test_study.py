@@ -79,6 +79,10 @@ def test_a_bad_definition_names_its_problem(tmp_path):
     (folder / "bad.toml").write_text('recipe = "train_worldmodel"\n[runs."a b"]\n[runs.a_b]\n')
     with pytest.raises(SystemExit, match="share a folder"):
         study.load_study("bad", folder)
+    (folder / "dotted.toml").write_text('recipe = "train_worldmodel"\n[options]\neval.horizon = 4\n'
+                                        '[runs.a]\nloss.kind = "coco"\n"optim.lr" = 0.5\n')
+    dotted = study.load_study("dotted", folder)  # TOML's dotted keys, bare or quoted, are option names
+    assert dotted.options == {"eval.horizon": 4} and dotted.runs == {"a": {"loss.kind": "coco", "optim.lr": 0.5}}
     with pytest.raises(SystemExit, match="no study 'missing'"):
         study.load_study("missing", folder)
 
