@@ -21,7 +21,7 @@ import torch
 
 from coco_rl.data import MiniSSMB, make_mini_ssmb
 from coco_rl.metrics import evaluate_controllability
-from coco_rl.metrics.reference import SimulatorPredictor, action_blind_predictor, copy_predictor
+from coco_rl.evaluation.references import SimulatorPredictor, action_blind_predictor, copy_predictor
 from coco_rl.viz import save_frame_grid
 
 COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse")

@@ -8,13 +8,13 @@
 Mini-SSMB folders give the branch form of ARC; trajectory datasets and raw files the delta
 form (docs/metrics.md). LPIPS and FVD run when their weight files are present
 (``lpips=auto``, ``fvd=auto``); the printed notes say why one was skipped. Options are
-``key=value`` (see ``coco_rl.training.eval_recipe.EvalConfig``). Writes
+``key=value`` (see ``coco_rl.evaluation.recipe.EvalConfig``). Writes
 ``<out>/metrics.json`` and ``<out>/rollouts.png``.
 """
 
 import sys
 
-from coco_rl.training.eval_recipe import evaluate_checkpoint, parse_eval_args
+from coco_rl.evaluation.recipe import evaluate_checkpoint, parse_eval_args
 
 
 def main(argv=None) -> dict:

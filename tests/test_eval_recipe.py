@@ -9,7 +9,7 @@ import torch
 from coco_rl.data import make_mini_ssmb
 from coco_rl.data.trajectories import make_trajectory, write_trajectories
 from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
-from coco_rl.training.eval_recipe import evaluate_checkpoint, parse_eval_args
+from coco_rl.evaluation.recipe import evaluate_checkpoint, parse_eval_args
 from coco_rl.evaluation import branch, delta, spread_indices
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "eval_worldmodel.py"

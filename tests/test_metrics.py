@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from coco_rl.metrics import arc_branch, arc_branch_sums, arc_delta, drift_energy, evaluate_controllability
-from coco_rl.metrics.reference import SimulatorPredictor, action_blind_predictor, copy_predictor
+from coco_rl.evaluation.references import SimulatorPredictor, action_blind_predictor, copy_predictor
 
 
 def rand_frames(*shape, seed=0):

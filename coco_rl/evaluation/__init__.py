@@ -4,6 +4,11 @@
   is known (branch-form ARC, DE; PSNR / SSIM of the factual prediction).
 * :mod:`~coco_rl.evaluation.delta`: trajectory datasets, where only the factual future is
   known (delta-form ARC, DE; PSNR / SSIM / LPIPS / FVD of open-loop rollouts).
+* :mod:`~coco_rl.evaluation.simulator_reference`: MetaWorld collections replayed and
+  branched in the simulator (the true dynamics' scores; branch form against its futures).
+* :mod:`~coco_rl.evaluation.references`: reference predictors of known controllability on
+  Mini-SSMB (the MiniGrid simulator, copy-frame, action-blind).
+* :mod:`~coco_rl.evaluation.recipe`: ``recipes/eval_worldmodel.py``'s options and run.
 
 Each module owns its ``COLUMNS`` (the table's headline metrics), its ``evaluate`` and its
 ``save_grid`` (a PNG of true vs predicted frames).

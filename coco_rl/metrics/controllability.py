@@ -315,7 +315,7 @@ Predictor = Callable[[TensorDictBase, torch.Tensor], torch.Tensor]
 
 PRIVILEGED_KEYS = ("next", "state", "blocked")
 """Batch entries that hold the factual outcome or the simulator's state: only a predictor
-marked ``privileged = True`` (the references in :mod:`coco_rl.metrics.reference`) sees them."""
+marked ``privileged = True`` (the references in :mod:`coco_rl.evaluation.references`) sees them."""
 
 
 def evaluate_controllability(

@@ -17,7 +17,7 @@ Examples:
     >>> import tempfile
     >>> from coco_rl.data import MiniSSMB, make_mini_ssmb
     >>> from coco_rl.metrics import evaluate_controllability
-    >>> from coco_rl.metrics.reference import SimulatorPredictor
+    >>> from coco_rl.evaluation.references import SimulatorPredictor
     >>> root = make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=50, n_test=60, progress=False)
     >>> table = evaluate_controllability(SimulatorPredictor(), MiniSSMB(root, "test"), progress=False)
     >>> table["ARC_ref"], table["ARC_inv"], table["DE"]

@@ -7,7 +7,7 @@ FVD), or raw BAIR / RoboNet / VP2 files (``format=...``), converted on the fly i
 ``<out>/dataset`` first.
 
 Examples:
-    >>> from coco_rl.training.eval_recipe import parse_eval_args
+    >>> from coco_rl.evaluation.recipe import parse_eval_args
     >>> cfg = parse_eval_args(["checkpoint=ckpt", "data=data/metaworld", "samples=4", "aggregate=mean"])
     >>> cfg.samples, cfg.aggregate, cfg.lpips
     (4, 'mean', 'auto')
@@ -30,8 +30,8 @@ from ..data.storage import DatasetError
 from ..io import write_json
 from ..models import load_checkpoint
 from ..models.transformer import READOUTS
-from .config import apply_overrides, split_pairs
-from ..evaluation import branch, delta, spread_indices
+from ..training.config import apply_overrides, split_pairs
+from . import branch, delta, spread_indices
 
 __all__ = ["EvalConfig", "parse_eval_args", "evaluate_checkpoint"]
 
