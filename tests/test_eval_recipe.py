@@ -121,18 +121,49 @@ def test_rollout_beyond_max_frames_slides_the_window(squares):
     assert table["n_clips"] == 3 and table["horizon"] == 6
 
 
-def test_best_of_n_is_at_least_the_mean(squares):
-    _, root, ckpt = squares
-    from coco_rl.data import TrajectoryDataset
-    from coco_rl.models import load_checkpoint
+class _KnownSamples:
+    """A predictor whose rollouts are constant frames of known grey levels: the greedy one
+    (called without ``temperature``) is level 17 everywhere, the j-th sampled call gives
+    clip i the level ``levels[i][j]``."""
 
-    model, ds = load_checkpoint(ckpt), TrajectoryDataset(root, "test")
-    best = delta.evaluate(model, ds, horizon=2, samples=3, aggregate="best", progress=False)
-    mean = delta.evaluate(model, ds, horizon=2, samples=3, aggregate="mean", progress=False)
-    assert best["aggregate"] == "best" and mean["aggregate"] == "mean"
-    assert best["PSNR"] >= mean["PSNR"] - 1e-9 and best["SSIM"] >= mean["SSIM"] - 1e-9
-    # controllability is greedy, hence the same under both aggregations
-    assert best["ARC_ref"] == mean["ARC_ref"] and best["DE"] == mean["DE"]
+    def __init__(self, levels):
+        self.levels, self.calls = levels, 0
+
+    def __call__(self, context, actions, temperature=None, generator=None):
+        n, k = actions.shape[:2]
+        if temperature is None:
+            value = torch.full((n,), 17)
+        else:
+            value = torch.tensor([row[self.calls] for row in self.levels])
+            self.calls += 1
+        return value.view(n, 1, 1, 1, 1).expand(n, k, 3, 16, 16).to(torch.uint8)
+
+
+def test_best_of_n_and_mean_by_hand(tmp_path):
+    """Every true future is black, so a constant rollout at grey level v has PSNR
+    -20 log10(v / 255): 51 -> 20 log10 5, 85 -> 20 log10 3, 255 -> 0 dB, and the greedy 17 ->
+    20 log10 15. Clip 0 samples 51, 85, 255; clip 1 samples 255, 255, 85. Best of 3:
+    (20 log10 5 + 20 log10 3) / 2 = 10 log10 15; mean of 3: ((20 log10 5 + 20 log10 3) / 3
+    + 20 log10 3 / 3) / 2 = (10 / 3) log10 45."""
+    import math
+
+    from coco_rl.data import TrajectoryDataset
+
+    frames = torch.zeros(3, 3, 16, 16, dtype=torch.uint8)
+    frames[0] = 100  # s_0; the futures s_1, s_2 are black
+    root = write_trajectories(tmp_path / "d", {"test": [make_trajectory(frames, torch.zeros(2, 4))]}, source="toy")
+    ds = TrajectoryDataset(root, "test")
+    levels = [[51, 85, 255], [255, 255, 85]]
+    kw = dict(horizon=1, algebra="metaworld", context_frames=1, samples=3, progress=False)
+    best = delta.evaluate(_KnownSamples(levels), ds, aggregate="best", **kw)
+    mean = delta.evaluate(_KnownSamples(levels), ds, aggregate="mean", **kw)
+    assert best["n_clips"] == mean["n_clips"] == 2
+    assert (best["aggregate"], mean["aggregate"], best["samples"]) == ("best", "mean", 3)
+    assert best["PSNR"] == pytest.approx(10 * math.log10(15), abs=1e-6)
+    assert mean["PSNR"] == pytest.approx(10 / 3 * math.log10(45), abs=1e-6)
+    assert best["DE"] == mean["DE"]  # controllability scores the greedy rollouts, whatever the aggregation
+    greedy = delta.evaluate(_KnownSamples(levels), ds, **{**kw, "samples": 1})
+    assert greedy["aggregate"] == "greedy" and greedy["PSNR"] == pytest.approx(20 * math.log10(15), abs=1e-6)
 
 
 def test_eval_recipe_on_mini_ssmb(tmp_path):
