@@ -4,7 +4,9 @@ PNG grid of true vs predicted rollouts.
 Datasets: a Mini-SSMB folder (branch-form ARC, DE, PSNR, SSIM), a trajectory dataset
 folder (MetaWorld collections, converted files: delta-form ARC, DE, PSNR, SSIM, LPIPS,
 FVD), or raw BAIR / RoboNet / VP2 files (``format=...``), converted on the fly into
-``<out>/dataset`` first.
+``<out>/dataset`` first. On a MetaWorld collection ``simulator_branches=true`` scores the
+checkpoint in branch form instead, against the simulator's true futures under the factual,
+the inverse and the zero actions (:mod:`coco_rl.evaluation.simulator_reference`).
 
 Examples:
     >>> from coco_rl.evaluation.recipe import parse_eval_args
@@ -68,6 +70,14 @@ class EvalConfig:
     """Frame size raw files are resized to."""
     grid_clips: int = 4
     """Clips / states shown in the PNG grid."""
+    simulator_branches: bool = False
+    """MetaWorld collections: branch-form ARC against the simulator's futures under the factual, inverse and
+    zero actions (each test episode replayed in MetaWorld: needs the ``metaworld`` extra, ``MUJOCO_GL=egl``)."""
+    tasks: str = ""
+    """With ``simulator_branches``: only these tasks' clips, comma-separated (empty: every task)."""
+    branches_cache: str = ""
+    """With ``simulator_branches``: the file the branches are written to once and read back from
+    (empty: ``<out>/branches_<horizon>_<max_clips or all>[_<tasks>].safetensors``)."""
     out: str = "outputs/eval_worldmodel"
     device: str = "cpu"
     progress: bool = True
@@ -87,6 +97,11 @@ def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
         raise ValueError(f"fvd={cfg.fvd!r}: choose auto, true or false")
     if cfg.readout not in ("", *READOUTS):
         raise ValueError(f"readout={cfg.readout!r}: choose {', '.join(READOUTS)}, or empty for the checkpoint's own")
+    if not cfg.simulator_branches and (cfg.tasks or cfg.branches_cache):
+        raise ValueError(f"tasks={cfg.tasks!r} / branches_cache={cfg.branches_cache!r} apply with simulator_branches=true")
+    if cfg.simulator_branches and (cfg.format or cfg.samples != 1):
+        raise ValueError(f"simulator_branches=true scores the greedy rollouts on a MetaWorld collection folder: "
+                         f"drop format={cfg.format!r} and samples={cfg.samples}")
     return cfg
 
 
@@ -153,6 +168,41 @@ def _actions(model) -> str:
     return f"{alg.n}-D continuous {model.config.algebra!r} actions"
 
 
+SIMULATOR_COLUMNS = ("ARC_branch", "ARC_ref", "ARC_inv", "ARC_zero", "ceiling_ARC_branch")
+"""The headline metrics of ``simulator_branches=true`` (``branch_scores``; chance 1/3)."""
+
+
+def _simulator_form(cfg: EvalConfig, model, dataset, out: Path) -> dict:
+    """``branch_scores`` of ``model`` against the simulator's branches of ``dataset`` (read
+    from the cache file when it holds this dataset's, horizon's and tasks' branches), with
+    the true simulator's own scores under ``"simulator"``."""
+    from .simulator_reference import (branch_form, branch_scores, load_branches, save_branches,
+                                      simulator_branches, simulator_reference)
+
+    tasks = [t for t in cfg.tasks.split(",") if t] or None
+    tag = "" if tasks is None else "_" + "+".join(tasks)
+    path = Path(cfg.branches_cache or out / f"branches_{cfg.horizon}_{cfg.max_clips or 'all'}{tag}.safetensors")
+    if path.is_file():
+        branches, check = load_branches(path)
+        want = {"root": str(dataset.root), "split": dataset.split, "horizon": cfg.horizon, "tasks": tasks}
+        differ = [f"{k} {check.get(k)!r} there, {v!r} here" for k, v in want.items() if check.get(k) != v]
+        if differ:
+            raise ValueError(f"{path} holds the branches of other clips ({', '.join(differ)}): "
+                             "pass another branches_cache= or out=")
+    else:
+        branches, check = simulator_branches(dataset, horizon=cfg.horizon, max_clips=cfg.max_clips or None,
+                                             tasks=tasks, progress=cfg.progress)
+        save_branches(branches, check, path)
+    table = branch_scores(model, branches, dataset, progress=cfg.progress)
+    # the simulator's rollouts are the branches themselves: its branch form is the ceiling of the metric
+    table["simulator"] = {"delta": simulator_reference(branches),
+                          "branch": branch_form(branches["branches"], branches["branches"])}
+    table.update(horizon=cfg.horizon, tasks=tasks, branches_file=str(path),
+                 replay_max_abs_diff=check["replay_max_abs_diff"],
+                 replay_frames_differing=check["replay_frames_differing"])
+    return table
+
+
 def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     """Run the evaluation; writes ``<out>/metrics.json`` and ``<out>/rollouts.png``."""
     start = time.perf_counter()
@@ -165,31 +215,43 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     dataset, branches = _open(cfg, out)
     notes: list[str] = []
     if branches:
-        if model.algebra.kind != "discrete" or model.algebra.n != dataset.algebra.n:
-            raise ValueError(f"checkpoint={cfg.checkpoint} takes {_actions(model)}; the Mini-SSMB dataset {dataset.root} "
-                             f"has {dataset.algebra.n} discrete actions {dataset.algebra.names}: evaluate a minigrid model on it")
-        idx = spread_indices(len(dataset), cfg.max_clips)
-        table = branch.evaluate(model, dataset, idx, progress=cfg.progress)
-        columns = branch.COLUMNS
-        grid = branch.save_grid(model, dataset, idx[spread_indices(len(idx), cfg.grid_clips)].tolist(), out / "rollouts.png")
-        table["form"] = "branch"
+        if cfg.simulator_branches:
+            raise ValueError(f"simulator_branches=true replays MetaWorld collections; {dataset.root} is a Mini-SSMB "
+                             "dataset, whose branches are stored: drop simulator_branches")
+        table, columns, grid = _branch_form(cfg, model, dataset, out)
     else:
         if model.algebra.kind != "continuous" or model.algebra.n != dataset.action_dim:
             raise ValueError(f"checkpoint={cfg.checkpoint} takes {_actions(model)}; the trajectory dataset {dataset.root} "
                              f"has {dataset.action_dim}-D continuous actions: evaluate a model trained on such actions")
         c = model.config.context_frames
         clips = dataset.clips(c - 1 + cfg.horizon)
-        table = delta.evaluate(
-            model, dataset, horizon=cfg.horizon, clips=clips, max_clips=cfg.max_clips or None, samples=cfg.samples,
-            aggregate=cfg.aggregate, temperature=cfg.temperature, lpips=_lpips(cfg, notes),
-            fvd=_fvd(cfg, notes, c + cfg.horizon), progress=cfg.progress,
-        )
-        columns = delta.COLUMNS + tuple(k for k in ("LPIPS", "FVD") if k in table)
+        if cfg.simulator_branches:
+            table, columns = _simulator_form(cfg, model, dataset, out), SIMULATOR_COLUMNS
+            table["form"] = "simulator_branches"
+        else:
+            table = delta.evaluate(
+                model, dataset, horizon=cfg.horizon, clips=clips, max_clips=cfg.max_clips or None,
+                samples=cfg.samples, aggregate=cfg.aggregate, temperature=cfg.temperature,
+                lpips=_lpips(cfg, notes), fvd=_fvd(cfg, notes, c + cfg.horizon), progress=cfg.progress,
+            )
+            columns = delta.COLUMNS + tuple(k for k in ("LPIPS", "FVD") if k in table)
+            table["form"] = "delta"
         grid = delta.save_grid(model, dataset, clips[spread_indices(len(clips), cfg.grid_clips)], out / "rollouts.png")
-        table["form"] = "delta"
     table["readout"] = model.transformer.config.readout
     result = {"metrics": table, "columns": list(columns), "notes": notes, "config": asdict(cfg),
               "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,
               "grid": str(grid)}
     write_json(out / "metrics.json", result, default=float)
     return result
+
+
+def _branch_form(cfg: EvalConfig, model, dataset, out: Path) -> tuple[dict, tuple, Path]:
+    """Mini-SSMB: branch-form ARC and DE on the stored branches; the table, its columns, the grid."""
+    if model.algebra.kind != "discrete" or model.algebra.n != dataset.algebra.n:
+        raise ValueError(f"checkpoint={cfg.checkpoint} takes {_actions(model)}; the Mini-SSMB dataset {dataset.root} "
+                         f"has {dataset.algebra.n} discrete actions {dataset.algebra.names}: evaluate a minigrid model on it")
+    idx = spread_indices(len(dataset), cfg.max_clips)
+    table = branch.evaluate(model, dataset, idx, progress=cfg.progress)
+    grid = branch.save_grid(model, dataset, idx[spread_indices(len(idx), cfg.grid_clips)].tolist(), out / "rollouts.png")
+    table["form"] = "branch"
+    return table, branch.COLUMNS, grid
