@@ -209,6 +209,10 @@ def test_eval_errors(squares, tmp_path):
         parse_eval_args(["checkpoint=a", "data=b", "colour=red"])
     with pytest.raises(ValueError, match="aggregate"):
         parse_eval_args(["checkpoint=a", "data=b", "aggregate=median"])
+    with pytest.raises(ValueError, match="tasks='reach' / branches_cache='' apply with simulator_branches=true"):
+        parse_eval_args(["checkpoint=a", "data=b", "tasks=reach"])
+    with pytest.raises(ValueError, match="simulator_branches=true scores the greedy rollouts .* samples=4"):
+        parse_eval_args(["checkpoint=a", "data=b", "simulator_branches=true", "samples=4"])
     with pytest.raises(Exception, match="no dataset"):
         evaluate_checkpoint(parse_eval_args([f"checkpoint={ckpt}", f"data={tmp_path / 'nothing'}", f"out={tmp_path}"]))
     other = write_trajectories(tmp_path / "five", {"test": [make_trajectory(torch.zeros(4, 3, 64, 64, dtype=torch.uint8),
@@ -229,6 +233,9 @@ def test_eval_refuses_discrete_model_on_trajectories_and_the_reverse(squares, tm
     with pytest.raises(ValueError, match="takes 4-D continuous 'metaworld' actions; the Mini-SSMB dataset .* has 4 discrete"):
         evaluate_checkpoint(parse_eval_args([f"checkpoint={metaworld_ckpt}", f"data={ssmb}", f"out={tmp_path / 'b'}",
                                              "progress=false"]))
+    with pytest.raises(ValueError, match="simulator_branches=true replays MetaWorld collections; .* is a Mini-SSMB"):
+        evaluate_checkpoint(parse_eval_args([f"checkpoint={minigrid_ckpt}", f"data={ssmb}", f"out={tmp_path / 'c'}",
+                                             "simulator_branches=true", "progress=false"]))
 
 
 def test_write_trajectories_spills_chunks_to_disk_with_identical_result(tmp_path):

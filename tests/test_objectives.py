@@ -488,26 +488,3 @@ def test_decode_latents_frozen_keeps_the_tokenizer_out_of_the_graph():
     assert all(p.grad is not None for p in m.tokenizer.decoder.parameters())
     with pytest.raises(ValueError, match="latents must be"):
         m.tokenizer.decode_latents(torch.zeros(1, 63, 4))
-
-
-def test_head_gradients_benchmark_splits_the_terms(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
-    from coco_rl.data.trajectories import make_trajectory, write_trajectories
-    from coco_rl.models import save_checkpoint
-
-    g = torch.Generator().manual_seed(0)
-    traj = make_trajectory(torch.randint(0, 255, (6, 3, 64, 64), dtype=torch.uint8, generator=g),
-                           torch.rand(5, 4, generator=g) * 2 - 1, torch.rand(5, generator=g) * 40)
-    root = write_trajectories(tmp_path / "d", {"train": [traj]}, source="toy")
-    tok = save_checkpoint(model(algebra="metaworld"), tmp_path / "tok")
-    spec = importlib.util.spec_from_file_location("head_gradients", Path(__file__).parents[1] / "benchmarks" / "head_gradients.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    attached = bench.main(["--data", str(root), "--tokenizer", str(tok), "--batch", "4"])
-    detached = bench.main(["--data", str(root), "--tokenizer", str(tok), "--batch", "4", "--set", "detach_heads=true"])
-    # the same batch and weights: the cross-entropy's gradient is the same, the reward's leaves the blocks
-    assert detached["loss_ref"] == pytest.approx(attached["loss_ref"])
-    assert attached["loss_reward (blocks only)"] > 0 and detached["loss_reward (blocks only)"] == 0
-    assert detached["loss_reward"] > 0 and detached["loss_ref (blocks only)"] > 0

@@ -366,20 +366,16 @@ def _check_world_model_export(out, algo, tmp_path):
             assert torch.equal(value, saved[f"model.{key}"]), key
         meta = json.loads((folder / "config.json").read_text())["training"]
         assert meta["source"] == "mbpo" and meta["frames"] == 60 and meta["task"] == "reach"
-    # benchmarks/metaworld_branches.py takes the run directory itself, on the run's task only
-    import importlib.util
-    from pathlib import Path
-
+    # the eval recipe scores the run's world_model/ against the simulator, on the run's task only
     from coco_rl.data.metaworld import collect_metaworld
+    from coco_rl.evaluation.recipe import evaluate_checkpoint, parse_eval_args
 
     data = collect_metaworld(tmp_path / "mw", tasks=["reach", "push"], episodes_per_task=1, test_episodes_per_task=1,
                              max_steps=4, image_size=64, seed=0, action_repeat=2, progress=False)
-    spec = importlib.util.spec_from_file_location("mwb", Path(__file__).parents[1] / "benchmarks" / "metaworld_branches.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    scores = bench.main(["--data", str(data), "--horizon", "2", "--max-clips", "0", "--tasks", "reach", "--quiet",
-                         "--out", str(tmp_path / "branches"), "--checkpoints", f"run={out}"])
-    assert scores[f"run={out / 'world_model'}"]["branch"]["n_clips"] == 2  # reach's 4 test steps, K = 2
+    result = evaluate_checkpoint(parse_eval_args([f"checkpoint={out / 'world_model'}", f"data={data}", "horizon=2",
+                                                  "simulator_branches=true", "tasks=reach", "progress=false",
+                                                  f"out={tmp_path / 'branches'}"]))
+    assert result["metrics"]["n_clips"] == 2  # reach's 4 test steps, K = 2
 
 
 def test_world_model_init_from_a_checkpoint(tmp_path):

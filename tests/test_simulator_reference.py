@@ -1,7 +1,6 @@
 """The simulator branches of a MetaWorld collection (needs the ``metaworld`` extra and an
 offscreen OpenGL backend, like tests/test_metaworld.py)."""
 
-import json
 import os
 
 import pytest
@@ -130,88 +129,48 @@ def test_branch_scores_of_a_model(collection, branches):
         assert 0.0 <= scores[key] <= 1.0, key
 
 
-def _bench(name):
+def _eval(*options):
+    from coco_rl.evaluation.recipe import evaluate_checkpoint, parse_eval_args
+
+    return evaluate_checkpoint(parse_eval_args(["progress=false", *options]))
+
+
+def test_eval_recipe_scores_against_the_simulator_branches(tmp_path, collection, branches, capsys):
+    """``simulator_branches=true``: the model's branch scores on the simulator's branches of
+    the collection (those of the fixture, computed here independently), the simulator's own
+    scores beside them, the branches cached and read back."""
+    from coco_rl.models import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)),
+                           tmp_path / "ckpt")
+    options = [f"checkpoint={ckpt}", f"data={collection.root}", "horizon=2", "simulator_branches=true",
+               f"out={tmp_path / 'o'}"]
+    result = _eval(*options)
+    m = result["metrics"]
+    td, _ = branches
+    expected = branch_scores(load_checkpoint(ckpt).eval(), td, collection, progress=False)
+    assert m["form"] == "simulator_branches" and result["columns"][0] == "ARC_branch"
+    for key in ("ARC_branch", "ARC_ref", "ARC_inv", "ARC_zero", "ceiling_ARC_branch", "n_clips"):
+        assert m[key] == pytest.approx(expected[key]), key
+    assert m["simulator"]["delta"]["ARC_ref"] == pytest.approx(1.0) and m["simulator"]["branch"]["ARC_branch"] == 1.0
+    assert m["replay_max_abs_diff"] == 0 and (tmp_path / "o" / "rollouts.png").is_file()
+    cache = tmp_path / "o" / "branches_2_all.safetensors"
+    assert m["branches_file"] == str(cache)
+    stamp = cache.stat().st_mtime_ns
+    again = _eval(*options, "readout=mean")  # the branches are read back, not replayed
+    assert cache.stat().st_mtime_ns == stamp and again["metrics"]["readout"] == "mean"
     import importlib.util
     from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_metaworld_branches_benchmark(tmp_path, collection):
-    from coco_rl.models import save_checkpoint
-
-    ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)),
-                           tmp_path / "ckpt")
-    bench = _bench("metaworld_branches")
-    args = ["--data", str(collection.root), "--horizon", "2", "--max-clips", "0", "--out", str(tmp_path / "o"),
-            "--quiet", "--checkpoints", f"m={ckpt}"]
-    scores = bench.main(args)
-    cache = tmp_path / "o" / "branches_2_all.safetensors"
-    assert cache.is_file() and (tmp_path / "o" / "table.md").is_file()
-    assert scores["simulator"]["delta"]["ARC_ref"] == pytest.approx(1.0)
-    assert 0.0 <= scores[f"m={ckpt}"]["branch"]["ARC_branch"] <= 1.0
-    stamp = cache.stat().st_mtime_ns
-    bench.main(args)  # the branches are read back, not recomputed
-    assert cache.stat().st_mtime_ns == stamp
-    # unchanged checkpoint: its scores are reused; retrained in place: scored again
-    first = scores[f"m={ckpt}"]
-    scores_file = tmp_path / "o" / "scores.json"
-    saved = json.loads(scores_file.read_text())
-    saved[f"m={ckpt}"]["branch"]["ARC_branch"] = -1.0  # a marker only a reuse would return
-    scores_file.write_text(json.dumps(saved))
-    assert bench.main(args)[f"m={ckpt}"]["branch"]["ARC_branch"] == -1.0
-    torch.manual_seed(1)
-    save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=2)), ckpt)
-    again = bench.main(args)[f"m={ckpt}"]
-    assert again["branch"]["ARC_branch"] != -1.0 and again["sha256"] != first["sha256"]
-    # the rounded-mean readout is scored as a row of its own beside the argmax one
-    both = bench.main(["--readout", "mean"] + args)
-    assert f"m={ckpt}" in both and 0.0 <= both[f"m, readout=mean={ckpt}"]["branch"]["ARC_branch"] <= 1.0
-    assert "| m, readout=mean (" in (tmp_path / "o" / "table.md").read_text()
-    with pytest.raises(SystemExit, match="LABEL=DIR"):
-        bench.main(args[:-1] + ["no-label"])
-
-
-def test_metaworld_branches_compare_pairs_rows_by_seed():
-    """Differences 0.2 and 0.1: mean 0.15, sd sqrt(0.005), half-width t_0.975(1) = 12.706 times
-    sd / sqrt(2) = 0.635."""
-    bench = _bench("metaworld_branches")
-
-    def row(label, arc):
-        return {"label": label, "path": "p", "branch": {k: arc for k in bench.BRANCH_KEYS}}
-
-    scores = {"simulator": {}, "c0=p": row("c0", 0.5), "c1=p": row("c1", 0.4),
-              "b0=p": row("b0", 0.3), "b1=p": row("b1", 0.3)}
-    r = bench.compare(scores, "coco=c0,c1", "baseline=b0,b1")["differences"]["ARC_branch"]
-    assert r["mean"] == pytest.approx(0.15) and r["high"] - r["mean"] == pytest.approx(0.6353, abs=1e-3)
-    assert not r["significant"]
-    # --readout mean pairs the same labels' mean-readout rows: differences 0.1 and 0.1
-    scores.update({"cm0=p": row("c0, readout=mean", 0.6), "cm1=p": row("c1, readout=mean", 0.5),
-                   "bm0=p": row("b0, readout=mean", 0.5), "bm1=p": row("b1, readout=mean", 0.4)})
-    m = bench.compare(scores, "coco=c0,c1", "baseline=b0,b1", readout="mean")["differences"]["ARC_branch"]
-    assert m["mean"] == pytest.approx(0.1) and m["sd"] == pytest.approx(0.0, abs=1e-12)
-    with pytest.raises(SystemExit, match="no scored row labelled"):
-        bench.compare(scores, "coco=c0,c9", "baseline=b0,b1")
-    with pytest.raises(SystemExit, match="pairs by seed"):
-        bench.compare(scores, "coco=c0,c1", "baseline=b0")
-
-
-def test_lag_fit_recovers_known_weights(tmp_path):
-    """Hand moves built as 2 a_t + 5 a_{t-1} (metres): the fit gives 2,000 and 5,000 mm per unit."""
-    g = torch.Generator().manual_seed(0)
-    trajs = []
-    for _ in range(3):
-        a = torch.rand(12, 4, generator=g) * 2 - 1
-        move = 2 * a[:, :3] + 5 * torch.cat([torch.zeros(1, 3), a[:-1, :3]])
-        pos = torch.cat([torch.zeros(1, 3), move.cumsum(0)])
-        state = torch.zeros(13, 39)
-        state[:, :3] = pos
-        trajs.append(make_trajectory(torch.zeros(13, 3, 8, 8, dtype=torch.uint8), a,
-                                     extra={"state": state[:-1], "next.state": state[1:]}))
-    root = write_trajectories(tmp_path / "lag", {"train": trajs}, source="metaworld")
-    w = _bench("metaworld_lag").fit(str(root))
-    assert w[0] == pytest.approx([2000.0] * 3, abs=1e-3) and w[1] == pytest.approx([5000.0] * 3, abs=1e-3)
-    assert w[2] == pytest.approx([0.0] * 3, abs=1e-3)
+    spec = importlib.util.spec_from_file_location("eval_recipe", Path(__file__).parents[1] / "recipes" / "eval_worldmodel.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    recipe.main([*options, "progress=false"])
+    printed = capsys.readouterr().out
+    assert "simulator_branches form" in printed and "true simulator: delta ARC_ref 1.0000" in printed
+    assert f"{m['ARC_branch']:.4f}" in printed.splitlines()[-2]  # the table's row, above the file line
+    with pytest.raises(ValueError, match="holds the branches of other clips \\(horizon 2 there, 1 here\\)"):
+        _eval(*options, "horizon=1", f"branches_cache={cache}")
+    with pytest.raises(ValueError, match=r"tasks \['hammer'\] are not in"):
+        _eval(*options, "tasks=hammer")

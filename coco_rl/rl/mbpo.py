@@ -190,7 +190,7 @@ class MBPOConfig:
     @classmethod
     def cpu(cls) -> "MBPOConfig":
         """The peers' schedule, scaled to 2 CPU cores: the tiny model, fewer pretraining updates, clips of 3
-        transitions (a transformer update costs 0.22x the 10-transition clip's; ``benchmarks/mbpo_update_cost.py``)."""
+        transitions (a transformer update costs 0.22x the 10-transition clip's; ``experiments/mbpo_update_cost.py``)."""
         return cls(pretrain_updates=300, rollouts=16, wm_batch=8, tokenizer_batch=32, clip_horizon=3)
 
     @classmethod

@@ -1,7 +1,7 @@
 """How MetaWorld's hand follows an action: the response to a one-step pulse, and a least-squares
 fit of each step's hand move on the current and the two previous actions of a collection.
 
-    MUJOCO_GL=egl python benchmarks/metaworld_lag.py --data data/metaworld_explore --repeats 1 4
+    MUJOCO_GL=egl python experiments/metaworld_lag.py --data data/metaworld_explore --repeats 1 4
 
 The pulse: from a reset of ``--task``, action ``+1`` on x at step 1, zero otherwise; the hand's
 x move per step (mm) for each action repeat. The fit: on the train split (steps 2 onward of

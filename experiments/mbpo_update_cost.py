@@ -1,8 +1,8 @@
 """Where an MBPO run's world-model time goes: one transformer update, one tokenizer update and
 one imagination round, for several ``clip_horizon`` settings, side by side in one process.
 
-    python benchmarks/mbpo_update_cost.py                         # the cpu preset, clips 10 and 3
-    python benchmarks/mbpo_update_cost.py --clip-horizons 0 5 3 2 --world-model coco --repeats 5
+    python experiments/mbpo_update_cost.py                         # the cpu preset, clips 10 and 3
+    python experiments/mbpo_update_cost.py --clip-horizons 0 5 3 2 --world-model coco --repeats 5
 
 The learners share one real storage of random 64x64 episodes (the timings do not depend on
 the pixels) and the ``cpu`` preset's schedule (``MBPOConfig.cpu()``: the tiny model, batch

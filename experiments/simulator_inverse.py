@@ -2,7 +2,7 @@
 setting (issue 11, target 4): can any behaviour data the library collects make the
 simulator's own ``ARC_inv`` positive?
 
-    MUJOCO_GL=egl python benchmarks/simulator_inverse.py --out outputs/simulator_inverse
+    MUJOCO_GL=egl python experiments/simulator_inverse.py --out outputs/simulator_inverse
 
 Each setting (``--settings``, ``repeat=R,explore=E,hold=H,scale=S``) is a small collection
 (``coco_rl.data.metaworld.collect_metaworld``: the six paper tasks, one training and

@@ -15,7 +15,7 @@ script measures, on the test split, per checkpoint:
   frames cancels, so these say whether the model moves the scene the way the actions
   say. A diagnostic beside the metric, not a replacement for it.
 
-    python benchmarks/delta_ceiling.py --checkpoints outputs/paired_metaworld/metaworld/seed0/*/checkpoint \\
+    python experiments/delta_ceiling.py --checkpoints outputs/paired_metaworld/metaworld/seed0/*/checkpoint \\
         --data data/metaworld --horizon 4
 """
 

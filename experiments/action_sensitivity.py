@@ -3,7 +3,7 @@ checkpoint, teacher-forced token cross-entropy on real transitions of a trajecto
 under the true, the batch-shuffled and the inverse actions, on all tokens and on the tokens
 that change, and the reward head's MSE (:func:`coco_rl.evaluation.action_use.action_sensitivity`).
 
-    python benchmarks/action_sensitivity.py --data data/metaworld_explore --splits train test \\
+    python experiments/action_sensitivity.py --data data/metaworld_explore --splits train test \\
         --checkpoints baseline=outputs/paired_metaworld_local/metaworld_local_pix/seed0/baseline/checkpoint
 
 Writes ``<out>/action_sensitivity.json`` and prints a table.

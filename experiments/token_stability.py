@@ -5,7 +5,7 @@ test split of a trajectory dataset, the share of tokens that change from ``s_t``
 (:func:`coco_rl.evaluation.delta.token_stability`), and the oracle ceiling
 (:func:`coco_rl.evaluation.delta.tokenizer_ceiling`).
 
-    python benchmarks/token_stability.py --data data/metaworld_explore \\
+    python experiments/token_stability.py --data data/metaworld_explore \\
         --checkpoints outputs/paired_metaworld_explore/tokenizer outputs/paired_metaworld_local/tokenizer
 """
 

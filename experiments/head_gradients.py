@@ -2,7 +2,7 @@
 of each term's gradient on the transformer's parameters, for a freshly initialised model on
 a batch of real clips, beside the step's clip norm (1.0 in the trainer and in MBPO).
 
-    python benchmarks/head_gradients.py --data data/metaworld_explore \\
+    python experiments/head_gradients.py --data data/metaworld_explore \\
         --tokenizer outputs/paired_metaworld_local/tokenizer --set copy_logit=6
 
 On MetaWorld's raw rewards (up to 40 a step at action repeat 4) the reward MSE's gradient

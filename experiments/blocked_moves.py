@@ -15,7 +15,7 @@ prediction that loses the agent fails it however near it is to a branch; the goa
 planner exploits such predictions (an agent gone differs from the goal in one tile, not two).
 It also counts the training split's transitions by action and blockage.
 
-    python benchmarks/blocked_moves.py --data data/mini_ssmb_small \\
+    python experiments/blocked_moves.py --data data/mini_ssmb_small \\
         --checkpoints outputs/paired_study/equal_compute/seed0/baseline/checkpoint \\
                       outputs/paired_study/equal_compute/seed0/coco/checkpoint
 

@@ -4,7 +4,7 @@ on ``--test`` test transitions: a linear map and a one-hidden-layer MLP, each on
 the frame's slot states (what the default ``reward_head="linear"`` reads) and on every slot's
 state (what ``reward_head="slots"`` reads).
 
-    python benchmarks/reward_probe.py --data data/metaworld_explore \\
+    python experiments/reward_probe.py --data data/metaworld_explore \\
         --checkpoint outputs/paired_metaworld_local/metaworld_local_pix/seed0/baseline__detached_heads/checkpoint
 """
 
