@@ -4,8 +4,7 @@
     python recipes/eval_worldmodel.py checkpoint=CKPT data=data/metaworld horizon=8 samples=4 aggregate=best
     python recipes/eval_worldmodel.py checkpoint=CKPT data='bair/softmotion30_44k/test/*.tfrecords' format=bair
     python recipes/eval_worldmodel.py checkpoint=CKPT data=robonet/hdf5 format=robonet lpips=vgg fvd=true
-    MUJOCO_GL=egl python recipes/eval_worldmodel.py checkpoint=CKPT data=data/metaworld_explore50 \
-        simulator_branches=true max_clips=96
+    MUJOCO_GL=egl python recipes/eval_worldmodel.py checkpoint=CKPT data=data/metaworld simulator_branches=true max_clips=96
 
 Mini-SSMB folders give the branch form of ARC; trajectory datasets and raw files the delta
 form (docs/metrics.md). LPIPS and FVD run when their weight files are present
