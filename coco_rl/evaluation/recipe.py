@@ -34,6 +34,8 @@ from ..models import load_checkpoint
 from ..models.transformer import READOUTS
 from ..training.config import apply_overrides, split_pairs
 from . import branch, delta, spread_indices
+from .simulator_reference import (branch_form, branch_scores, load_branches, save_branches, simulator_branches,
+                                  simulator_reference)
 
 __all__ = ["EvalConfig", "parse_eval_args", "evaluate_checkpoint"]
 
@@ -176,9 +178,6 @@ def _simulator_form(cfg: EvalConfig, model, dataset, out: Path) -> dict:
     """``branch_scores`` of ``model`` against the simulator's branches of ``dataset`` (read
     from the cache file when it holds this dataset's, horizon's and tasks' branches), with
     the true simulator's own scores under ``"simulator"``."""
-    from .simulator_reference import (branch_form, branch_scores, load_branches, save_branches,
-                                      simulator_branches, simulator_reference)
-
     tasks = [t for t in cfg.tasks.split(",") if t] or None
     tag = "" if tasks is None else "_" + "+".join(tasks)
     path = Path(cfg.branches_cache or out / f"branches_{cfg.horizon}_{cfg.max_clips or 'all'}{tag}.safetensors")
