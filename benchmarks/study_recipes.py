@@ -104,12 +104,12 @@ class Recipe:
         """The config a saved state records (``None``: the recipe checks it on resume)."""
         return None
 
-    LOCATIONS: tuple[str, ...] = ("out",)
-    """The runner's locations (``out``, ``data_dir``, ``tokenizer``, ``init``) the recipe takes."""
+    LOCATIONS: Mapping[str, str] = {"out": "out"}
+    """The runner's locations (``out``, ``data_dir``, ``tokenizer``, ``init``) the recipe takes -> its option names."""
 
     def location_pairs(self, locations: Mapping[str, str]) -> list[str]:
         """Where the run writes and reads, as options (and no progress bars: the runner shows its own)."""
-        return [f"{k}={v}" for k, v in locations.items() if k in self.LOCATIONS and v] + ["progress=false"]
+        return [f"{self.LOCATIONS[k]}={v}" for k, v in locations.items() if k in self.LOCATIONS and v] + ["progress=false"]
 
     def resume_pairs(self, resuming: bool) -> list[str]:
         """Options that make the recipe continue from its saved state."""
@@ -133,8 +133,9 @@ class TrainWorldModel(Recipe):
 
     name, script = "train_worldmodel", "recipes/train_worldmodel.py"
     aliases: Mapping[str, str] = {}
+    LOCATIONS = {"out": "out", "data_dir": "data_dir", "tokenizer": "tokenizer", "init": "init"}
     # options that say where files live or how a run is shown, not what is trained
-    LOCATION = ("out", "data_dir", "tokenizer", "init", "progress", "resume", "save_every")
+    IGNORED = (*LOCATIONS.values(), "progress", "resume", "save_every")
     METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
     SAVE_EVERY = 250
     """Training steps between a run's saved train states: an interrupted cell loses at most these."""
@@ -148,7 +149,7 @@ class TrainWorldModel(Recipe):
         from coco_rl.training import TrainConfig
 
         old, new = (_located(translate(flat_config(c), self.aliases)) for c in (recorded, want))
-        diff = differing_options(old, new, ignore=self.LOCATION, defaults=flat_config(_as_dict(TrainConfig())))
+        diff = differing_options(old, new, ignore=self.IGNORED, defaults=flat_config(_as_dict(TrainConfig())))
         return ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
 
     def config_of(self, metrics):
@@ -159,8 +160,6 @@ class TrainWorldModel(Recipe):
 
     def state_config(self, state):
         return state["meta"]["config"]
-
-    LOCATIONS = ("out", "data_dir", "tokenizer", "init")
 
     def resume_pairs(self, resuming: bool) -> list[str]:
         # every run saves its state, so that an interrupted one continues from its last save
