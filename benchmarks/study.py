@@ -355,11 +355,11 @@ class Runner:
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
         env.setdefault("MUJOCO_GL", "egl")
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH", "")]))
-        res = launch(command, env)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "runner.log").write_text(res.stdout + res.stderr)
+        res = launch(command, env, out / "runner.log")
         if res.returncode:
-            raise RuntimeError(f"{' '.join(command)} failed (exit {res.returncode}):\n{res.stderr[-3000:]}")
+            tail = (out / "runner.log").read_text()[-3000:] if (out / "runner.log").is_file() else ""
+            raise RuntimeError(f"{' '.join(command)} failed (exit {res.returncode}); the end of {out / 'runner.log'}:\n{tail}")
         metrics = read_metrics(out / recipe.metrics_file)
         record = make_record(cell, ["python", recipe.script, *command[2:]], metrics)
         write_json(out / RECORD, record, indent=1)
@@ -396,9 +396,11 @@ class Runner:
             return None
 
 
-def launch(command: list[str], env: dict) -> subprocess.CompletedProcess:
-    """Run a recipe in its own process, its output captured (the runner shows one progress bar)."""
-    return subprocess.run(command, env=env, capture_output=True, text=True)
+def launch(command: list[str], env: dict, log: Path) -> subprocess.CompletedProcess:
+    """Run a recipe in its own process, its output written to ``log`` as it comes (the runner
+    shows one progress bar; ``tail -f`` the log to follow a cell)."""
+    with open(log, "w") as f:
+        return subprocess.run(command, env=env, stdout=f, stderr=subprocess.STDOUT)
 
 
 def _pairs(items: list[str], flag: str) -> dict[str, str]:

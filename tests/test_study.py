@@ -220,10 +220,10 @@ def test_a_cell_runs_resumes_and_is_recorded_with_its_provenance(tmp_path, monke
     (cut / "train_state" / "state.json").write_text(json.dumps({"step": 500, "meta": {"config": r.want(cell)}}))
     started = []
 
-    def fake_recipe(cmd, env):
+    def fake_recipe(cmd, env, log):
         started.append((cmd, env))
         write_metrics(cut, r.want(cell), {"x": 2})
-        return argparse.Namespace(returncode=0, stdout="ok", stderr="")
+        return argparse.Namespace(returncode=0)
 
     monkeypatch.setattr(study, "launch", fake_recipe)
     assert r.run(cell)["metrics"]["final"] == {"x": 2}
@@ -524,7 +524,11 @@ def test_a_selection_keeps_what_its_runs_start_from_and_a_failed_cell_is_named(t
     labels = {c.label for c in study.cells(s, labels=["++ coco"])}
     # its reference, its start and the start's start
     assert labels == {"++ coco", "++ baseline", "+ baseline", "pretrain: baseline"}
-    monkeypatch.setattr(study, "launch", lambda cmd, env: argparse.Namespace(returncode=1, stdout="", stderr="boom"))
+    def failing(cmd, env, log):
+        log.write_text("boom")
+        return argparse.Namespace(returncode=1)
+
+    monkeypatch.setattr(study, "launch", failing)
     r = runner("mbpo", tmp_path, keep_going=True)
     todo = study.cells(r.study, seeds=[0], tasks=[TASK], labels=["drqv2"])
     with pytest.raises(SystemExit, match=r"(?s)1 cell\(s\) failed.*'drqv2' seed 0 button-press-topdown-wall:.*boom"):
