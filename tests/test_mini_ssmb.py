@@ -1,3 +1,4 @@
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -8,7 +9,7 @@ import torch
 
 import coco_rl.data.mini_ssmb as mini_ssmb_module
 from coco_rl.data import DatasetError, MiniSSMB, make_mini_ssmb
-from coco_rl.data.mini_ssmb import main
+from coco_rl.data.mini_ssmb import add_val, main
 from coco_rl.envs.minigrid import MiniGridState, forward_blocked, next_state, render_state
 
 
@@ -61,13 +62,70 @@ def test_default_policy_bias_in_metadata(ssmb_train):
     assert (acts[blocked] != 2).double().mean() > 0.9
 
 
-def test_splits_disjoint(ssmb_root, ssmb_train, ssmb_test):
+def test_splits_disjoint(ssmb_root, ssmb_train, ssmb_test, ssmb_val):
     meta = json.loads((ssmb_root / "metadata.json").read_text())
-    tr, te = meta["splits"]["train"]["episode_seeds"], meta["splits"]["test"]["episode_seeds"]
+    tr, te, va = (meta["splits"][s]["episode_seeds"] for s in ("train", "test", "val"))
     assert tr[0] % 2 == 0 and te[0] % 2 == 1  # parity separates seeds
+    assert max(tr + te) < 10**12 <= min(va)  # val seeds above every train / test one
     def layouts(ds):
         return {bytes(x.numpy().tobytes()) for x in ds.data["state", "layout"]}
     assert not layouts(ssmb_train) & layouts(ssmb_test)
+    assert not layouts(ssmb_val) & (layouts(ssmb_train) | layouts(ssmb_test))
+    assert len(ssmb_val) == 200 and ssmb_val.stats["n_states"] == 200
+
+
+def _split_digest(root, split):
+    """SHA-256 over (relative path, SHA-256 of the bytes) of every file of one split, in path order."""
+    h = hashlib.sha256()
+    for p in sorted((Path(root) / split).rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(root).as_posix().encode() + b"\0")
+            h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def test_val_leaves_the_train_and_test_bytes_as_they_were(tmp_path):
+    # digests of make_mini_ssmb(root, 120, 40, seed=3) computed with the library at commit 2cef7c7,
+    # before Mini-SSMB had a val split (the same function as _split_digest, run on that checkout)
+    root = make_mini_ssmb(tmp_path / "d", 120, 40, seed=3, progress=False)
+    assert _split_digest(root, "train") == "1f0fabe2f3509fd02e461df5fd2055798a72f91ac0ecfcb75b2beee3aaf969ba"
+    assert _split_digest(root, "test") == "b2228dbbf1e998294a36b470b3e6a9b3cae646361ab8bfe60db563e37a1f08cc"
+    assert len(MiniSSMB(root, "val")) == 40  # n_val defaults to n_test
+    bigger = make_mini_ssmb(tmp_path / "e", 120, 40, seed=3, n_val=90, progress=False)
+    for split in ("train", "test"):
+        assert _split_digest(bigger, split) == _split_digest(root, split)
+
+
+def test_a_dataset_without_val_loads_and_gets_the_val_a_fresh_one_has(tmp_path):
+    fresh = make_mini_ssmb(tmp_path / "fresh", 120, 40, seed=3, n_val=30, progress=False)
+    root = make_mini_ssmb(tmp_path / "old", 120, 40, seed=3, n_val=0, progress=False)
+    assert not (root / "val").exists()
+    # as a dataset written before val splits existed: no n_val among the generator parameters
+    meta_path = root / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["generator"]["n_val"]
+    meta_path.write_text(json.dumps(meta))
+    assert len(MiniSSMB(root, "train")) == 120 and len(MiniSSMB(root, "test")) == 40
+    with pytest.raises(DatasetError, match=r"has no val split .*--add-val"):
+        MiniSSMB(root, "val")
+    with pytest.raises(FileExistsError, match="generated with"):  # other parameters still refuse
+        make_mini_ssmb(root, 120, 41, seed=3, exist_ok=True, progress=False)
+    assert make_mini_ssmb(root, 120, 40, seed=3, n_val=30, exist_ok=True, progress=False) == root  # adds it
+    assert files_of(root) == files_of(fresh)  # every byte, metadata.json included
+    with pytest.raises(FileExistsError, match="already has a val split"):
+        add_val(root)
+
+
+def test_add_val_command(tmp_path, capsys):
+    root = make_mini_ssmb(tmp_path / "d", 60, 20, n_val=0, progress=False)
+    before = files_of(root)
+    main(["--root", str(root), "--add-val", "--n-val", "25", "--quiet"])
+    assert "val: 25 states" in capsys.readouterr().out
+    after = files_of(root)
+    assert all(after[k] == v for k, v in before.items() if k != "metadata.json")
+    assert len(MiniSSMB(root, "val")) == 25
+    with pytest.raises(ValueError, match=r"seed must be in \[0, 50000\)"):
+        make_mini_ssmb(tmp_path / "s", 10, 10, seed=50_000, progress=False)
 
 
 def test_byte_identical_and_seed_dependent(tmp_path):
@@ -121,7 +179,7 @@ def test_missing_partial_corrupt_errors(tmp_path):
         MiniSSMB(tmp_path / "nothing")
     root = make_mini_ssmb(tmp_path / "d", 50, 20, progress=False)
     with pytest.raises(ValueError, match="split must be"):
-        MiniSSMB(root, "val")
+        MiniSSMB(root, "validation")
     pix = root / "test" / "pixels.memmap"
     data = bytearray(pix.read_bytes())
     data[100] ^= 0xFF
@@ -173,3 +231,16 @@ def test_cli(tmp_path, capsys):
     root = main(["--root", str(tmp_path / "cli"), "--n-train", "60", "--n-test", "20", "--quiet"])
     assert len(MiniSSMB(root, "test")) == 20
     assert "train: 60 states" in capsys.readouterr().out
+
+
+def test_interrupted_add_val_leaves_the_dataset_as_it_was(tmp_path, monkeypatch):
+    root = make_mini_ssmb(tmp_path / "d", 50, 20, n_val=0, progress=False)
+    before = files_of(root)
+
+    def boom(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mini_ssmb_module, "_split_stats", boom)
+    with pytest.raises(KeyboardInterrupt):
+        add_val(root, 10, progress=False)
+    assert files_of(root) == before and sorted(p.name for p in root.iterdir()) == ["metadata.json", "test", "train"]

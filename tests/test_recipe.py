@@ -225,7 +225,8 @@ def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
     from coco_rl.data.trajectories import write_trajectories
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
-                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                                                     "test": _square_trajectories(2, 10, 1),
+                                                     "val": _square_trajectories(1, 10, 3)}, source="metaworld",
                              algebra="metaworld")
     res = run(parse_overrides(["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false",
                                "loss=coco", "eval_horizon=3", "steps=4", "eval_every=2", "decoder_steps=3"]))
@@ -327,7 +328,8 @@ def test_recipe_options_of_the_metaworld_fix(tmp_path):
     from coco_rl.training.trainer import describe_objective, loss_options
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
-                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                                                     "test": _square_trajectories(2, 10, 1),
+                                                     "val": _square_trajectories(1, 10, 3)}, source="metaworld",
                              algebra="metaworld")
     opts = ["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false", "loss=baseline",
             "eval_horizon=3", "steps=3", "eval_every=3", "detach_heads=true", "reward_head=slots", "readout=mean",
@@ -401,7 +403,8 @@ def test_readout_is_decoding_only_the_weights_do_not_depend_on_it(tmp_path):
     from coco_rl.models.checkpoint import load_checkpoint
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
-                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                                                     "test": _square_trajectories(2, 10, 1),
+                                                     "val": _square_trajectories(1, 10, 3)}, source="metaworld",
                              algebra="metaworld")
     states = {}
     for readout in ("argmax", "mean"):

@@ -27,17 +27,39 @@ from .trajectories import TrajectoryDataset
 __all__ = ["open_dataset"]
 
 
-def open_dataset(root: str | os.PathLike, split: str = "train", *, fallback: str | None = None):
+def open_dataset(root: str | os.PathLike, split: str = "train", *, fallback: str | None = None,
+                 needed_by: str = ""):
     """The ``split`` of the dataset at ``root``: a :class:`MiniSSMB` or a
     :class:`TrajectoryDataset`, told apart by its metadata. A trajectory dataset without
-    ``split`` opens ``fallback`` instead when one is given."""
+    ``split`` opens ``fallback`` instead when one is given; without a fallback a missing
+    split raises :class:`DatasetError` saying how to write one (``needed_by``: what asked
+    for it, named in the message).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from coco_rl.data.trajectories import make_trajectory, write_trajectories
+        >>> traj = make_trajectory(torch.zeros(3, 3, 8, 8, dtype=torch.uint8), torch.zeros(2, 4))
+        >>> root = write_trajectories(tempfile.mkdtemp() + "/t", {"train": [traj], "test": [traj]}, source="toy")
+        >>> open_dataset(root, "val", needed_by="the curves")
+        Traceback (most recent call last):
+        ...
+        coco_rl.data.storage.DatasetError: .../t has no 'val' split (it has ['test', 'train']), which the curves need: ...
+    """
     root = Path(root)
     meta = load_metadata(root)
     fmt = meta.get("format")
     if fmt == MINI_SSMB_FORMAT:
         return MiniSSMB(root, split)
     if fmt == TRAJECTORY_FORMAT:
-        if fallback is not None and split not in meta.get("splits", {}):
+        splits = meta.get("splits", {})
+        if fallback is not None and split not in splits:
             split = fallback
+        if split not in splits:
+            raise DatasetError(
+                f"{root} has no {split!r} split (it has {sorted(splits)})"
+                + (f", which {needed_by} need" if needed_by else "")
+                + f": write the dataset with one (write_trajectories(root, {{..., {split!r}: trajectories}}); "
+                f"MetaWorld: python -m coco_rl.data.metaworld --{split}-episodes N; converted files: "
+                f"python -m coco_rl.data.readers convert --{split}-fraction F)")
         return TrajectoryDataset(root, split)
     raise DatasetError(f"{root / 'metadata.json'}: format {fmt!r} is neither {MINI_SSMB_FORMAT!r} nor {TRAJECTORY_FORMAT!r}")

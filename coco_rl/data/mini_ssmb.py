@@ -6,11 +6,20 @@ the policy's, and the true next frame of *every* action (left, right, forward, n
 recorded as branch data, so counterfactual predictions can be scored against ground
 truth.
 
-On disk (``root/``): ``train/`` and ``test/`` TensorDict memmaps and ``metadata.json``
-(format version, generator parameters, seeds, counts, action frequencies, blocked-forward
-fraction, how predictable the action is from the state, SHA-256 of every file). Train
-and test use disjoint episode seeds (even / odd) and disjoint room layouts. Sizes count
-states (the paper: 30,000 / 3,000).
+On disk (``root/``): ``train/``, ``test/`` and ``val/`` TensorDict memmaps and
+``metadata.json`` (format version, generator parameters, seeds, counts, action frequencies,
+blocked-forward fraction, how predictable the action is from the state, SHA-256 of every
+file). Sizes count states (the paper: 30,000 train / 3,000 test; ``val`` defaults to the
+test split's size).
+
+The splits use disjoint episode seeds and disjoint room layouts. Train and test seeds are
+even and odd numbers below ``10**12``; ``val`` seeds start at :data:`VAL_SEED_OFFSET`
+(``10**12``), and its rooms avoid every train and test room. Val is generated after the
+other two, from its own seeds, so adding it leaves the train and test files byte for byte
+as they are without it: choices (step counts, options, training curves) are made on
+``val``, and ``test`` is scored once, by the final evaluation. A dataset written without a
+val split gets one with :func:`add_val` (``python -m coco_rl.data.mini_ssmb --root R
+--add-val``), the same bytes a fresh generation writes.
 
 Per state ``i`` (TensorDict ``[N]``):
 
@@ -34,8 +43,8 @@ Examples:
     >>> from coco_rl.data import MiniSSMB, make_mini_ssmb
     >>> root = make_mini_ssmb(tempfile.mkdtemp() + "/ssmb", n_train=200, n_test=50, progress=False)
     >>> train = MiniSSMB(root, "train")
-    >>> len(train), train.data["branches", "pixels"].shape
-    (200, torch.Size([200, 4, 3, 64, 64]))
+    >>> len(train), train.data["branches", "pixels"].shape, len(MiniSSMB(root, "val"))
+    (200, torch.Size([200, 4, 3, 64, 64]), 50)
     >>> clips = train.replay_buffer(batch_size=4, slice_len=2).sample()
     >>> clips.batch_size, clips["pixels"].shape
     (torch.Size([4, 2]), torch.Size([4, 2, 3, 64, 64]))
@@ -47,7 +56,7 @@ import argparse
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -63,14 +72,19 @@ from ..io import atomic_directory, write_json
 from .policies import make_policy
 from .storage import DatasetError, file_manifest, open_split, read_metadata, slice_replay_buffer
 
-__all__ = ["MiniSSMBConfig", "make_mini_ssmb", "MiniSSMB", "FORMAT", "FORMAT_VERSION", "main"]
+__all__ = ["MiniSSMBConfig", "make_mini_ssmb", "add_val", "MiniSSMB", "FORMAT", "FORMAT_VERSION",
+           "VAL_SEED_OFFSET", "main"]
 
 FORMAT = "mini-ssmb"
 ALGEBRA = "minigrid"
 """The action algebra every Mini-SSMB holds, recorded as ``metadata["algebra"]``."""
 FORMAT_VERSION = 1
-SPLITS = ("train", "test")
+SPLITS = ("train", "test", "val")
 _SPLIT_BIT = {"train": 0, "test": 1}
+VAL_SEED_OFFSET = 10**12
+"""The first ``val`` episode seed: above every train / test seed (``seed < MAX_SEED``)."""
+MAX_SEED = VAL_SEED_OFFSET // 20_000_000
+"""Base seeds are below this, so train and test seeds (``< 2 * 10**7 * (seed + 1)``) stay below the val ones."""
 
 
 @dataclass(frozen=True)
@@ -81,8 +95,10 @@ class MiniSSMBConfig:
     """Training states."""
     n_test: int = 3_000
     """Test states."""
+    n_val: int = 3_000
+    """Validation states (0: no val split)."""
     seed: int = 0
-    """Base seed; episode seeds are derived from it (train even, test odd)."""
+    """Base seed, ``0 <= seed < MAX_SEED``; episode seeds are derived from it (train even, test odd, val from ``VAL_SEED_OFFSET``)."""
     policy: str = "state"
     """Behaviour policy: ``state`` (biased default), ``uniform`` or ``fixed``."""
     epsilon: float = 0.1
@@ -100,18 +116,18 @@ class MiniSSMBConfig:
 
     @classmethod
     def paper(cls) -> "MiniSSMBConfig":
-        """The paper's sizes: 30,000 train / 3,000 test states."""
+        """The paper's sizes: 30,000 train / 3,000 test states (and 3,000 val)."""
         return cls()
 
     @classmethod
     def small(cls) -> "MiniSSMBConfig":
-        """A CPU-sized set for the recipes: 6,000 / 1,000 states."""
-        return cls(n_train=6_000, n_test=1_000)
+        """A CPU-sized set for the recipes: 6,000 / 1,000 / 1,000 states."""
+        return cls(n_train=6_000, n_test=1_000, n_val=1_000)
 
     @classmethod
     def tiny(cls) -> "MiniSSMBConfig":
-        """Seconds to generate; for tests and smoke runs."""
-        return cls(n_train=400, n_test=100)
+        """Seconds to generate; for tests and smoke runs: 400 / 100 / 100 states."""
+        return cls(n_train=400, n_test=100, n_val=100)
 
     def policy_obj(self):
         if self.policy == "state":
@@ -121,7 +137,9 @@ class MiniSSMBConfig:
         return make_policy(self.policy)
 
     def episode_seed(self, split: str, episode: int) -> int:
-        # parity separates the splits, so their seeds can never coincide
+        if split == "val":
+            return VAL_SEED_OFFSET + self.seed * 10_000_000 + episode
+        # parity separates train and test, so their seeds can never coincide
         return 2 * (self.seed * 10_000_000 + episode) + _SPLIT_BIT[split]
 
 
@@ -264,6 +282,7 @@ def make_mini_ssmb(
     n_test: int = 3_000,
     seed: int = 0,
     *,
+    n_val: int | None = None,
     policy: str = "state",
     epsilon: float = 0.1,
     action_probs: Sequence[float] | None = None,
@@ -280,37 +299,35 @@ def make_mini_ssmb(
     Args:
         root: target folder (created atomically: written under a temporary name first).
         n_train, n_test: states per split.
-        seed: base seed; the same arguments give byte-identical files.
+        seed: base seed, ``0 <= seed < MAX_SEED``; the same arguments give byte-identical files.
+        n_val: states of the ``val`` split (``None``: ``n_test``; 0: no val split). It never
+            changes the train and test files.
         policy, epsilon, action_probs: the behaviour policy (see :mod:`coco_rl.data.policies`).
         max_steps, max_walls, max_obstacles, size: room generator parameters.
         overwrite: replace an existing dataset.
         exist_ok: return an existing dataset generated with the same parameters instead of
-            raising (a different one still raises).
+            raising (a different one still raises; one without the val split asked for gets
+            it added, see :func:`add_val`).
         progress: show a tqdm bar.
     """
     cfg = MiniSSMBConfig(
-        n_train=int(n_train), n_test=int(n_test), seed=int(seed), policy=policy, epsilon=float(epsilon),
-        action_probs=tuple(action_probs) if action_probs is not None else None, max_steps=int(max_steps),
-        max_walls=int(max_walls), max_obstacles=int(max_obstacles), size=int(size),
+        n_train=int(n_train), n_test=int(n_test), n_val=int(n_test if n_val is None else n_val), seed=int(seed),
+        policy=policy, epsilon=float(epsilon), action_probs=tuple(action_probs) if action_probs is not None else None,
+        max_steps=int(max_steps), max_walls=int(max_walls), max_obstacles=int(max_obstacles), size=int(size),
     )
-    if cfg.n_train < 1 or cfg.n_test < 1:
-        raise ValueError(f"n_train and n_test must be positive, got {cfg.n_train}, {cfg.n_test}")
-    cfg.policy_obj()  # fail on bad policy arguments before any work
+    _check_config(cfg)
     root = Path(root)
     if root.exists() and exist_ok and not overwrite:
-        meta = read_metadata(root, FORMAT, FORMAT_VERSION)
-        if meta.get("generator") != json.loads(json.dumps(asdict(cfg))):
-            raise FileExistsError(
-                f"{root} holds a Mini-SSMB generated with {meta.get('generator')}, not {asdict(cfg)}"
-            )
-        return root
+        return _existing(root, cfg, progress)
     start = time.perf_counter()
     with atomic_directory(root, overwrite=overwrite) as tmp:
         splits, forbidden = {}, set()
-        with tqdm(total=cfg.n_train + cfg.n_test, desc="Mini-SSMB", unit="state", disable=not progress) as bar:
-            for split, n in (("train", cfg.n_train), ("test", cfg.n_test)):
+        with tqdm(total=cfg.n_train + cfg.n_test + cfg.n_val, desc="Mini-SSMB", unit="state", disable=not progress) as bar:
+            for split, n in (("train", cfg.n_train), ("test", cfg.n_test), ("val", cfg.n_val)):
+                if n == 0:
+                    continue  # only val may be empty (_check_config)
                 splits[split], layouts = _generate_split(cfg, split, n, tmp / split, forbidden, bar)
-                forbidden |= layouts  # the test split must not reuse a training room
+                forbidden |= layouts  # test must not reuse a training room, val neither kind
         meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -325,7 +342,73 @@ def make_mini_ssmb(
         write_json(tmp / "metadata.json", meta, sort_keys=True)
     if progress:
         elapsed = time.perf_counter() - start
-        print(f"Mini-SSMB: {cfg.n_train + cfg.n_test} states in {elapsed:.1f}s -> {root}")
+        print(f"Mini-SSMB: {cfg.n_train + cfg.n_test + cfg.n_val} states in {elapsed:.1f}s -> {root}")
+    return root
+
+
+def _check_config(cfg: MiniSSMBConfig) -> None:
+    if cfg.n_train < 1 or cfg.n_test < 1 or cfg.n_val < 0:
+        raise ValueError(f"n_train and n_test must be positive and n_val >= 0, got {cfg.n_train}, {cfg.n_test}, {cfg.n_val}")
+    if not 0 <= cfg.seed < MAX_SEED:
+        raise ValueError(f"seed must be in [0, {MAX_SEED}) (val seeds start at {VAL_SEED_OFFSET}), got {cfg.seed}")
+    cfg.policy_obj()  # fail on bad policy arguments before any work
+
+
+def _existing(root: Path, cfg: MiniSSMBConfig, progress: bool) -> Path:
+    """``make_mini_ssmb(exist_ok=True)`` on an existing ``root``: it if it holds ``cfg``'s
+    dataset, with the val split added when it was written without one."""
+    stored = dict(read_metadata(root, FORMAT, FORMAT_VERSION).get("generator") or {})
+    wanted = json.loads(json.dumps(asdict(cfg)))
+    stored_val, wanted_val = stored.pop("n_val", 0), wanted.pop("n_val")  # no n_val: written before val splits
+    if stored == wanted and stored_val == wanted_val:
+        return root
+    if stored == wanted and stored_val == 0:
+        return add_val(root, wanted_val, progress=progress)
+    raise FileExistsError(f"{root} holds a Mini-SSMB generated with {dict(stored, n_val=stored_val)}, not {asdict(cfg)}")
+
+
+def _stored_rooms(data: TensorDict) -> set[str]:
+    """The layout keys of every room a stored split uses (``("state", "layout")`` ``[N, S, S]``)."""
+    layouts = data["state", "layout"].numpy()  # (N, S, S) uint8
+    return {_layout_key(np.ascontiguousarray(x)) for x in np.unique(layouts, axis=0)}
+
+
+def add_val(root: str | Path, n_val: int | None = None, *, progress: bool = True) -> Path:
+    """Add the ``val`` split to the Mini-SSMB at ``root`` written without one (``n_val=0``,
+    or by a version of the library before val splits existed); returns ``root``.
+
+    The split is what :func:`make_mini_ssmb` writes with the same parameters: the recorded
+    generator's, with ``n_val`` states (``None``: as many as the test split), its own seeds and
+    rooms that no train or test state uses. The train and test files are not touched; the
+    split is written under a temporary name and renamed, then ``metadata.json`` is replaced
+    atomically.
+    """
+    root = Path(root)
+    meta = read_metadata(root, FORMAT, FORMAT_VERSION)
+    if "val" in meta.get("splits", {}):
+        raise FileExistsError(f"{root} already has a val split ({meta['splits']['val']['n_states']} states)")
+    stored = dict(meta.get("generator") or {})
+    missing = sorted({f.name for f in fields(MiniSSMBConfig)} - {"n_val"} - set(stored))
+    if missing:
+        raise DatasetError(f"{root / 'metadata.json'}: the generator parameters lack {missing}, so its val split "
+                           "cannot be generated to match; regenerate the dataset (make_mini_ssmb(..., overwrite=True))")
+    stored["n_val"] = int(stored["n_test"] if n_val is None else n_val)
+    if stored["action_probs"] is not None:
+        stored["action_probs"] = tuple(stored["action_probs"])
+    cfg = MiniSSMBConfig(**stored)
+    _check_config(cfg)
+    if cfg.n_val < 1:
+        raise ValueError(f"n_val must be positive to add a val split, got {cfg.n_val}")
+    forbidden = set()
+    for split in ("train", "test"):
+        forbidden |= _stored_rooms(MiniSSMB(root, split).data)
+    with atomic_directory(root / "val", overwrite=True) as tmp:  # overwrite: a leftover of an interrupted add
+        with tqdm(total=cfg.n_val, desc="Mini-SSMB val", unit="state", disable=not progress) as bar:
+            stats, _ = _generate_split(cfg, "val", cfg.n_val, tmp, forbidden, bar)
+    meta["generator"] = asdict(cfg)
+    meta["splits"]["val"] = stats
+    meta["files"].update({f"val/{k}": v for k, v in file_manifest(root / "val").items()})
+    write_json(root / "metadata.json", meta, sort_keys=True)
     return root
 
 
@@ -334,7 +417,7 @@ class MiniSSMB:
 
     Args:
         root: the dataset folder written by :func:`make_mini_ssmb`.
-        split: ``"train"`` or ``"test"``.
+        split: ``"train"``, ``"test"`` or ``"val"``.
         verify: check every file's SHA-256 against the metadata (sizes are always checked).
     """
 
@@ -345,6 +428,11 @@ class MiniSSMB:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         self.root = Path(root)
         self.split = split
+        if split == "val" and "val" not in read_metadata(self.root, FORMAT, FORMAT_VERSION).get("splits", {}):
+            raise DatasetError(
+                f"{self.root} has no val split (generated with n_val=0, or before Mini-SSMB had one): add it with "
+                f"`python -m coco_rl.data.mini_ssmb --root {self.root} --add-val` "
+                "(coco_rl.data.mini_ssmb.add_val; the train and test files stay as they are)")
         self.metadata, self.data = open_split(self.root, split, FORMAT, FORMAT_VERSION, "n_states", verify)
 
     def __len__(self) -> int:
@@ -407,6 +495,10 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--root", required=True, help="output folder")
     parser.add_argument("--n-train", type=int, default=30_000)
     parser.add_argument("--n-test", type=int, default=3_000)
+    parser.add_argument("--n-val", type=int, default=None, help="val states (default: --n-test; 0: no val split)")
+    parser.add_argument("--add-val", action="store_true",
+                        help="add the val split (--n-val states) to the dataset at --root written without one; "
+                             "its train and test files stay as they are (the generation options come from its metadata)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy", default="state", choices=["state", "uniform", "fixed"])
     parser.add_argument("--epsilon", type=float, default=0.1)
@@ -415,11 +507,14 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
-    root = make_mini_ssmb(
-        args.root, args.n_train, args.n_test, args.seed, policy=args.policy, epsilon=args.epsilon,
-        action_probs=args.action_probs, max_steps=args.max_steps, overwrite=args.overwrite,
-        progress=not args.quiet,
-    )
+    if args.add_val:
+        root = add_val(args.root, args.n_val, progress=not args.quiet)
+    else:
+        root = make_mini_ssmb(
+            args.root, args.n_train, args.n_test, args.seed, n_val=args.n_val, policy=args.policy,
+            epsilon=args.epsilon, action_probs=args.action_probs, max_steps=args.max_steps,
+            overwrite=args.overwrite, progress=not args.quiet,
+        )
     stats = json.loads((root / "metadata.json").read_text())["splits"]
     for split, s in stats.items():
         print(f"{split}: {s['n_states']} states, {s['n_episodes']} episodes, actions {s['action_frequencies']}, "

@@ -11,7 +11,8 @@ four phases, each a function:
 2. :func:`tokenize_stream` -> the training stream (and its mirror) as tokens, sampled as
    ``[B, T]`` clips by a TorchRL replay buffer (``SliceSampler``);
 3. :func:`fit_world_model` -> the transformer trained with the chosen loss, evaluating ARC /
-   DE (branch form on Mini-SSMB, delta form on trajectories) every ``eval_every`` steps and
+   DE (branch form on Mini-SSMB, delta form on trajectories) on the ``val`` split every
+   ``eval_every`` steps (the curves; the ``test`` split is scored once, by phase 4) and
    saving ``<out>/train_state`` atomically (``resume=true`` continues from it and ends with
    the weights and optimiser state of the uninterrupted run: every step reseeds the global
    RNG from ``(seed, rank, step)``, see :func:`step_seed`);
@@ -39,8 +40,8 @@ from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from ..data import MiniSSMB, make_mini_ssmb, open_dataset
-from ..data.mini_ssmb import MiniSSMBConfig
-from ..data.storage import slice_replay_buffer
+from ..data.mini_ssmb import MiniSSMBConfig, add_val
+from ..data.storage import load_metadata, slice_replay_buffer
 from ..io import atomic_directory, read_json, write_json
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
@@ -108,9 +109,13 @@ def prepare_data(cfg: TrainConfig, ddp: Distributed) -> Path:
     """The dataset's folder; a named dataset (Mini-SSMB's sizes, ``metaworld``) is generated
     there first when missing."""
     root = _dataset_root(cfg)
-    if cfg.data in ("tiny", "small", "full") and ddp.main and not (root / "metadata.json").exists():
+    if cfg.data in ("tiny", "small", "full") and ddp.main:
         sizes = {"tiny": MiniSSMBConfig.tiny(), "small": MiniSSMBConfig.small(), "full": MiniSSMBConfig.paper()}[cfg.data]
-        make_mini_ssmb(root, sizes.n_train, sizes.n_test, seed=0, policy=cfg.policy, progress=cfg.progress)
+        if not (root / "metadata.json").exists():
+            make_mini_ssmb(root, sizes.n_train, sizes.n_test, seed=0, n_val=sizes.n_val, policy=cfg.policy,
+                           progress=cfg.progress)
+        elif "val" not in load_metadata(root).get("splits", {}):  # written before Mini-SSMB had a val split
+            add_val(root, sizes.n_val, progress=cfg.progress)
     if cfg.data == "metaworld" and ddp.main and not (root / "metadata.json").exists():
         # imported here: the simulator is the optional ``metaworld`` extra (its ImportError names it)
         from ..data import metaworld as metaworld_data
@@ -121,11 +126,11 @@ def prepare_data(cfg: TrainConfig, ddp: Distributed) -> Path:
 
 
 class _Data:
-    """The train / test splits and how to evaluate on them."""
+    """The train split, the held-out ones and how to evaluate on them: the curves
+    (``eval_every``) score ``val``, the final evaluation ``test``; a missing one is an error."""
 
     def __init__(self, cfg: TrainConfig, root: Path):
         self.train = open_dataset(root, "train")
-        self.test = open_dataset(root, "test", fallback="train")
         self.branches = isinstance(self.train, MiniSSMB)
         self.horizon = cfg.eval_horizon or cfg.horizon  # rollout steps of the delta-form evaluation
         # the dataset's metadata names its action algebra; ``algebra=`` overrides it where a
@@ -133,17 +138,23 @@ class _Data:
         self.algebra = self.train.algebra_name if self.branches or cfg.algebra == "auto" else cfg.algebra
         if self.branches and cfg.algebra not in ("auto", self.algebra):
             raise ValueError(f"algebra={cfg.algebra!r}: {root} is a Mini-SSMB, its actions are {self.algebra!r}")
+        self.test = open_dataset(root, "test")
+        self.val = open_dataset(root, "val", needed_by=f"the curves (eval_every={cfg.eval_every}; 0 turns them off)") \
+            if cfg.eval_every > 0 else None
         if self.branches:
             self.columns = branch.COLUMNS
-            self.name = "Mini-SSMB test split"
+            self.name, self.curve_name = "Mini-SSMB test split", "Mini-SSMB val split"
         else:
             self.columns = delta.COLUMNS
-            self.name = f"{self.train.source} {self.test.split} split, delta form, K={self.horizon}"
+            self.name = f"{self.train.source} test split, delta form, K={self.horizon}"
+            self.curve_name = self.name.replace("test split", "val split")
 
-    def evaluate(self, model, n: int, progress: bool) -> dict:
+    def evaluate(self, model, n: int, progress: bool, split: str = "test") -> dict:
+        """``split``: ``"val"`` (a curve's point) or ``"test"`` (the final evaluation)."""
+        ds = {"val": self.val, "test": self.test}[split]
         if self.branches:
-            return branch.evaluate(model, self.test, spread_indices(len(self.test), n), progress=progress)
-        return delta.evaluate(model, self.test, horizon=self.horizon, max_clips=n or None, progress=progress)
+            return branch.evaluate(model, ds, spread_indices(len(ds), n), progress=progress)
+        return delta.evaluate(model, ds, horizon=self.horizon, max_clips=n or None, progress=progress)
 
     def save_grid(self, model, rows: int, path: Path) -> Path:
         if self.branches:
@@ -338,7 +349,7 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
         info["resumed_from"] = start
 
     def evaluate(step):
-        table = data.evaluate(model, cfg.eval_states, progress=False)
+        table = data.evaluate(model, cfg.eval_states, progress=False, split="val")
         history.append({"step": step, **{k: table[k] for k in data.columns}})
         for k in data.columns:
             logger.log_scalar(f"eval/{k}", table[k], step=step)
@@ -384,12 +395,13 @@ def finalise(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, history: list
     ``<out>/metrics.json``; returns what ``metrics.json`` holds."""
     out = Path(cfg.out)
     final = data.evaluate(model, cfg.final_eval_states, progress=cfg.progress)
-    if not history or history[-1]["step"] != cfg.steps:
-        history.append({"step": cfg.steps, **{k: final[k] for k in data.columns}})
+    if data.val is not None and (not history or history[-1]["step"] != cfg.steps):  # the curve ends on val too
+        point = data.evaluate(model, cfg.eval_states, progress=False, split="val")
+        history.append({"step": cfg.steps, **{k: point[k] for k in data.columns}})
     for k in data.columns:
         logger.log_scalar(f"final/{k}", final[k], step=cfg.steps)
     ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
-    save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on the {data.name}")
+    save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on the {data.curve_name}")
     data.save_grid(model, cfg.grid_states, out / "predictions.png")
     result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt),
               "columns": list(data.columns), "evaluated_on": data.name}
