@@ -1,6 +1,9 @@
 """MetaWorld pixel env, scripted experts and data collection (needs the ``metaworld`` extra
 and a working offscreen OpenGL backend: ``MUJOCO_GL=egl`` by default)."""
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -227,9 +230,47 @@ def test_expert_explore_hold_and_scale():
 
 
 def test_episode_seeds_disjoint():
-    train = {episode_seed(0, k, "train", i) for k in range(6) for i in range(100)}
-    test = {episode_seed(0, k, "test", i) for k in range(6) for i in range(100)}
-    assert len(train) == 600 and len(test) == 600 and not train & test
+    seeds = {split: {episode_seed(s, k, split, i) for s in (0, 1) for k in range(6) for i in range(100)}
+             for split in ("train", "test", "val")}
+    assert all(len(v) == 1200 for v in seeds.values())
+    assert not seeds["train"] & seeds["test"] and not seeds["val"] & (seeds["train"] | seeds["test"])
+    # the largest train / test seed of the largest base seed is still below every val seed
+    assert episode_seed(99_999, 999, "test", 4_999) < episode_seed(0, 0, "val", 0) == 10**12
+    with pytest.raises(ValueError, match="seed < 100000"):
+        episode_seed(100_000, 0, "train", 0)
+
+
+def _split_digest(root, split, skip=()):
+    """SHA-256 over (relative path, SHA-256 of the bytes) of every file of one split but ``skip``, in path order."""
+    h = hashlib.sha256()
+    for p in sorted((Path(root) / split).rglob("*")):
+        if p.is_file() and p.name not in skip:
+            h.update(p.relative_to(root).as_posix().encode() + b"\0")
+            h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def test_val_episodes_leave_train_and_test_as_they_were(tmp_path):
+    kw = dict(tasks=["reach", "push"], episodes_per_task=2, test_episodes_per_task=1, max_steps=3, explore=0.5,
+              progress=False)
+    root = collect_metaworld(tmp_path / "mw", **kw)  # 2 val episodes per task by default
+    # digests of this collection's train / test files but the rendered frames (a renderer may differ),
+    # computed with the library at commit 2cef7c7, before collections had a val split
+    assert _split_digest(root, "train", skip=("pixels.memmap",)) == \
+        "4390aa0a79994ba072b98e14d76c556966655b16c0bf536f6c79caab61404700"
+    assert _split_digest(root, "test", skip=("pixels.memmap",)) == \
+        "0807bfdae00b6ed37d4ac000e427f51de76c107cd254344714f9d42197ae9fc2"
+    val = TrajectoryDataset(root, "val")
+    assert val.n_episodes == 4 and val.data["task"].tolist() == [0] * 3 + [0] * 3 + [1] * 3 + [1] * 3
+    seeds = val.metadata["info"]["episode_seeds"]
+    assert seeds["val"] == {"reach": [10**12, 10**12 + 1], "push": [10**12 + 10**4, 10**12 + 10**4 + 1]}
+    # the frames too: the same with no val split and with more val episodes
+    for n_val in (0, 3):
+        other = collect_metaworld(tmp_path / f"mw{n_val}", **kw, val_episodes_per_task=n_val)
+        for split in ("train", "test"):
+            assert _split_digest(other, split) == _split_digest(root, split)
+    assert not (tmp_path / "mw0" / "val").exists()
+    assert TrajectoryDataset(tmp_path / "mw3", "val").n_episodes == 6
 
 
 def test_tiny_collection(tmp_path):
@@ -250,7 +291,7 @@ def test_tiny_collection(tmp_path):
     assert torch.equal(d["next", "pixels"][:3], d["pixels"][1:4])
     info = train.metadata["info"]
     assert info["tasks"] == ["reach", TASK] and info["frames_per_second"] > 0
-    assert set(info["success_rate"]) == {"train", "test"}
+    assert set(info["success_rate"]) == {"train", "test", "val"}
     seeds = info["episode_seeds"]
     assert not set(sum(seeds["train"].values(), [])) & set(sum(seeds["test"].values(), []))
     # train and test start elsewhere
