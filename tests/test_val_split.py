@@ -48,3 +48,20 @@ def test_a_dataset_without_the_held_out_split_is_an_error(tmp_path):
                                     algebra="metaworld")
     with pytest.raises(DatasetError, match=r"no 'test' split \(it has \['train'\]\)"):  # not evaluated on train
         run(parse_overrides(_args(tmp_path, train_only, "eval_every=0")))
+
+
+def test_planning_episodes_come_from_the_split_asked_for():
+    from coco_rl.data.mini_ssmb import MiniSSMBConfig
+    from coco_rl.planning.minigrid_goal import MiniGridGoalConfig, MiniGridGoalTask
+
+    test = MiniGridGoalTask(MiniGridGoalConfig(episodes=3, train_seeds=50))
+    val = MiniGridGoalTask(MiniGridGoalConfig(episodes=3, train_seeds=50, split="val"))
+    test_seeds = [ep.layout_seed for ep in test]
+    val_seeds = [ep.layout_seed for ep in val]
+    assert all(s % 2 == 1 and s < 10**12 for s in test_seeds)  # odd: Mini-SSMB test seeds
+    # val rooms: Mini-SSMB val seeds (from 10**12), never a training room
+    cfg = MiniSSMBConfig()
+    assert all(10**12 <= s < 10**12 + 10**6 for s in val_seeds)
+    assert all(s == cfg.episode_seed("val", s - 10**12) for s in val_seeds)
+    with pytest.raises(ValueError, match="split must be 'test' or 'val'"):
+        MiniGridGoalTask(MiniGridGoalConfig(episodes=1, train_seeds=50, split="train"))

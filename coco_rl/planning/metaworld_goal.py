@@ -5,7 +5,8 @@ when MetaWorld's ``success`` flag is set at any step.
 Episode ``i`` uses the seed of test episode ``i`` of the MetaWorld collection
 (:func:`coco_rl.data.metaworld.episode_seed` with split ``"test"``: odd, never a
 training seed), so its start configuration (object and goal positions) is one the models
-never trained on. The task's index in that collection is its place in
+never trained on; ``split="val"`` takes val episode ``i``'s seed instead, for choosing
+planner settings without scoring the test resets. The task's index in that collection is its place in
 :data:`~coco_rl.data.metaworld.PAPER_TASKS`; other tasks use block ``OTHER_TASK_INDEX``,
 which no collection of the paper's tasks uses. The expert runs without noise for
 ``expert_steps`` steps; its last frame is the goal, stored with the seed (VP²'s goal
@@ -55,6 +56,8 @@ class MetaWorldGoalConfig:
     """Steps of the scripted expert whose final frame is the goal (the collection's episode length)."""
     image_size: int = 64
     camera: str = "corner"
+    split: str = "test"
+    """The collection split whose seeds give the resets: ``test`` (reported figures) or ``val`` (choosing settings)."""
 
 
 @dataclass
@@ -89,6 +92,8 @@ class MetaWorldGoalTask:
         from ..envs.metaworld import MetaWorldExpertPolicy, MetaWorldPixelEnv
 
         self.config = cfg = config or MetaWorldGoalConfig()
+        if cfg.split not in ("test", "val"):
+            raise ValueError(f"split must be 'test' or 'val' (held-out resets), got {cfg.split!r}")
         if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.expert_steps < 1:
             raise ValueError(f"episodes, max_steps and expert_steps must be >= 1, got {cfg.episodes}, "
                              f"{cfg.max_steps}, {cfg.expert_steps}")
@@ -111,7 +116,7 @@ class MetaWorldGoalTask:
     def episode(self, i: int) -> MetaWorldGoalEpisode:
         """Episode ``i``: its seed and the expert's final frame from that seed's reset."""
         if i not in self._episodes:
-            seed = episode_seed(self.config.seed, self.task_index, "test", i)
+            seed = episode_seed(self.config.seed, self.task_index, self.config.split, i)
             self.env.set_seed(seed)
             td = self.env.rollout(self.config.expert_steps, self.expert, auto_reset=True, break_when_any_done=False)
             goal = td.get(("next", "pixels"))[-1].cpu().clone()

@@ -4,7 +4,9 @@ goal is given only as an image.
 **Rooms.** Every room comes from Mini-SSMB's own generator and test-split seeds
 (``MiniSSMBConfig(seed=data_seed).episode_seed("test", e)``: odd, never a training
 seed), and a room whose layout equals a training room's (Mini-SSMB's ``_layout_key``) is
-skipped, exactly as the Mini-SSMB generator skips it for its test split. The training
+skipped, exactly as the Mini-SSMB generator skips it for its test split. ``split="val"``
+draws them from the val seeds instead (``10**12`` and up), for choosing planner settings
+without scoring the test rooms. The training
 rooms are read from a Mini-SSMB folder (``data=``, exact) or regenerated from the first
 ``train_seeds`` training seeds (an upper bound: every training episode holds at least one
 state, so ``n_train`` seeds cover them all). The start pose is the room's own (the pose
@@ -77,6 +79,8 @@ class MiniGridGoalConfig:
     max_walls: int = 2
     max_obstacles: int = 3
     size: int = 8
+    split: str = "test"
+    """The Mini-SSMB split whose seeds give the rooms: ``test`` (reported figures) or ``val`` (choosing settings)."""
 
 
 @dataclass
@@ -86,7 +90,7 @@ class GoalEpisode:
     index: int
     """Position in the task."""
     layout_seed: int
-    """The Mini-SSMB test-split seed of the room."""
+    """The Mini-SSMB seed of the room (of the ``split`` the config names)."""
     start: MiniGridState
     goal: MiniGridState
     distance: int
@@ -211,6 +215,8 @@ class MiniGridGoalTask:
             raise ValueError(f"episodes must be >= 1, got {config.episodes}")
         if not 1 <= config.min_distance <= config.max_distance:
             raise ValueError(f"need 1 <= min_distance <= max_distance, got {config.min_distance}, {config.max_distance}")
+        if config.split not in ("test", "val"):
+            raise ValueError(f"split must be 'test' or 'val' (held-out rooms), got {config.split!r}")
         if config.step_limit < 0 or config.limit_factor <= 0:
             raise ValueError(f"step_limit must be >= 0 and limit_factor > 0, got {config.step_limit}, {config.limit_factor}")
         if config.data and not (Path(config.data) / "metadata.json").is_file():
@@ -237,8 +243,8 @@ class MiniGridGoalTask:
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, i])
         for _ in range(10_000):
-            # a test-split room: odd seeds, never a training seed, and never a training layout
-            layout_seed = self.generator.episode_seed("test", int(rng.integers(0, 10**6)))
+            # a held-out room: never a training seed, and never a training layout
+            layout_seed = self.generator.episode_seed(cfg.split, int(rng.integers(0, 10**6)))
             self._rooms.reset(seed=layout_seed)
             start = self._rooms.get_state()
             if _layout_key(start.layout) in self.train_keys:

@@ -83,6 +83,8 @@ class PlanConfig:
     action_repeat: int = 1
     """Real steps per planned action (for models trained on data collected with repeated actions)."""
     episodes: int = 20
+    split: str = "test"
+    """Held-out episodes from the ``test`` seeds (reported figures) or the ``val`` ones (choosing planner settings)."""
     seed: int = 0
     """MiniGrid: the episodes' seed; both tasks: the planner's and the random policy's seed."""
     min_distance: int = 3
@@ -158,6 +160,8 @@ def check_config(cfg: PlanConfig) -> None:
     for name in ("samples", "iterations", "elites", "action_repeat", "episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")
+    if cfg.split not in ("test", "val"):
+        raise ValueError(f"split={cfg.split!r}: 'test' (reported figures) or 'val' (choosing settings)")
     if cfg.on_done not in ("ignore", "fail"):
         raise ValueError(f"on_done={cfg.on_done!r}: 'ignore' (score every frame) or 'fail' (an ended episode missed the goal)")
     if not cfg.blur >= 0.0:
@@ -389,11 +393,12 @@ def run_planning(cfg: PlanConfig) -> dict:
 
         task = MiniGridGoalTask(MiniGridGoalConfig(
             episodes=cfg.episodes, seed=cfg.seed, min_distance=cfg.min_distance, max_distance=cfg.max_distance,
-            step_limit=cfg.step_limit, data=cfg.data, data_seed=cfg.data_seed, train_seeds=cfg.train_seeds))
+            step_limit=cfg.step_limit, data=cfg.data, data_seed=cfg.data_seed, train_seeds=cfg.train_seeds,
+            split=cfg.split))
         # where plans treat an ended episode as failed, the real episodes end where MiniGrid's do
         real = MiniGridStateEnv(terminate_on_goal=cfg.on_done == "fail", device=cfg.device)
         real_spec = real.action_spec
-        describe = (f"task minigrid: {cfg.episodes} held-out rooms (Mini-SSMB test seeds), goals "
+        describe = (f"task minigrid: {cfg.episodes} held-out rooms (Mini-SSMB {cfg.split} seeds), goals "
                     f"{cfg.min_distance}-{cfg.max_distance} moves away, step limit "
                     f"{cfg.step_limit or '2x distance'}, seed {cfg.seed}")
     else:
@@ -401,11 +406,12 @@ def run_planning(cfg: PlanConfig) -> dict:
         from .metaworld_goal import MetaWorldGoalConfig, MetaWorldGoalTask
 
         task = MetaWorldGoalTask(MetaWorldGoalConfig(task=name, episodes=cfg.episodes, seed=cfg.data_seed,
-                                                     max_steps=cfg.max_steps, expert_steps=cfg.expert_steps),
+                                                     max_steps=cfg.max_steps, expert_steps=cfg.expert_steps,
+                                                     split=cfg.split),
                                  device=cfg.device)
         real = task.env
         real_spec = real.action_spec
-        describe = (f"task {name}: {cfg.episodes} test-seed resets, goal = the expert's frame after {cfg.expert_steps} "
+        describe = (f"task {name}: {cfg.episodes} {cfg.split}-seed resets, goal = the expert's frame after {cfg.expert_steps} "
                     f"steps, {cfg.max_steps} steps allowed, success at any step")
     try:
         agent, about = build_agent(cfg, minigrid, real_spec)
