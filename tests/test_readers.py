@@ -546,6 +546,34 @@ def test_convert_random_split_and_skip_errors(tmp_path):
     assert train.metadata["info"]["split"] == "random"
 
 
+def _split_files(root, split):
+    return {q.relative_to(root).as_posix(): q.read_bytes() for q in sorted((Path(root) / split).rglob("*")) if q.is_file()}
+
+
+def test_convert_val_fraction_takes_val_from_train_and_leaves_test(tmp_path):
+    src = tmp_path / "npz"
+    src.mkdir()
+    for i in range(10):
+        _, aux, main_cam, act, _ = _bair_record(t_steps=6, seed=i, size=16)
+        np.savez(src / f"traj_{i:05d}.npz", image=main_cam, aux1_image=aux, action=act)
+    kw = dict(test_fraction=0.2, progress=False, image_size=16)
+    before = convert("bair-npz", src, tmp_path / "before", **kw)
+    after = convert("bair-npz", src, tmp_path / "after", val_fraction=0.25, **kw)
+    assert _split_files(after, "test") == _split_files(before, "test")  # test: the same bytes
+    old = TrajectoryDataset(before, "train")
+    train, val = TrajectoryDataset(after, "train"), TrajectoryDataset(after, "val")
+    assert (old.n_episodes, train.n_episodes, val.n_episodes) == (8, 6, 2)  # 0.25 of the 8 train-side ones
+    old_frames = [old.frames(i) for i in range(old.n_episodes)]
+    new_frames = [train.frames(i) for i in range(6)] + [val.frames(i) for i in range(2)]
+    for o in old_frames:  # train and val partition the former train split
+        assert sum(torch.equal(o, f) for f in new_frames) == 1
+    assert val.metadata["info"]["val_fraction"] == 0.25
+    none = convert("bair-npz", src, tmp_path / "none", val_fraction=0.0, **kw)
+    assert "val" not in TrajectoryDataset(none, "train").metadata["splits"]
+    with pytest.raises(ValueError, match="val_fraction must be in"):
+        convert("bair-npz", src, tmp_path / "bad", val_fraction=1.0, **kw)
+
+
 @needs_h5py
 def test_convert_vp2_mask_split(tmp_path):
     p = tmp_path / "vp2.hdf5"

@@ -1,8 +1,9 @@
 """Trajectory datasets on disk: the data contract for continuous-control video data.
 
 MetaWorld collections and converted BAIR / RoboNet / VP2 files all land in one layout: a
-folder with one TensorDict memmap per split (flat transitions ``[N]``, episodes stored
-contiguously) and ``metadata.json`` (format, source, action algebra, action layout,
+folder with one TensorDict memmap per split (``train``; ``test``, scored once by a final
+evaluation; ``val``, for the choices made while training: flat transitions ``[N]``, episodes
+stored contiguously) and ``metadata.json`` (format, source, action algebra, action layout,
 per-split statistics, SHA-256 of every file). The folder is written atomically
 (:func:`~coco_rl.data.storage.atomic_directory`) and loading never unpickles.
 
@@ -242,7 +243,7 @@ class TrajectoryDataset:
 
     Args:
         root: the dataset folder.
-        split: a split name present in the metadata (``"train"``, ``"test"``, ...).
+        split: a split name present in the metadata (``"train"``, ``"test"``, ``"val"``, ...).
         verify: check every file's SHA-256 (sizes are always checked).
     """
 

@@ -23,6 +23,11 @@ Splits (``--split``):
 
 ``--test-fraction 0`` with ``random`` writes a ``train`` split only.
 
+``--val-fraction F`` (default 0: none) moves a share ``F`` of the train-side trajectories
+(those not in ``test``) to a ``val`` split for choices made while training (curves,
+options), spread the same systematic way with an offset drawn from ``--seed`` apart from
+the test one. The test split stays what it is; ``train`` keeps the rest.
+
 The dataset records its action algebra (``metadata["algebra"]``, ``--algebra``): by default
 ``bair`` for both BAIR formats and ``robonet`` for RoboNet at its 5-D action size; VP² (4-D
 robosuite, 5-D RoboDesk actions) and RoboNet padded to another size fit no preset and
@@ -68,16 +73,27 @@ def split_of_path(path: str | os.PathLike) -> str | None:
 
 
 class _Splitter:
-    """Systematic sampling of test trajectories: exact fraction, spread over the input order."""
+    """Systematic sampling of test trajectories, then of val ones among the rest: exact
+    fractions, spread over the input order."""
 
-    def __init__(self, fraction: float, seed: int):
-        if not 0.0 <= fraction < 1.0:
-            raise ValueError(f"test_fraction must be in [0, 1), got {fraction}")
-        self.f = fraction
+    def __init__(self, fraction: float, seed: int, val_fraction: float = 0.0):
+        for name, f in (("test_fraction", fraction), ("val_fraction", val_fraction)):
+            if not 0.0 <= f < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {f}")
+        self.f, self.v = fraction, val_fraction
         self.u = random.Random(seed).random()
+        self.u_val = random.Random(f"val/{seed}").random()  # apart from the test offset
 
     def is_test(self, k: int) -> bool:
         return math.floor((k + 1) * self.f + self.u) > math.floor(k * self.f + self.u)
+
+    def of(self, k: int, side: str | None) -> str:
+        """The split of trajectory ``k``: of the input order (``side=None``, the random split) or
+        of the trajectories read for ``side`` (``"train"`` or ``"test"``, the path / mask splits)."""
+        if side == "test" or side is None and self.is_test(k):
+            return "test"
+        j = k if side == "train" else k - math.floor(k * self.f + self.u)  # train-side index: tests before k removed
+        return "val" if math.floor((j + 1) * self.v + self.u_val) > math.floor(j * self.v + self.u_val) else "train"
 
 
 def _progress(files, desc: str, enabled: bool):
@@ -89,7 +105,8 @@ def _progress(files, desc: str, enabled: bool):
 
 
 def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike, *,
-            split: str = "auto", test_fraction: float = 0.1, seed: int = 0, overwrite: bool = False,
+            split: str = "auto", test_fraction: float = 0.1, val_fraction: float = 0.0, seed: int = 0,
+            overwrite: bool = False,
             skip_errors: bool = False, progress: bool = True, algebra: str | None = "auto", **opts) -> Path:
     """Read ``inputs`` with the ``format`` reader and write a trajectory dataset at ``out``.
 
@@ -99,7 +116,8 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
         out: the dataset folder (written atomically).
         split: ``"auto"``, ``"path"``, ``"random"`` or ``"mask"`` (see the module docstring).
         test_fraction: the test share for ``"random"``.
-        seed: seeds the ``"random"`` split's offset.
+        val_fraction: the share of the train-side trajectories written as ``val`` (0: no val split).
+        seed: seeds the ``"random"`` split's offset and the val one.
         overwrite: replace an existing dataset at ``out``.
         skip_errors: warn about and skip files that raise :class:`FormatError` (listed under
             ``info.skipped`` in the metadata) instead of stopping.
@@ -131,23 +149,24 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
         unknown = [p for p in files if split_of_path(p) is None]
         if unknown:
             raise ValueError(f"split='path': cannot tell the split of {unknown[0]} (no train/test folder in its path)")
-    splitter = _Splitter(test_fraction if split == "random" else 0.0, seed)
+    splitter = _Splitter(test_fraction if split == "random" else 0.0, seed, val_fraction)
     skipped: list[dict] = []
     root = os.path.commonpath([str(p.resolve().parent) for p in files])
 
     def trajectories(which: str) -> Iterator[TensorDict]:
-        chosen = files if split != "path" else [p for p in files if split_of_path(p) == which]
+        side = None if split == "random" else "test" if which == "test" else "train"  # val: from the train side
+        chosen = files if split != "path" else [p for p in files if split_of_path(p) == side]
         file_opts = dict(opts)
         if split == "mask":
-            file_opts["mask"] = "train" if which == "train" else "valid"
+            file_opts["mask"] = "train" if side == "train" else "valid"
         k = 0
         for i, path in enumerate(_progress(chosen, which, progress)):
-            if split == "random" and not fmt.multi and splitter.is_test(i) != (which == "test"):
+            if split == "random" and not fmt.multi and splitter.of(i, None) != which:
                 continue  # one trajectory per file: decided without opening it
             try:
                 for traj in read_file(format, path, **file_opts):
-                    if split == "random" and fmt.multi:
-                        keep = splitter.is_test(k) == (which == "test")
+                    if split != "random" or fmt.multi:
+                        keep = splitter.of(k, side) == which
                         k += 1
                         if not keep:
                             continue
@@ -159,7 +178,7 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
                     skipped.append({"file": str(path), "error": str(e)})
                     warnings.warn(f"skipped: {e}", stacklevel=2)
 
-    names = ["train"] + (["test"] if split != "random" or test_fraction > 0 else [])
+    names = ["train"] + (["test"] if split != "random" or test_fraction > 0 else []) + (["val"] if val_fraction > 0 else [])
     info = {
         "format": format,
         "description": fmt.description,
@@ -168,7 +187,8 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
         "reader_options": opts,
         "split": split,
         "test_fraction": test_fraction if split == "random" else None,
-        "seed": seed if split == "random" else None,
+        "seed": seed if split == "random" or val_fraction > 0 else None,
+        **({"val_fraction": val_fraction} if val_fraction > 0 else {}),
         "skipped": skipped,  # filled while the splits are read (metadata is written after)
     }
     try:
@@ -208,6 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="file, folder (searched recursively) or glob pattern; repeatable")
     c.add_argument("--out", required=True, help="dataset folder to write")
     c.add_argument("--test-fraction", type=float, default=0.1, help="test share for --split random (default 0.1)")
+    c.add_argument("--val-fraction", type=float, default=0.0,
+                   help="share of the train-side trajectories written as a val split (default 0: none)")
     c.add_argument("--split", default="auto", choices=["auto", "path", "random", "mask"])
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--image-size", type=_image_size, default=64,
@@ -243,7 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         opts[k.strip().replace("-", "_")] = _value(v)
     try:
         root = convert(args.format, args.input, args.out, split=args.split, test_fraction=args.test_fraction,
-                       seed=args.seed, overwrite=args.overwrite, skip_errors=args.skip_errors,
+                       val_fraction=args.val_fraction, seed=args.seed, overwrite=args.overwrite, skip_errors=args.skip_errors,
                        progress=not args.no_progress, algebra=None if args.algebra == "none" else args.algebra,
                        **opts)
     except (FormatError, FileNotFoundError, FileExistsError, ValueError, TypeError, ImportError) as e:
