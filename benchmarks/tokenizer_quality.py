@@ -60,9 +60,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--levels", type=int, nargs="+", default=None, help="FSQ levels (vocabulary: their product)")
     parser.add_argument("--horizon", type=int, default=4, help="trajectories: steps of the delta-form ceiling")
     parser.add_argument("--json", default="", help="also write the figures here")
+    parser.add_argument("--split", default="test", choices=["test", "val"],
+                        help="held-out split scored: test (reported figures) or val (choosing tokenizer settings)")
     args = parser.parse_args(argv)
     root = args.root or make_mini_ssmb(tempfile.mkdtemp() + "/d", 6000, 1000, progress=False)
-    train, test = open_dataset(root, "train"), open_dataset(root, "test", fallback="train")
+    train, test = open_dataset(root, "train"), open_dataset(root, args.split, needed_by=f"--split {args.split}")
     torch.manual_seed(args.seed)
     config = TokenizerConfig.tiny() if args.size == "tiny" else TokenizerConfig()
     overrides = {"grid": args.grid_side, "channels": args.channels, "res_blocks": args.res_blocks,

@@ -40,7 +40,7 @@ def test_curves_score_val_and_the_final_evaluation_scores_test(ssmb_root, tmp_pa
 def test_a_dataset_without_the_held_out_split_is_an_error(tmp_path):
     no_val = write_trajectories(tmp_path / "no_val", {"train": _trajectories(2, 0), "test": _trajectories(1, 1)},
                                 source="toy", algebra="metaworld")
-    with pytest.raises(DatasetError, match=r"no 'val' split .*which the curves \(eval_every=2; 0 turns them off\)"):
+    with pytest.raises(DatasetError, match=r"no 'val' split .*needed by the curves \(eval_every=2; 0 turns them off\)"):
         run(parse_overrides(_args(tmp_path, no_val, "eval_every=2")))
     res = run(parse_overrides(_args(tmp_path, no_val, "eval_every=0", "steps=1")))  # no curves: test alone suffices
     assert res["history"] == [] and res["final"]["n_clips"] == 6  # the test episode's 6 one-step windows, not train's 12

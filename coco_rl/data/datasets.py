@@ -27,13 +27,11 @@ from .trajectories import TrajectoryDataset
 __all__ = ["open_dataset"]
 
 
-def open_dataset(root: str | os.PathLike, split: str = "train", *, fallback: str | None = None,
-                 needed_by: str = ""):
+def open_dataset(root: str | os.PathLike, split: str = "train", *, needed_by: str = ""):
     """The ``split`` of the dataset at ``root``: a :class:`MiniSSMB` or a
-    :class:`TrajectoryDataset`, told apart by its metadata. A trajectory dataset without
-    ``split`` opens ``fallback`` instead when one is given; without a fallback a missing
-    split raises :class:`DatasetError` saying how to write one (``needed_by``: what asked
-    for it, named in the message).
+    :class:`TrajectoryDataset`, told apart by its metadata. A missing split raises
+    :class:`DatasetError` saying how to write one (``needed_by``: what asked for it, named
+    in the message); no other split stands in for it.
 
     Examples:
         >>> import tempfile, torch
@@ -43,7 +41,7 @@ def open_dataset(root: str | os.PathLike, split: str = "train", *, fallback: str
         >>> open_dataset(root, "val", needed_by="the curves")
         Traceback (most recent call last):
         ...
-        coco_rl.data.storage.DatasetError: .../t has no 'val' split (it has ['test', 'train']), which the curves need: ...
+        coco_rl.data.storage.DatasetError: .../t has no 'val' split (it has ['test', 'train']), needed by the curves: ...
     """
     root = Path(root)
     meta = load_metadata(root)
@@ -52,12 +50,10 @@ def open_dataset(root: str | os.PathLike, split: str = "train", *, fallback: str
         return MiniSSMB(root, split)
     if fmt == TRAJECTORY_FORMAT:
         splits = meta.get("splits", {})
-        if fallback is not None and split not in splits:
-            split = fallback
         if split not in splits:
             raise DatasetError(
                 f"{root} has no {split!r} split (it has {sorted(splits)})"
-                + (f", which {needed_by} need" if needed_by else "")
+                + (f", needed by {needed_by}" if needed_by else "")
                 + f": write the dataset with one (write_trajectories(root, {{..., {split!r}: trajectories}}); "
                 f"MetaWorld: python -m coco_rl.data.metaworld --{split}-episodes N; converted files: "
                 f"python -m coco_rl.data.readers convert --{split}-fraction F)")

@@ -47,7 +47,7 @@ class EvalConfig:
     format: str = ""
     """Raw input format: ``bair`` | ``bair-npz`` | ``robonet`` | ``vp2`` (empty: ``data`` is a dataset folder)."""
     split: str = "test"
-    """Split to evaluate (falls back to ``train`` when the dataset has no test split)."""
+    """Split to evaluate: ``test`` (reported figures) or ``val`` (choosing settings); a dataset without it is an error."""
     horizon: int = 4
     """Rollout steps per clip (trajectory datasets; Mini-SSMB branches are one step)."""
     max_clips: int = 0
@@ -104,7 +104,7 @@ def _open(cfg: EvalConfig, out: Path):
     if not meta_path.is_file():
         raise DatasetError(f"data={cfg.data}: no dataset at {root} ({meta_path} not found); "
                            "for raw BAIR / RoboNet / VP2 files pass format=")
-    dataset = open_dataset(root, cfg.split, fallback="train")
+    dataset = open_dataset(root, cfg.split, needed_by=f"split={cfg.split}")
     return dataset, isinstance(dataset, MiniSSMB)
 
 
