@@ -24,7 +24,7 @@ __all__ = ["TrainConfig", "parse_overrides", "PRESETS", "METAWORLD_COLLECTION"]
 METAWORLD_COLLECTION = {"episodes_per_task": 50, "test_episodes_per_task": 2, "noise": 0.1, "action_repeat": 4,
                         "explore": 0.5, "seed": 0}
 """``data=metaworld``: the ``collect_metaworld`` options of ``<data_dir>/metaworld_explore50`` (the 6 paper
-tasks, 50 train and 2 test episodes each, the noisy expert with half its steps uniform random, 4 simulator
+tasks, 50 train, 2 test and 2 val episodes each, the noisy expert with half its steps uniform random, 4 simulator
 steps per recorded step), the collection of issue 11's MetaWorld studies:
 ``python -m coco_rl.data.metaworld --root data/metaworld_explore50 --episodes 50 --action-repeat 4 --explore 0.5``."""
 
@@ -115,7 +115,7 @@ class TrainConfig:
     init: str = ""
     """Checkpoint to start from (tokenizer and transformer weights): fine-tune a pretrained model, as the paper does."""
     eval_every: int = 300
-    """Steps between controllability evaluations on ``eval_states`` test states (the curves)."""
+    """Steps between controllability evaluations on ``eval_states`` val states (the curves; the final evaluation alone scores test)."""
     eval_states: int = 300
     eval_horizon: int = 0
     """Rollout steps of the delta-form evaluation on trajectory datasets (0: ``horizon``)."""
