@@ -1,11 +1,11 @@
 """Mini-SSMB generation speed: states per second on one core.
 
-    python benchmarks/mini_ssmb_generation.py                 # the paper's 30,000 + 3,000
+    python benchmarks/mini_ssmb_generation.py                 # the paper's 30,000 + 3,000, and 3,000 val
     python benchmarks/mini_ssmb_generation.py --n-train 3000 --n-test 300
 
 Prints the wall time of ``make_mini_ssmb`` (generation, memmap writes and checksums), the
-states/s and the time to open and verify both splits. The target is the paper's size in at
-most 60 s on one core.
+states/s and the time to open and verify the three splits. The target is the paper's size
+(with its val split) in at most 60 s on one core.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n-train", type=int, default=30_000)
     parser.add_argument("--n-test", type=int, default=3_000)
+    parser.add_argument("--n-val", type=int, default=None, help="val states (default: --n-test)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--root", default=None, help="where to write (default: a temporary folder, removed after)")
     args = parser.parse_args()
@@ -37,13 +38,12 @@ def main() -> None:
         root = Path(args.root)
     try:
         start = time.perf_counter()
-        make_mini_ssmb(root, args.n_train, args.n_test, args.seed, progress=False, overwrite=True)
+        make_mini_ssmb(root, args.n_train, args.n_test, args.seed, n_val=args.n_val, progress=False, overwrite=True)
         gen = time.perf_counter() - start
         start = time.perf_counter()
-        for split in ("train", "test"):
-            MiniSSMB(root, split, verify=True)
+        splits = ("train", "test", "val") if args.n_val != 0 else ("train", "test")
+        total = sum(len(MiniSSMB(root, split, verify=True)) for split in splits)
         load = time.perf_counter() - start
-        total = args.n_train + args.n_test
         size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
         print(f"states            {total}")
         print(f"generate (s)      {gen:.2f}")
