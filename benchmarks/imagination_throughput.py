@@ -50,7 +50,7 @@ def build(args):
     import torch
 
     from coco_rl.models import CoCoWorldModel, WorldModelConfig
-    from coco_rl.models.transformer import WorldTransformer
+    from coco_rl.models.transformer import make_transformer
 
     device = torch.device(args.device)
     config = WorldModelConfig.preset(args.size, horizon=args.horizon, decoding=args.decoding)
@@ -70,7 +70,7 @@ def build(args):
         net = IVideoGPTPeer(tf, tf.action_dim).to(device).eval()
         return net, lambda: net.imagine(ctx, actions, **sample)
     if args.what == "tokens":
-        net = WorldTransformer(tf).to(device).eval()
+        net = make_transformer(tf).to(device).eval()
         return net, lambda: net.generate(ctx, actions, cache=args.mode, **sample)
 
     from coco_rl.envs import CoCoWorldModelEnv

@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from coco_rl.models import TransformerConfig, WorldTransformer
+from coco_rl.models import TransformerConfig, WorldTransformer, make_transformer
 
 
 DECODINGS = ["frame", "token"]
@@ -13,7 +13,7 @@ DECODINGS = ["frame", "token"]
 def make(discrete=True, **kw):
     torch.manual_seed(0)
     cfg = TransformerConfig.tiny(vocab_size=40, tokens_per_frame=9, action_dim=4, discrete=discrete, max_frames=6, **kw)
-    return WorldTransformer(cfg).double().eval()
+    return make_transformer(cfg).double().eval()
 
 
 def actions(b, k, discrete=True):

@@ -3,18 +3,21 @@
 from .blocks import KVCache
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .tokenizer import TokenizerConfig, VideoTokenizer
-from .transformer import TransformerConfig, WorldTransformer
+from .token_transformer import TokenTransformer
+from .transformer import TransformerConfig, WorldTransformer, make_transformer
 from .world_model import CoCoWorldModel, WorldModelConfig
 
 __all__ = [
     "CheckpointError",
     "CoCoWorldModel",
     "KVCache",
+    "TokenTransformer",
     "TokenizerConfig",
     "TransformerConfig",
     "VideoTokenizer",
     "WorldModelConfig",
     "WorldTransformer",
     "load_checkpoint",
+    "make_transformer",
     "save_checkpoint",
 ]

@@ -1,6 +1,6 @@
 """The transformer's layers: the KV cache it fills across frames, causal self-attention that
 writes into that cache, the pre-norm block (with the optional depthwise convolution over the
-token grid), and the slot reward head. ``WorldTransformer`` (``transformer.py``) assembles them.
+token grid), and the slot reward head. ``TransformerTrunk`` (``trunk.py``) assembles them.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The sliding frame window of imagination, shared by ``WorldTransformer.generate`` (hence
+"""The sliding frame window of imagination, shared by ``TransformerTrunk.generate`` (hence
 ``CoCoWorldModel.imagine``) and ``CoCoWorldModelEnv``, so that "imagine ``H`` frames" and
 "``env.rollout`` for ``H`` steps" give the same tokens for every ``H``.
 
@@ -41,7 +41,7 @@ import torch
 
 if TYPE_CHECKING:
     from .blocks import KVCache
-    from .transformer import WorldTransformer
+    from .trunk import TransformerTrunk
 
 __all__ = ["FrameWindow", "WindowImaginer", "unique_rows"]
 
@@ -161,11 +161,11 @@ class WindowImaginer:
     same as with ``share=False`` (a test).
 
     Args:
-        transformer: the :class:`~coco_rl.models.WorldTransformer`.
+        transformer: the world transformer (:func:`~coco_rl.models.make_transformer`).
         share: prefill identical prefixes once and step identical greedy rows once.
     """
 
-    def __init__(self, transformer: "WorldTransformer", share: bool = True):
+    def __init__(self, transformer: "TransformerTrunk", share: bool = True):
         self.transformer = transformer
         self.share = share
         # (cache, key of every requested row, the cache row of each requested row or None)

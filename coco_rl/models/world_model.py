@@ -45,7 +45,7 @@ from tensordict.nn import TensorDictModuleBase
 from ..actions import ActionAlgebra, get_algebra
 from ..frames import to_uint8
 from .tokenizer import TokenizerConfig, VideoTokenizer
-from .transformer import TransformerConfig, WorldTransformer
+from .transformer import TransformerConfig, make_transformer
 
 __all__ = ["WorldModelConfig", "CoCoWorldModel", "PRESETS"]
 
@@ -146,7 +146,7 @@ class CoCoWorldModel(TensorDictModuleBase):
         self.config = config
         self.algebra: ActionAlgebra = get_algebra(config.algebra)
         self.tokenizer = VideoTokenizer(config.tokenizer)
-        self.transformer = WorldTransformer(config.transformer)
+        self.transformer = make_transformer(config.transformer)
         self.in_keys = ["pixels", "action", ("next", "pixels")]
         self.out_keys = [("wm", k) for k in ("logits", "hidden", "reward", "termination_logit", "target", "mask")]
         if device is not None:
