@@ -143,6 +143,82 @@ def _video_scores(pred: torch.Tensor, truth: torch.Tensor, lpips_fn) -> dict[str
 _HIGHER_IS_BETTER = {"PSNR": True, "SSIM": True, "LPIPS": False}
 
 
+class _Tally:
+    """What :func:`evaluate` adds up over batches of clips: the ARC and DE sums, each video
+    score per clip, and (for FVD) the true and the first sampled videos."""
+
+    def __init__(self):
+        self.arc: dict = {}
+        self.de: dict = {}
+        self.scores: dict[str, list[torch.Tensor]] = {}
+        self.real: list[torch.Tensor] = []
+        self.fake: list[torch.Tensor] = []
+
+
+def _select_clips(dataset, clips: torch.Tensor | None, c: int, horizon: int, max_clips: int | None) -> torch.Tensor:
+    """The clips to score ``[n, C - 1 + K]``: the given ones, or every non-overlapping window,
+    thinned evenly to ``max_clips``."""
+    if clips is None:
+        clips = dataset.clips(c - 1 + horizon)
+    if clips.ndim != 2 or clips.shape[1] != c - 1 + horizon:
+        raise ValueError(f"clips must be [n, {c - 1 + horizon}] (context {c}, horizon {horizon}), got {tuple(clips.shape)}")
+    if max_clips is not None:
+        clips = clips[spread_indices(len(clips), max_clips)]
+    return clips
+
+
+def _roll_out_branches(predict: Predictor, alg: ActionAlgebra, b: dict, ctx, tally: _Tally) -> torch.Tensor:
+    """Roll out the reference actions, their inverses and the zero action; add the clips' ARC
+    and DE sums to ``tally``. Returns the reference rollout ``[n, K, 3, H, W]``."""
+    act = b["actions"]
+    expected = tuple(b["future"].shape)
+    # per step, in A's order: ŝ^inv_{t+k} = f(s_≤t, I(a_t), .., I(a_{t+k-1})); after a
+    # step without an inverse the rollout is no longer I(A), so the rest of the clip is dropped
+    inv, step_ok = alg.inverse_action(act)
+    inv_valid = step_ok.long().cumprod(1).bool()
+    pred_ref = _rollout(predict, ctx, act, expected)
+    pred_inv = _rollout(predict, ctx, inv, expected)
+    pred_zero = _rollout(predict, ctx, alg.zero_action(act), expected)
+    add_sums(tally.arc, arc_delta_sums(b["current"], b["future"], pred_ref, pred_inv, inv_valid))
+    add_sums(tally.de, drift_energy_sums(b["current"], pred_zero, b["future"]))
+    return pred_ref
+
+
+def _score_videos(tally: _Tally, b: dict, sampled: list[torch.Tensor], lpips, aggregate: str,
+                  model: CoCoWorldModel | None) -> None:
+    """Add each clip's video scores, aggregated over the ``sampled`` rollouts, and with a world
+    model the tokenizer's own PSNR on the true future (the ceiling of every score)."""
+    per = [_video_scores(p, b["future"], lpips) for p in sampled]
+    if model is not None:
+        recon = to_uint8(model.decode(model.encode(b["future"]))).cpu()
+        n = len(b["future"])
+        tally.scores.setdefault("PSNR_tokenizer", []).append(
+            psnr(recon.flatten(0, 1), b["future"].flatten(0, 1)).view(n, -1).mean(1))
+    for name in per[0]:
+        stack = torch.stack([s[name] for s in per])  # (N, n)
+        tally.scores.setdefault(name, []).append(aggregate_samples(stack, aggregate, _HIGHER_IS_BETTER[name]))
+
+
+def _results_table(tally: _Tally, n_clips: int, horizon: int, samples: int, aggregate: str) -> dict:
+    """The :data:`COLUMNS`, the other video scores and the counts behind them."""
+    arc, de = arc_delta_from_sums(tally.arc), drift_energy_from_sums(tally.de)
+    return {
+        "ARC_ref": arc["arc_ref"],
+        "ARC_inv": arc["arc_inv"],
+        "DE": de["de"],
+        "DE_mse": de["de_mse"],
+        **{name: float(torch.cat(v).mean()) for name, v in tally.scores.items()},
+        "n_clips": n_clips,
+        "horizon": horizon,
+        "arc_pairs": arc["n"],
+        "arc_pairs_excluded": arc["n_excluded"],
+        "arc_inv_pairs": arc["n_inv"],
+        "arc_inv_steps_excluded": arc["n_inv_undefined"],
+        "samples": samples,
+        "aggregate": "greedy" if samples == 1 else aggregate,
+    }
+
+
 @torch.no_grad()
 def evaluate(
     predictor: CoCoWorldModel | Predictor,
@@ -192,71 +268,33 @@ def evaluate(
         raise ValueError(f"samples must be >= 1, got {samples}")
     predict, alg, c, model = _resolve(predictor, algebra, context_frames)
     _check_actions(alg, dataset)
-    if clips is None:
-        clips = dataset.clips(c - 1 + horizon)
-    if clips.ndim != 2 or clips.shape[1] != c - 1 + horizon:
-        raise ValueError(f"clips must be [n, {c - 1 + horizon}] (context {c}, horizon {horizon}), got {tuple(clips.shape)}")
-    if max_clips is not None:
-        clips = clips[spread_indices(len(clips), max_clips)]
+    clips = _select_clips(dataset, clips, c, horizon, max_clips)
     was_training = model.training if model is not None else False
     if model is not None:
         model.eval()
     gen = torch.Generator(device=model.device if model is not None else "cpu").manual_seed(seed)
     prepare = getattr(predict, "prepare_context", None)
-    arc_acc: dict = {}
-    de_acc: dict = {}
-    scores: dict[str, list[torch.Tensor]] = {}
-    real_videos, fake_videos = [], []
+    tally = _Tally()
     for chunk in tqdm(clips.split(batch_size), desc="rollouts", disable=not progress):
         b = clip_batch(dataset, chunk, c)
-        act = b["actions"]
-        alg.validate(act)
-        expected = tuple(b["future"].shape)
+        alg.validate(b["actions"])
         ctx = prepare(b["context"]) if prepare is not None else b["context"]
-        # per step, in A's order: ŝ^inv_{t+k} = f(s_≤t, I(a_t), .., I(a_{t+k-1})); after a
-        # step without an inverse the rollout is no longer I(A), so the rest of the clip is dropped
-        inv, step_ok = alg.inverse_action(act)
-        inv_valid = step_ok.long().cumprod(1).bool()
-        pred_ref = _rollout(predict, ctx, act, expected)
-        pred_inv = _rollout(predict, ctx, inv, expected)
-        pred_zero = _rollout(predict, ctx, alg.zero_action(act), expected)
-        add_sums(arc_acc, arc_delta_sums(b["current"], b["future"], pred_ref, pred_inv, inv_valid))
-        add_sums(de_acc, drift_energy_sums(b["current"], pred_zero, b["future"]))
+        pred_ref = _roll_out_branches(predict, alg, b, ctx, tally)
         if samples == 1:
             sampled = [pred_ref]
         else:
-            sampled = [_rollout(predict, ctx, act, expected, temperature=temperature, generator=gen) for _ in range(samples)]
-        per = [_video_scores(p, b["future"], lpips) for p in sampled]
-        if model is not None:
-            # the tokenizer's own reconstruction of the true future: the ceiling of every score
-            recon = to_uint8(model.decode(model.encode(b["future"]))).cpu()
-            scores.setdefault("PSNR_tokenizer", []).append(psnr(recon.flatten(0, 1), b["future"].flatten(0, 1)).view(len(chunk), -1).mean(1))
-        for name in per[0]:
-            stack = torch.stack([s[name] for s in per])  # (N, n)
-            scores.setdefault(name, []).append(aggregate_samples(stack, aggregate, _HIGHER_IS_BETTER[name]))
+            expected = tuple(b["future"].shape)
+            sampled = [_rollout(predict, ctx, b["actions"], expected, temperature=temperature, generator=gen)
+                       for _ in range(samples)]
+        _score_videos(tally, b, sampled, lpips, aggregate, model)
         if fvd is not None:
-            real_videos.append(torch.cat([b["context"], b["future"]], 1))
-            fake_videos.append(torch.cat([b["context"], sampled[0]], 1))
+            tally.real.append(torch.cat([b["context"], b["future"]], 1))
+            tally.fake.append(torch.cat([b["context"], sampled[0]], 1))
     if model is not None:
         model.train(was_training)
-    arc, de = arc_delta_from_sums(arc_acc), drift_energy_from_sums(de_acc)
-    table = {
-        "ARC_ref": arc["arc_ref"],
-        "ARC_inv": arc["arc_inv"],
-        "DE": de["de"],
-        "DE_mse": de["de_mse"],
-        **{name: float(torch.cat(v).mean()) for name, v in scores.items()},
-        "n_clips": len(clips),
-        "horizon": horizon,
-        "arc_pairs": arc["n"],
-        "arc_pairs_excluded": arc["n_excluded"],
-        "arc_inv_pairs": arc["n_inv"],
-        "arc_inv_steps_excluded": arc["n_inv_undefined"],
-        "samples": samples,
-        "aggregate": "greedy" if samples == 1 else aggregate,
-    }
+    table = _results_table(tally, len(clips), horizon, samples, aggregate)
     if fvd is not None:
-        table["FVD"] = float(fvd(torch.cat(real_videos), torch.cat(fake_videos)))
+        table["FVD"] = float(fvd(torch.cat(tally.real), torch.cat(tally.fake)))
     return table
 
 
