@@ -230,6 +230,56 @@ def _task_class(task: str):
     return name, env_dict.ALL_V3_ENVIRONMENTS[name]
 
 
+def _check_settings(*, image_size: int, frame_stack: int, max_steps: int, action_repeat: int, flip: str) -> None:
+    """Positive sizes and counts, and a known ``flip``."""
+    for name, value in (("image_size", image_size), ("frame_stack", frame_stack), ("max_steps", max_steps),
+                        ("action_repeat", action_repeat)):
+        if int(value) < 1:
+            raise ValueError(f"{name} must be positive, got {value}")
+    if flip not in _FLIPS:
+        raise ValueError(f"flip must be one of {_FLIPS}, got {flip!r}")
+
+
+def _goal_observable_task(cls, max_path_length: int):
+    """The plain task class, configured as MetaWorld's goal-observable (MT1) variant, but
+    drawing the random positions of every reset from its own seeded ``np_random``."""
+    env = cls(render_mode=None)
+    env._partially_observable = False
+    env.__dict__.pop("sawyer_observation_space", None)  # cached; depends on observability
+    env.observation_space = env.sawyer_observation_space
+    env._set_task_called = True
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    env.max_path_length = max_path_length
+    return env
+
+
+def _open_renderer(mujoco, model, camera: str, image_size: int, shadows: bool, multisample: int) -> _OffscreenRenderer:
+    """An offscreen renderer of ``camera``: a buffer of the image size, no reflections, and
+    unless asked for no shadows and no MSAA (fast offscreen rendering)."""
+    try:
+        model.camera(camera)
+    except KeyError:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ValueError(f"unknown camera {camera!r}; the scene has {names}") from None
+    model.vis.global_.offwidth = image_size
+    model.vis.global_.offheight = image_size
+    if not shadows:
+        model.vis.quality.shadowsize = 0
+    model.vis.quality.offsamples = int(multisample)
+    try:
+        renderer = _OffscreenRenderer(mujoco, model, model.camera(camera).id, image_size, image_size)
+    except Exception as e:  # no usable OpenGL backend
+        gl = os.environ.get("MUJOCO_GL", "")
+        raise RuntimeError(
+            f"MuJoCo could not create an offscreen OpenGL context (MUJOCO_GL={gl!r}): {e!r}. "
+            "Headless: install EGL (libegl1) or OSMesa (libosmesa6) and set MUJOCO_GL=egl or "
+            "MUJOCO_GL=osmesa; with a display use MUJOCO_GL=glfw."
+        ) from e
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    return renderer
+
+
 class MetaWorldPixelEnv(EnvBase):
     """One MetaWorld v3 task with rendered ``pixels`` (and ``state``) in the data contract.
 
@@ -274,16 +324,8 @@ class MetaWorldPixelEnv(EnvBase):
         device=None,
     ):
         mujoco, _, _ = _import_metaworld()
-        if int(image_size) < 1:
-            raise ValueError(f"image_size must be positive, got {image_size}")
-        if int(frame_stack) < 1:
-            raise ValueError(f"frame_stack must be positive, got {frame_stack}")
-        if int(max_steps) < 1:
-            raise ValueError(f"max_steps must be positive, got {max_steps}")
-        if int(action_repeat) < 1:
-            raise ValueError(f"action_repeat must be positive, got {action_repeat}")
-        if flip not in _FLIPS:
-            raise ValueError(f"flip must be one of {_FLIPS}, got {flip!r}")
+        _check_settings(image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
+                        action_repeat=action_repeat, flip=flip)
         super().__init__(device=device, batch_size=torch.Size([]))
         self.env_name, cls = _task_class(task)
         self.task = self.env_name[: -len("-v3")]
@@ -295,47 +337,18 @@ class MetaWorldPixelEnv(EnvBase):
         self.flip = flip
         self.include_state = bool(state)
         self.terminate_on_success = bool(terminate_on_success)
-
-        # the plain task class, configured as MetaWorld's goal-observable (MT1) variant,
-        # but drawing the random positions of every reset from its own seeded np_random
-        env = cls(render_mode=None)
-        env._partially_observable = False
-        env.__dict__.pop("sawyer_observation_space", None)  # cached; depends on observability
-        env.observation_space = env.sawyer_observation_space
-        env._set_task_called = True
-        env._freeze_rand_vec = False
-        env.seeded_rand_vec = True
-        env.max_path_length = self.max_steps * self.action_repeat
-        self._mw = env
-        model = env.model
-        try:
-            model.camera(camera)
-        except KeyError:
-            names = [model.camera(i).name for i in range(model.ncam)]
-            raise ValueError(f"unknown camera {camera!r}; the scene has {names}") from None
-
-        # fast offscreen rendering: a buffer of the image size, no shadows, no MSAA
-        model.vis.global_.offwidth = self.image_size
-        model.vis.global_.offheight = self.image_size
-        if not shadows:
-            model.vis.quality.shadowsize = 0
-        model.vis.quality.offsamples = int(multisample)
-        try:
-            self._renderer = _OffscreenRenderer(mujoco, model, model.camera(camera).id,
-                                                self.image_size, self.image_size)
-        except Exception as e:  # no usable OpenGL backend
-            gl = os.environ.get("MUJOCO_GL", "")
-            raise RuntimeError(
-                f"MuJoCo could not create an offscreen OpenGL context (MUJOCO_GL={gl!r}): {e!r}. "
-                "Headless: install EGL (libegl1) or OSMesa (libosmesa6) and set MUJOCO_GL=egl or "
-                "MUJOCO_GL=osmesa; with a display use MUJOCO_GL=glfw."
-            ) from e
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-
+        self._mw = _goal_observable_task(cls, self.max_steps * self.action_repeat)
+        self._renderer = _open_renderer(mujoco, self._mw.model, camera, self.image_size, shadows, multisample)
         self._frames: collections.deque = collections.deque(maxlen=self.frame_stack)
         self._obs: np.ndarray | None = None
         self._steps = 0
+        self._declare_specs()
+        if seed is not None:
+            self.set_seed(seed)
+        self.is_closed = False
 
+    def _declare_specs(self) -> None:
+        """The observation, action, reward and done specs of the data contract."""
         h = w = self.image_size
         shape = (3, h, w) if self.frame_stack == 1 else (self.frame_stack, 3, h, w)
         obs = {"pixels": Bounded(0, 255, shape, dtype=torch.uint8, device=self.device),
@@ -351,9 +364,6 @@ class MetaWorldPixelEnv(EnvBase):
             truncated=Categorical(2, (1,), dtype=torch.bool, device=self.device),
             shape=(),
         )
-        if seed is not None:
-            self.set_seed(seed)
-        self.is_closed = False
 
     # -- rendering ---------------------------------------------------------------------
     def render_raw(self) -> np.ndarray:
