@@ -116,6 +116,78 @@ BRANCHES = ("ref", "inv", "zero")
 """The branches of a clip: the factual actions, their per-step inverses, the zero action."""
 
 
+def _open(dataset: TrajectoryDataset | str | os.PathLike, split: str) -> TrajectoryDataset:
+    """``dataset`` itself, or the split ``split`` of the trajectory dataset in that folder."""
+    if isinstance(dataset, TrajectoryDataset):
+        return dataset
+    path = Path(dataset)
+    if not (path / "metadata.json").is_file():
+        raise DatasetError(f"{path}/metadata.json is missing: not a trajectory dataset")
+    return TrajectoryDataset(path, split)
+
+
+def _select_clips(dataset: TrajectoryDataset, horizon: int, tasks: Sequence[str] | None,
+                  max_clips: int | None) -> torch.Tensor:
+    """The ``horizon``-step clips ``[n, K]`` (storage indices, as ``delta.evaluate`` with
+    ``C = 1``) of ``tasks``, thinned evenly to ``max_clips``."""
+    clips = dataset.clips(horizon)
+    if tasks is not None:
+        names = list(dataset.metadata["info"].get("tasks", []))
+        unknown = [t for t in tasks if t not in names]
+        if unknown:
+            raise ValueError(f"tasks {unknown} are not in {dataset.root}; its tasks are {names}")
+        wanted_ids = torch.tensor([names.index(t) for t in tasks])
+        clips = clips[torch.isin(dataset.data["task"][clips[:, 0]], wanted_ids)]
+        if not len(clips):
+            raise ValueError(f"{dataset.root}/{dataset.split} has no {horizon}-step clips of tasks {list(tasks)}")
+    if max_clips is not None:
+        clips = clips[spread_indices(len(clips), max_clips)]
+    return clips
+
+
+def _branch(env, actions: torch.Tensor, alg) -> tuple[torch.Tensor, torch.Tensor]:
+    """Branch the simulator's current state under ``actions [K, A]``, their inverses and the
+    zero action (:data:`BRANCHES` order), restoring the state after each: the branch actions
+    ``[3, K, A]`` and futures ``[3, K, 3, H, W]``."""
+    acts = torch.stack([actions, alg.inverse_action(actions)[0], alg.zero_action(actions)])  # (3, K, A)
+    snap = _Snapshot(env)
+    futures = []
+    for branch_actions in acts:
+        futures.append(_rollout(env, branch_actions))
+        snap.restore(env)
+    return acts, torch.stack(futures)
+
+
+def _replay_episode(env, ep, begin: int, last: int, wanted: set[int], horizon: int, alg, rows: dict) -> tuple[int, int]:
+    """Replay a reset episode's recorded actions up to step ``last``, branching at every clip
+    start in ``wanted`` (storage indices; ``begin`` is the episode's first) into ``rows``.
+    Returns the largest pixel difference between a replayed ``s_t`` and the recorded one, and
+    how many of them differ."""
+    worst, differing = 0, 0
+    actions = ep["action"].float()
+    for t in range(last + 1):
+        if begin + t in wanted:
+            frame = env._frame()  # s_t as replayed: it must be the recorded one
+            diff = int((frame.int() - ep["pixels"][t].int()).abs().max())
+            worst, differing = max(worst, diff), differing + (diff > 0)
+            acts, futures = _branch(env, actions[t:t + horizon], alg)
+            rows[begin + t] = (frame, ep["next", "pixels"][t:t + horizon], acts, futures)
+        _advance(env, actions[t])
+    return worst, differing
+
+
+def _branch_table(clips: torch.Tensor, rows: dict) -> TensorDict:
+    """The TensorDict ``[n]`` of :func:`simulator_branches` from the rows of each clip start."""
+    picked = [rows[int(c[0])] for c in clips]
+    return TensorDict({
+        "clip": clips,
+        "current": torch.stack([r[0] for r in picked]),
+        "truth": torch.stack([r[1] for r in picked]),
+        "actions": torch.stack([r[2] for r in picked]),
+        "branches": torch.stack([r[3] for r in picked]),
+    }, batch_size=[len(clips)])
+
+
 def simulator_branches(
     dataset: TrajectoryDataset | str | os.PathLike,
     *,
@@ -144,29 +216,14 @@ def simulator_branches(
         between a replayed ``s_t`` and the recorded one: 0 when the replay is exact) and
         ``replay_frames_differing``.
     """
-    if not isinstance(dataset, TrajectoryDataset):
-        path = Path(dataset)
-        if not (path / "metadata.json").is_file():
-            raise DatasetError(f"{path}/metadata.json is missing: not a trajectory dataset")
-        dataset = TrajectoryDataset(path, split)
+    dataset = _open(dataset, split)
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     from ..envs.metaworld import MetaWorldPixelEnv
 
     info = dataset.metadata["info"]
     alg = get_algebra("metaworld")
-    clips = dataset.clips(horizon)  # (n, K) storage indices, as delta.evaluate with C = 1
-    if tasks is not None:
-        names = list(info.get("tasks", []))
-        unknown = [t for t in tasks if t not in names]
-        if unknown:
-            raise ValueError(f"tasks {unknown} are not in {dataset.root}; its tasks are {names}")
-        wanted_ids = torch.tensor([names.index(t) for t in tasks])
-        clips = clips[torch.isin(dataset.data["task"][clips[:, 0]], wanted_ids)]
-        if not len(clips):
-            raise ValueError(f"{dataset.root}/{dataset.split} has no {horizon}-step clips of tasks {list(tasks)}")
-    if max_clips is not None:
-        clips = clips[spread_indices(len(clips), max_clips)]
+    clips = _select_clips(dataset, horizon, tasks, max_clips)
     wanted = {int(c[0]) for c in clips}
     rows: dict[int, tuple] = {}
     worst, differing = 0, 0
@@ -184,34 +241,14 @@ def simulator_branches(
             env = envs[task]
             env.set_seed(seed)
             env.reset()
-            actions = ep["action"].float()
-            for t in range(last + 1):
-                if begin + t in wanted:
-                    frame = env._frame()  # s_t as replayed: it must be the recorded one
-                    diff = int((frame.int() - ep["pixels"][t].int()).abs().max())
-                    worst, differing = max(worst, diff), differing + (diff > 0)
-                    a = actions[t:t + horizon]
-                    acts = torch.stack([a, alg.inverse_action(a)[0], alg.zero_action(a)])  # (3, K, A)
-                    snap = _Snapshot(env)
-                    futures = []
-                    for branch_actions in acts:
-                        futures.append(_rollout(env, branch_actions))
-                        snap.restore(env)
-                    rows[begin + t] = (frame, ep["next", "pixels"][t:t + horizon], acts, torch.stack(futures))
-                _advance(env, actions[t])
+            diff, n_differing = _replay_episode(env, ep, begin, last, wanted, horizon, alg, rows)
+            worst, differing = max(worst, diff), differing + n_differing
     finally:
         for env in envs.values():
             env.close()
-    picked = [rows[int(c[0])] for c in clips]
-    td = TensorDict({
-        "clip": clips,
-        "current": torch.stack([r[0] for r in picked]),
-        "truth": torch.stack([r[1] for r in picked]),
-        "actions": torch.stack([r[2] for r in picked]),
-        "branches": torch.stack([r[3] for r in picked]),
-    }, batch_size=[len(clips)])
-    return td, {"replay_max_abs_diff": worst, "replay_frames_differing": differing, "horizon": horizon,
-                "root": str(dataset.root), "split": dataset.split, "tasks": list(tasks) if tasks is not None else None}
+    check = {"replay_max_abs_diff": worst, "replay_frames_differing": differing, "horizon": horizon,
+             "root": str(dataset.root), "split": dataset.split, "tasks": list(tasks) if tasks is not None else None}
+    return _branch_table(clips, rows), check
 
 
 def save_branches(branches: TensorDict, check: dict, path: str | os.PathLike) -> Path:
