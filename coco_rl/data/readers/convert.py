@@ -38,6 +38,7 @@ import os
 import random
 import sys
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -88,6 +89,74 @@ def _progress(files, desc: str, enabled: bool):
     return tqdm(files, desc=desc, unit="file", dynamic_ncols=True)
 
 
+def _resolve_algebra(format: str, algebra: str | None, opts: dict) -> str | None:
+    """``algebra``, or for ``"auto"`` the format's (:data:`FORMAT_ALGEBRA`), ``None`` where
+    none fits."""
+    if algebra == "auto":
+        algebra = FORMAT_ALGEBRA.get(format)
+        if algebra is not None and opts.get("action_dim", ALGEBRAS[algebra].dim) != ALGEBRAS[algebra].dim:
+            algebra = None  # padded or truncated to another size: the preset's dims no longer apply
+    return algebra
+
+
+def _resolve_split(format: str, split: str, files: list[Path]) -> str:
+    """The split rule for ``files``: ``"auto"`` is ``"path"`` when their folders name both a
+    train and a test side, else ``"random"``; a rule the files cannot follow is an error."""
+    if split == "auto":
+        sides = [split_of_path(p) for p in files]
+        split = "path" if None not in sides and {"train", "test"} <= set(sides) else "random"
+    if split not in ("path", "random", "mask"):
+        raise ValueError(f"split must be 'auto', 'path', 'random' or 'mask', got {split!r}")
+    if split == "mask" and (format != "vp2" or any(p.suffix.lower() == ".npz" for p in files)):
+        raise ValueError("split='mask' uses the mask/train and mask/valid lists of VP2 .hdf5 files only")
+    if split == "path":
+        unknown = [p for p in files if split_of_path(p) is None]
+        if unknown:
+            raise ValueError(f"split='path': cannot tell the split of {unknown[0]} (no train/test folder in its path)")
+    return split
+
+
+@dataclass
+class _SplitReader:
+    """Reads the trajectories of one split of the input files at a time; malformed files
+    stop it, or with ``skip_errors`` are warned about and listed in ``skipped``."""
+
+    format: str
+    files: list[Path]
+    split: str
+    splitter: _Splitter
+    opts: dict
+    skip_errors: bool
+    progress: bool
+    skipped: list[dict] = field(default_factory=list)
+
+    def trajectories(self, which: str) -> Iterator[TensorDict]:
+        """The trajectories of split ``which`` (``"train"`` or ``"test"``), in input order."""
+        split, multi = self.split, FORMATS[self.format].multi
+        chosen = self.files if split != "path" else [p for p in self.files if split_of_path(p) == which]
+        file_opts = dict(self.opts)
+        if split == "mask":
+            file_opts["mask"] = "train" if which == "train" else "valid"
+        k = 0
+        for i, path in enumerate(_progress(chosen, which, self.progress)):
+            if split == "random" and not multi and self.splitter.is_test(i) != (which == "test"):
+                continue  # one trajectory per file: decided without opening it
+            try:
+                for traj in read_file(self.format, path, **file_opts):
+                    if split == "random" and multi:
+                        keep = self.splitter.is_test(k) == (which == "test")
+                        k += 1
+                        if not keep:
+                            continue
+                    yield traj
+            except FormatError as e:
+                if not self.skip_errors:
+                    raise
+                if not any(s["file"] == str(path) for s in self.skipped):
+                    self.skipped.append({"file": str(path), "error": str(e)})
+                    warnings.warn(f"skipped: {e}", stacklevel=2)
+
+
 def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike, *,
             split: str = "auto", test_fraction: float = 0.1, seed: int = 0, overwrite: bool = False,
             skip_errors: bool = False, progress: bool = True, algebra: str | None = "auto", **opts) -> Path:
@@ -115,50 +184,12 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
     if fmt is None:
         raise ValueError(f"unknown format {format!r}; choose from {sorted(FORMATS)}")
     check_options(format, opts)
-    if algebra == "auto":
-        algebra = FORMAT_ALGEBRA.get(format)
-        if algebra is not None and opts.get("action_dim", ALGEBRAS[algebra].dim) != ALGEBRAS[algebra].dim:
-            algebra = None  # padded or truncated to another size: the preset's dims no longer apply
+    algebra = _resolve_algebra(format, algebra, opts)
     files = expand_inputs(format, inputs)
-    if split == "auto":
-        sides = [split_of_path(p) for p in files]
-        split = "path" if None not in sides and {"train", "test"} <= set(sides) else "random"
-    if split not in ("path", "random", "mask"):
-        raise ValueError(f"split must be 'auto', 'path', 'random' or 'mask', got {split!r}")
-    if split == "mask" and (format != "vp2" or any(p.suffix.lower() == ".npz" for p in files)):
-        raise ValueError("split='mask' uses the mask/train and mask/valid lists of VP2 .hdf5 files only")
-    if split == "path":
-        unknown = [p for p in files if split_of_path(p) is None]
-        if unknown:
-            raise ValueError(f"split='path': cannot tell the split of {unknown[0]} (no train/test folder in its path)")
-    splitter = _Splitter(test_fraction if split == "random" else 0.0, seed)
-    skipped: list[dict] = []
+    split = _resolve_split(format, split, files)
+    reader = _SplitReader(format, files, split, _Splitter(test_fraction if split == "random" else 0.0, seed),
+                          opts, skip_errors, progress)
     root = os.path.commonpath([str(p.resolve().parent) for p in files])
-
-    def trajectories(which: str) -> Iterator[TensorDict]:
-        chosen = files if split != "path" else [p for p in files if split_of_path(p) == which]
-        file_opts = dict(opts)
-        if split == "mask":
-            file_opts["mask"] = "train" if which == "train" else "valid"
-        k = 0
-        for i, path in enumerate(_progress(chosen, which, progress)):
-            if split == "random" and not fmt.multi and splitter.is_test(i) != (which == "test"):
-                continue  # one trajectory per file: decided without opening it
-            try:
-                for traj in read_file(format, path, **file_opts):
-                    if split == "random" and fmt.multi:
-                        keep = splitter.is_test(k) == (which == "test")
-                        k += 1
-                        if not keep:
-                            continue
-                    yield traj
-            except FormatError as e:
-                if not skip_errors:
-                    raise
-                if not any(s["file"] == str(path) for s in skipped):
-                    skipped.append({"file": str(path), "error": str(e)})
-                    warnings.warn(f"skipped: {e}", stacklevel=2)
-
     names = ["train"] + (["test"] if split != "random" or test_fraction > 0 else [])
     info = {
         "format": format,
@@ -169,11 +200,11 @@ def convert(format: str, inputs: str | os.PathLike | Sequence[str | os.PathLike]
         "split": split,
         "test_fraction": test_fraction if split == "random" else None,
         "seed": seed if split == "random" else None,
-        "skipped": skipped,  # filled while the splits are read (metadata is written after)
+        "skipped": reader.skipped,  # filled while the splits are read (metadata is written after)
     }
     try:
-        return write_trajectories(out, {name: trajectories(name) for name in names}, source=format, algebra=algebra,
-                                  info=info, overwrite=overwrite)
+        return write_trajectories(out, {name: reader.trajectories(name) for name in names}, source=format,
+                                  algebra=algebra, info=info, overwrite=overwrite)
     except ValueError as e:
         if "has no trajectories" in str(e):
             raise ValueError(f"{e} (split={split!r}, {len(files)} input file(s); raise --test-fraction, "
