@@ -359,36 +359,48 @@ def evaluate_controllability(
     groups = dict(groups) if groups is not None else {"motion": ("forward",), "rotation": ("left", "right")}
     arc_acc, de_acc = {}, {}
     n_states = 0
-    if indices is None:
-        batches = dataset.branch_batches(batch_size, context_frames)
-        total = -(-len(dataset) // batch_size)
-    else:
-        indices = torch.as_tensor(indices, dtype=torch.long)
-        chunks = indices.split(batch_size)
-        batches = (dataset.branch_batch(chunk, context_frames) for chunk in chunks)
-        total = len(chunks)
+    batches, total = _branch_batches(dataset, batch_size, context_frames, indices)
     # a model must not see the outcome it is scored on: the factual next frame is one of the branches
     hidden = ("branches",) if getattr(predict, "privileged", False) else ("branches", *PRIVILEGED_KEYS)
     for batch in tqdm(batches, total=total, desc="controllability", disable=not progress):
         n = batch.batch_size[0]
-        context = batch.exclude(*hidden)
-        preds = {}
-        for a in [*evaluated, algebra.zero]:
-            onehot = torch.zeros(n, 1, algebra.n, dtype=torch.long)
-            onehot[..., a] = 1
-            out = predict(context, onehot)
-            if out.ndim == 4:
-                out = out[:, None]
-            expected = (n, 1, *batch["pixels"].shape[1:])
-            if tuple(out.shape) != expected:
-                raise ValueError(f"predictor returned shape {tuple(out.shape)} for action {algebra.names[a]}, expected {expected}")
-            preds[a] = out[:, 0]
+        preds = _predict_each_action(predict, batch.exclude(*hidden), (n, 1, *batch["pixels"].shape[1:]), algebra)
         current = batch["pixels"]
         branches = batch["branches", "pixels"][:, evaluated]
         pred_stack = torch.stack([preds[a] for a in evaluated], 1)
         add_sums(arc_acc, arc_branch_sums(pred_stack, branches, inverse))
         add_sums(de_acc, drift_energy_sums(current, preds[algebra.zero][:, None], branches))
         n_states += n
+    return _controllability_table(arc_acc, de_acc, names, groups, n_states)
+
+
+def _branch_batches(dataset, batch_size: int, context_frames: int, indices) -> tuple[Iterable, int]:
+    """The split's branch batches (of ``indices``, or of every state) and how many there are."""
+    if indices is None:
+        return dataset.branch_batches(batch_size, context_frames), -(-len(dataset) // batch_size)
+    chunks = torch.as_tensor(indices, dtype=torch.long).split(batch_size)
+    return (dataset.branch_batch(chunk, context_frames) for chunk in chunks), len(chunks)
+
+
+def _predict_each_action(predict: Predictor, context, expected: tuple, algebra) -> dict[int, torch.Tensor]:
+    """The predicted next frame ``[n, 3, H, W]`` of every state under each evaluated action
+    and the zero action (one-hot ``[n, 1, A]``), keyed by action index; a prediction of
+    another shape than ``expected`` (``[n, 1, 3, H, W]``, the step axis optional) is an error."""
+    preds = {}
+    for a in [*algebra.evaluated, algebra.zero]:
+        onehot = torch.zeros(expected[0], 1, algebra.n, dtype=torch.long)
+        onehot[..., a] = 1
+        out = predict(context, onehot)
+        if out.ndim == 4:
+            out = out[:, None]
+        if tuple(out.shape) != expected:
+            raise ValueError(f"predictor returned shape {tuple(out.shape)} for action {algebra.names[a]}, expected {expected}")
+        preds[a] = out[:, 0]
+    return preds
+
+
+def _controllability_table(arc_acc: dict, de_acc: dict, names: list[str], groups: dict, n_states: int) -> dict:
+    """ARC (overall, per group, per action) and DE from the summed counts."""
     arc = _arc_branch_from_sums(arc_acc, names)
     de = drift_energy_from_sums(de_acc)
     table = {"ARC_ref": arc["arc_ref"], "ARC_inv": arc["arc_inv"]}
