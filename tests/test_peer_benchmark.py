@@ -178,7 +178,8 @@ def test_benchmark_table_and_record(tmp_path, monkeypatch, capsys):
 def test_benchmark_end_to_end_tiny(tmp_path):
     """Every child for real at the tiny preset, one batch, one future frame, three repeats."""
     out = tmp_path / "tiny.json"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1",  # the checkout under test, not an installed copy
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, str(BENCH), "--batches", "1", "--horizon", "1", "--threads", "1", "--top-k", "4",
            "--no-env", "--peer", "--json", str(out)]
     run = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
