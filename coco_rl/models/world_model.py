@@ -81,36 +81,17 @@ class WorldModelConfig:
             raise ValueError(f"context_frames={self.context_frames} must be in [1, max_frames={t.max_frames})")
 
     @classmethod
-    def preset(cls, size: str = "tiny", *, algebra: str = "minigrid", context_frames: int = 1, horizon: int = 10,
-               decoding: str = "frame", grid_conv: bool = True, tokenizer_grid: int = 0,
-               copy_logit: float = 0.0, tokenizer_norm: str = "group",
-               tokenizer_kernel: int = 3, factored_head: bool = False, readout: str = "argmax",
-               detach_heads: bool = False, reward_head: str = "linear") -> "WorldModelConfig":
+    def preset(cls, size: str = "tiny", *, algebra: str = "minigrid", context_frames: int = 1,
+               horizon: int = 10) -> "WorldModelConfig":
         """``tiny`` (CPU, tests), ``small``, ``medium``, ``ivideogpt`` (12 layers, 768 wide, 12 heads).
 
         ``horizon`` future frames fit after the context: ``max_frames = context + horizon``.
-        ``decoding``: ``"frame"`` (a frame per pass) or ``"token"`` (a token per pass);
-        ``grid_conv``: the frame-decoding MLPs' 3x3 convolution over each frame's token grid;
-        ``tokenizer_grid``: the token grid side (0: the preset's 8; 16 is 4x the tokens per frame);
-        ``copy_logit``: the starting bonus on the logit of each slot's current token (0: none);
-        ``tokenizer_norm``: the tokenizer encoder's normalisation (``"group"`` or ``"channel"``);
-        ``tokenizer_kernel``: its residual convolutions' kernel (3, or 1: a per-patch encoder);
-        ``factored_head``: the token head predicts each FSQ digit of a code;
-        ``readout``: greedy decoding's pick, ``"argmax"`` or ``"mean"`` (the rounded expected FSQ code);
-        ``detach_heads``: the reward and termination heads train on stop-gradient trunk features;
-        ``reward_head``: ``"linear"`` on the frame's mean state or ``"slots"`` (an MLP over every slot).
+        Any other field is set on the result (``coco_rl.cli.set_options(cfg, {"transformer.decoding": "token"})``).
         """
         if size not in PRESETS:
             raise ValueError(f"unknown size {size!r}; presets are {PRESETS}")
-        max_frames = context_frames + horizon
         tok = TokenizerConfig.tiny() if size in ("tiny", "small") else TokenizerConfig()
-        if tokenizer_grid:
-            tok = dataclasses.replace(tok, grid=tokenizer_grid)
-        tok = dataclasses.replace(tok, encoder_norm=tokenizer_norm, encoder_kernel=tokenizer_kernel)
-        tf = getattr(TransformerConfig, size)(max_frames=max_frames, decoding=decoding, grid_conv=grid_conv,
-                                               copy_logit=copy_logit, factored_head=factored_head,
-                                               readout=readout, detach_heads=detach_heads,
-                                               reward_head=reward_head)
+        tf = getattr(TransformerConfig, size)(max_frames=context_frames + horizon)
         return cls(tokenizer=tok, transformer=tf, algebra=algebra, context_frames=context_frames)
 
     def to_dict(self) -> dict[str, Any]:

@@ -56,6 +56,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -69,6 +70,7 @@ from ..actions import inverse_sequence
 from ..frames import to_uint8
 from ..models.world_model import CoCoWorldModel
 from ..transforms import flip_width
+from .config import LossConfig
 
 __all__ = ["PredictionLoss", "MSC2Loss", "ASC2Loss", "CoCoLoss"]
 
@@ -85,30 +87,25 @@ class CoCoLoss(LossModule):
     Args:
         world_model: the :class:`~coco_rl.models.CoCoWorldModel` to train.
         horizon: ``K``, future steps per window (the clip needs ``T >= C - 1 + K``).
-        lambda_ref, lambda_cyc, lambda_zero: MSC2 weights (0 disables a branch).
-        lambda_mir: ASC2 mirror-equivariance weight (0 disables the mirrored branch).
-        lambda_reward, lambda_termination: weights of the reward and termination heads.
-        cycle_target: ``"start"`` (default, the paper's ``d(S~_t, S_t)``): the inverse rollout
-            is trained toward ``Z_t`` only; ``"all"``: toward every reversed frame
-            ``Z_{t+K-1}, ..., Z_t``.
-        cycle_context: where the inverse rollout starts. ``"rollout"`` (the paper): the
-            model's own greedy reference rollout, its endpoint re-tokenized. ``"true"``: the
-            true frames, so the cycle term supervises the inverse actions with real
-            transitions even while the model's own rollout is wrong.
-        lambda_pix: weight of the decoded-pixel term on the reference branch (0: off).
-        cycle_gate: ``g > 0`` keeps a sequence's cycle term only where the greedy reference
-            rollout it starts from already predicts the true future with token accuracy
-            ``>= g`` (``"rollout"`` context only): the inverse of a *correct* predicted move
-            is trained to return to the start, while a wrong rollout (e.g. a copy of
-            ``s_t`` under a turn) cannot teach the inverse to copy. 0 (the paper): every
-            invertible sequence counts.
-        cf_fraction: share of the batch that also gets the counterfactual branches (zero,
-            inverse, mirror); the reference loss always uses the whole batch. Replay batches
-            are random, so the first ``ceil(cf_fraction * B)`` clips are a random subset. Less
-            than 1 trades counterfactual signal per step for step time.
-        cf_warmup: ``N > 0`` weights ``loss_zero``, ``loss_cyc`` and ``loss_mir`` by
-            ``min(1, (step + 1) / N)``, the step being the last one given to :meth:`set_step`
-            (0 until then); 0 disables the ramp.
+        config: the weights and options (:class:`~coco_rl.objectives.LossConfig`, whose
+            defaults are the paper's; its ``kind`` is this class's). ``options``
+            override single fields (``cf_warmup=4``). The weights this class's kind leaves
+            out are 0 (:meth:`LossConfig.effective`).
+
+    The options (``LossConfig``): ``lambda_ref``, ``lambda_cyc``, ``lambda_zero`` weigh the
+    reference and MSC2 branches (0 disables a branch); ``lambda_mir`` the ASC2 mirror term;
+    ``lambda_reward``, ``lambda_termination`` the heads; ``lambda_pix`` the decoded-pixel
+    term on the reference branch. ``cycle_target``: ``"start"`` (the paper's ``d(S~_t, S_t)``)
+    trains the inverse rollout toward ``Z_t`` only, ``"all"`` toward every reversed frame
+    ``Z_{t+K-1}, ..., Z_t``. ``cycle_context``: where the inverse rollout starts,
+    ``"rollout"`` (the paper: the model's own greedy reference rollout, its endpoint
+    re-tokenized) or ``"true"`` (the true frames: the cycle term supervises the inverse
+    actions with real transitions even while the model's own rollout is wrong).
+    ``cf_fraction``: the share of the batch that also gets the counterfactual branches (zero,
+    inverse, mirror); the reference loss always uses the whole batch. Replay batches are
+    random, so the first ``ceil(cf_fraction * B)`` clips are a random subset. ``cf_warmup``:
+    ``N > 0`` weights ``loss_zero``, ``loss_cyc`` and ``loss_mir`` by ``min(1, (step + 1) / N)``,
+    the step being the last one given to :meth:`set_step` (0 until then); 0 disables the ramp.
 
     The inverse rollout's context. It ends at the rollout's endpoint ``t + K`` and holds only
     frames later than the latest cycle target, because a target frame (or the model's own
@@ -154,55 +151,32 @@ class CoCoLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(
-        self,
-        world_model: CoCoWorldModel,
-        horizon: int = 1,
-        *,
-        lambda_ref: float = 1.0,
-        lambda_cyc: float = 1.0,
-        lambda_zero: float = 1.0,
-        lambda_mir: float = 0.1,
-        lambda_reward: float = 1.0,
-        lambda_termination: float = 0.1,
-        cycle_target: str = "start",
-        cf_fraction: float = 1.0,
-        cycle_context: str = "rollout",
-        cf_warmup: int = 0,
-        cycle_gate: float = 0.0,
-        lambda_pix: float = 0.0,
-    ):
+    kind = "coco"
+    """The :data:`~coco_rl.objectives.LOSS_KINDS` entry this class runs."""
+
+    def __init__(self, world_model: CoCoWorldModel, horizon: int = 1, config: LossConfig | None = None, **options):
         super().__init__()
-        if lambda_pix < 0:
-            raise ValueError(f"lambda_pix must be >= 0, got {lambda_pix}")
-        if not 0.0 <= cycle_gate <= 1.0:
-            raise ValueError(f"cycle_gate must be in [0, 1], got {cycle_gate}")
-        if cycle_gate > 0 and cycle_context != "rollout":
-            raise ValueError(f"cycle_gate gates the model's own rollout; it needs cycle_context='rollout', got {cycle_context!r}")
-        if cycle_context not in ("rollout", "true"):
-            raise ValueError(f"cycle_context must be 'rollout' or 'true', got {cycle_context!r}")
-        if not 0.0 < cf_fraction <= 1.0:
-            raise ValueError(f"cf_fraction must be in (0, 1], got {cf_fraction}")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
-        if cycle_target not in ("start", "all"):
-            raise ValueError(f"cycle_target must be 'start' or 'all', got {cycle_target!r}")
-        if cf_warmup < 0:
-            raise ValueError(f"cf_warmup must be >= 0, got {cf_warmup}")
+        unknown = set(options) - {f.name for f in dataclasses.fields(LossConfig)} - {"kind"}
+        if unknown or "kind" in options:
+            raise TypeError(f"{type(self).__name__}: unknown options {sorted(unknown | ({'kind'} & set(options)))}; "
+                            f"options are LossConfig's fields but kind")
+        cfg = dataclasses.replace(config if config is not None else LossConfig(kind=self.kind), kind=self.kind, **options)
+        self.config = cfg.effective()
         self.world_model = world_model
         self.horizon = horizon
-        self.lambda_ref = lambda_ref
-        self.lambda_cyc = lambda_cyc
-        self.lambda_zero = lambda_zero
-        self.lambda_mir = lambda_mir
-        self.lambda_reward = lambda_reward
-        self.lambda_termination = lambda_termination
-        self.cycle_target = cycle_target
-        self.cf_fraction = cf_fraction
-        self.cycle_context = cycle_context
-        self.cf_warmup = cf_warmup
-        self.cycle_gate = cycle_gate
-        self.lambda_pix = lambda_pix
+        self.lambda_ref = self.config.lambda_ref
+        self.lambda_cyc = self.config.lambda_cyc
+        self.lambda_zero = self.config.lambda_zero
+        self.lambda_mir = self.config.lambda_mir
+        self.lambda_reward = self.config.lambda_reward
+        self.lambda_termination = self.config.lambda_termination
+        self.lambda_pix = self.config.lambda_pix
+        self.cf_fraction = self.config.cf_fraction
+        self.cf_warmup = self.config.cf_warmup
+        self.cycle_context = self.config.cycle_context
+        self.cycle_target = self.config.cycle_target
         self.cf_weight = self.set_step(0)
 
     def set_step(self, step: int) -> float:
@@ -267,14 +241,12 @@ class CoCoLoss(LossModule):
         branches = {"ref": (ctx, act, fut)}
         if self.lambda_zero > 0:
             branches["zero"] = (ctx[:m], alg.zero_action(act[:m]), current[:m].expand(-1, K, -1))
-        valid = gated = None
+        valid = None
         if self.lambda_cyc > 0:
             inv_act, step_valid = inverse_sequence(act[:m], alg)  # reversed per-step inverses
             valid = step_valid.all(-1)  # (m,)
             if valid.any():
-                inv, gated = self._inverse_branch(ctx[:m], act[:m], frames[:m], inv_act, valid, c, K)
-                if inv is not None:
-                    branches["inv"] = inv
+                branches["inv"] = self._inverse_branch(ctx[:m], act[:m], frames[:m], inv_act, valid, c, K)
         if self.uses_mirror:
             sub = tensordict[:m] if m < b else tensordict
             mframes = self._frames(sub, k.mirror_tokens, k.next_mirror_tokens, k.pixels, k.next_pixels, mirrored=True)
@@ -290,34 +262,25 @@ class CoCoLoss(LossModule):
                 torch.cat([branches[n][2] for n in group]),
             )
             parts.update(zip(group, out.split([branches[n][0].shape[0] for n in group])))
-        return self._losses(tensordict, parts, branches, fut, current, valid, gated, b, K)
+        return self._losses(tensordict, parts, branches, fut, current, valid, b, K)
 
     @torch.no_grad()
     def _inverse_branch(self, ctx, act, frames, inv_act, valid, c, K):
         """Context, actions and teacher-forced frames of the inverse rollout for the
-        invertible sequences (the context rule is in the class docstring), or ``None`` when
-        the gate keeps none; and the share of them the gate kept (``None`` without a gate)."""
+        invertible sequences (the context rule is in the class docstring)."""
         model = self.world_model
         idx = valid.nonzero().squeeze(-1)
         n_ctx = min(c, K) if self.cycle_target == "start" else 1
-        gated = None
         if self.cycle_context == "true":
             after = frames[idx, c : c + K]  # Z_{t+1..t+K}
         else:
             ref = model.transformer.generate(ctx[idx], act[idx])["tokens"]  # greedy, KV cache, no grad
-            if self.cycle_gate > 0:
-                accuracy = (ref == frames[idx, c : c + K]).float().mean((1, 2))  # (n,)
-                keep = accuracy >= self.cycle_gate
-                gated = keep.float().mean()
-                idx, ref = idx[keep], ref[keep]
-                if len(idx) == 0:
-                    return None, gated
             # the endpoint is decoded and tokenized again, as a real frame would be
             end = model.encode(to_uint8(model.decode(ref[:, -1])))
             after = torch.cat([ref[:, :-1], end[:, None]], 1)  # Z^_{t+1..t+K}
         inv_ctx = after[:, K - n_ctx :]
         target = frames[idx, c - 1 : c - 1 + K].flip(1)  # Z_{t+K-1}, ..., Z_t
-        return (inv_ctx, inv_act[idx], target), gated
+        return inv_ctx, inv_act[idx], target
 
     def _pixel_error(self, logits: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         """MSE between the decoded expected codes of ``logits [B, K, N, V]`` and the decoded
@@ -329,7 +292,7 @@ class CoCoLoss(LossModule):
             target = tok.decode_latents(tok.fsq.indices_to_codes(fut))  # (B, K, 3, H, W)
         return F.mse_loss(tok.decode_latents(q).float(), target.float())
 
-    def _losses(self, td, parts, branches, fut, current, valid, gated, b, K) -> TensorDict:
+    def _losses(self, td, parts, branches, fut, current, valid, b, K) -> TensorDict:
         k = self.tensor_keys
         ref = parts["ref"]
         ce_ref = _ce(ref["logits"], fut)
@@ -354,8 +317,6 @@ class CoCoLoss(LossModule):
             out["ce_zero"] = ce_zero.detach()
         if self.lambda_cyc > 0:
             out["cycle_valid_fraction"] = valid.float().mean()
-            if gated is not None:
-                out["cycle_gate_fraction"] = gated
             if "inv" in parts:
                 logits, target = parts["inv"]["logits"], branches["inv"][2]
                 if self.cycle_target == "start":  # the last inverse step predicts Z_t
@@ -384,34 +345,17 @@ class PredictionLoss(CoCoLoss):
     """The baseline: teacher-forced K-step token cross-entropy plus reward and termination
     heads (no counterfactual branch)."""
 
-    def __init__(self, world_model, horizon: int = 1, *, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
-                 lambda_pix: float = 0.0):
-        super().__init__(world_model, horizon, lambda_cyc=0.0, lambda_zero=0.0, lambda_mir=0.0,
-                         lambda_reward=lambda_reward, lambda_termination=lambda_termination, lambda_pix=lambda_pix)
+    kind = "baseline"
 
 
 class MSC2Loss(CoCoLoss):
     """Multi-step counterfactual consistency: reference + cycle + zero branches (paper §3.2)."""
 
-    def __init__(self, world_model, horizon: int = 1, *, lambda_ref: float = 1.0, lambda_cyc: float = 1.0,
-                 lambda_zero: float = 1.0, lambda_reward: float = 1.0, lambda_termination: float = 0.1,
-                 cycle_target: str = "start", cf_fraction: float = 1.0, cycle_context: str = "rollout",
-                 cf_warmup: int = 0, cycle_gate: float = 0.0, lambda_pix: float = 0.0):
-        super().__init__(world_model, horizon, lambda_ref=lambda_ref, lambda_cyc=lambda_cyc, lambda_zero=lambda_zero,
-                         lambda_mir=0.0, lambda_reward=lambda_reward, lambda_termination=lambda_termination,
-                         cycle_target=cycle_target, cf_fraction=cf_fraction, cycle_context=cycle_context,
-                         cf_warmup=cf_warmup, cycle_gate=cycle_gate, lambda_pix=lambda_pix)
+    kind = "msc2"
 
 
 class ASC2Loss(CoCoLoss):
     """Action-spatial counterfactual consistency: cross-entropy + mirror equivariance of the
     future hidden states (paper §3.3)."""
 
-    def __init__(self, world_model, horizon: int = 1, *, lambda_mir: float = 0.1, lambda_reward: float = 1.0,
-                 lambda_termination: float = 0.1, cf_fraction: float = 1.0, cf_warmup: int = 0,
-                 lambda_pix: float = 0.0):
-        if lambda_mir <= 0:
-            raise ValueError(f"ASC2Loss needs lambda_mir > 0, got {lambda_mir}")
-        super().__init__(world_model, horizon, lambda_cyc=0.0, lambda_zero=0.0, lambda_mir=lambda_mir,
-                         lambda_reward=lambda_reward, lambda_termination=lambda_termination, cf_fraction=cf_fraction,
-                         cf_warmup=cf_warmup, lambda_pix=lambda_pix)
+    kind = "asc2"

@@ -16,7 +16,7 @@ four phases, each a function:
    the weights and optimiser state of the uninterrupted run: every step reseeds the global
    RNG from ``(seed, rank, step)``, see :func:`step_seed`);
 4. :func:`finalise` -> final evaluation, ``<out>/checkpoint`` (loadable by
-   ``CoCoWorldModelEnv``), ``metrics.json``, CSV scalars through TorchRL's ``CSVLogger``,
+   ``CoCoWorldModelEnv``), ``metrics.json``, the scalars through TorchRL's logger of ``cfg.logger`` (CSV by default),
    ``curves.png`` and ``predictions.png``.
 
 Under ``torchrun`` every process samples its own batches (seed + rank) and gradients are
@@ -35,13 +35,14 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 from tensordict import TensorDict
-from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
 from ..data import MiniSSMB, make_mini_ssmb, open_dataset
 from ..data.mini_ssmb import MiniSSMBConfig
 from ..data.storage import slice_replay_buffer
 from ..io import atomic_directory, read_json, write_json
+from ..loggers import make_logger
+from ..cli import set_options
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
 from .config import METAWORLD_COLLECTION, TrainConfig
@@ -96,22 +97,22 @@ def _lr(step: int, total: int, peak: float, warmup: int) -> float:
 
 
 def _dataset_root(cfg: TrainConfig) -> Path:
-    if cfg.data in ("tiny", "small", "full"):
-        suffix = "" if cfg.policy == "state" else f"_{cfg.policy}"  # a different policy is a different dataset
-        return Path(cfg.data_dir) / f"mini_ssmb_{cfg.data}{suffix}"
-    if cfg.data == "metaworld":
-        return Path(cfg.data_dir) / "metaworld_explore50"
-    return Path(cfg.data)
+    if cfg.data.name in ("tiny", "small", "full"):
+        suffix = "" if cfg.data.policy == "state" else f"_{cfg.data.policy}"  # a different policy is a different dataset
+        return Path(cfg.data.dir) / f"mini_ssmb_{cfg.data.name}{suffix}"
+    if cfg.data.name == "metaworld":
+        return Path(cfg.data.dir) / "metaworld_explore50"
+    return Path(cfg.data.name)
 
 
 def prepare_data(cfg: TrainConfig, ddp: Distributed) -> Path:
     """The dataset's folder; a named dataset (Mini-SSMB's sizes, ``metaworld``) is generated
     there first when missing."""
     root = _dataset_root(cfg)
-    if cfg.data in ("tiny", "small", "full") and ddp.main and not (root / "metadata.json").exists():
-        sizes = {"tiny": MiniSSMBConfig.tiny(), "small": MiniSSMBConfig.small(), "full": MiniSSMBConfig.paper()}[cfg.data]
-        make_mini_ssmb(root, sizes.n_train, sizes.n_test, seed=0, policy=cfg.policy, progress=cfg.progress)
-    if cfg.data == "metaworld" and ddp.main and not (root / "metadata.json").exists():
+    if cfg.data.name in ("tiny", "small", "full") and ddp.main and not (root / "metadata.json").exists():
+        sizes = {"tiny": MiniSSMBConfig.tiny(), "small": MiniSSMBConfig.small(), "full": MiniSSMBConfig.paper()}[cfg.data.name]
+        make_mini_ssmb(root, sizes.n_train, sizes.n_test, seed=0, policy=cfg.data.policy, progress=cfg.progress)
+    if cfg.data.name == "metaworld" and ddp.main and not (root / "metadata.json").exists():
         # imported here: the simulator is the optional ``metaworld`` extra (its ImportError names it)
         from ..data import metaworld as metaworld_data
 
@@ -127,12 +128,12 @@ class _Data:
         self.train = open_dataset(root, "train")
         self.test = open_dataset(root, "test", fallback="train")
         self.branches = isinstance(self.train, MiniSSMB)
-        self.horizon = cfg.eval_horizon or cfg.horizon  # rollout steps of the delta-form evaluation
+        self.horizon = cfg.eval.horizon or cfg.horizon  # rollout steps of the delta-form evaluation
         # the dataset's metadata names its action algebra; ``algebra=`` overrides it where a
         # dataset may hold several (trajectories), never for Mini-SSMB's fixed MiniGrid actions
-        self.algebra = self.train.algebra_name if self.branches or cfg.algebra == "auto" else cfg.algebra
-        if self.branches and cfg.algebra not in ("auto", self.algebra):
-            raise ValueError(f"algebra={cfg.algebra!r}: {root} is a Mini-SSMB, its actions are {self.algebra!r}")
+        self.algebra = self.train.algebra_name if self.branches or cfg.data.algebra == "auto" else cfg.data.algebra
+        if self.branches and cfg.data.algebra not in ("auto", self.algebra):
+            raise ValueError(f"data.algebra={cfg.data.algebra!r}: {root} is a Mini-SSMB, its actions are {self.algebra!r}")
         if self.branches:
             self.columns = branch.COLUMNS
             self.name = "Mini-SSMB test split"
@@ -194,30 +195,31 @@ def tokenizer_frames(data) -> torch.Tensor:
 
 
 def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, frames: torch.Tensor, ddp: Distributed, logger) -> dict:
-    """``cfg.tokenizer_steps`` steps of the whole tokenizer on ``frames`` ``[N, 3, H, W]``."""
+    """``cfg.tokenizer.steps`` steps of the whole tokenizer on ``frames`` ``[N, 3, H, W]``."""
     tok = model.tokenizer.train()
     loss_fn = TokenizerLoss(tok)
     params = list(tok.parameters())
-    opt = torch.optim.AdamW(params, lr=cfg.tokenizer_lr, weight_decay=0.0)
+    opt = torch.optim.AdamW(params, lr=cfg.tokenizer.lr, weight_decay=0.0)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + ddp.rank)
     start = time.perf_counter()
-    bar = tqdm(range(cfg.tokenizer_steps), desc="tokenizer", disable=not (cfg.progress and ddp.main))
+    bar = tqdm(range(cfg.tokenizer.steps), desc="tokenizer", disable=not (cfg.progress and ddp.main))
     out = None
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg.tokenizer_steps, cfg.tokenizer_lr, cfg.warmup)
-        out = frames_step(loss_fn, opt, params, frames, cfg.tokenizer_batch, gen, ddp.device, ddp.average_gradients)
-        if step % 50 == 0 or step == cfg.tokenizer_steps - 1:
+            g["lr"] = _lr(step, cfg.tokenizer.steps, cfg.tokenizer.lr, cfg.optim.warmup)
+        out = frames_step(loss_fn, opt, params, frames, cfg.tokenizer.batch, gen, ddp.device, ddp.average_gradients)
+        if step % 50 == 0 or step == cfg.tokenizer.steps - 1:
             psnr = float(out["psnr"])  # one host sync per 50 steps
             bar.set_postfix(psnr=f"{psnr:.1f}")
             if ddp.main:
                 logger.log_scalar("tokenizer/psnr_train", psnr, step=step)
     tok.eval()
-    return {"tokenizer_steps": cfg.tokenizer_steps, "tokenizer_seconds": time.perf_counter() - start}
+    return {"tokenizer_steps": cfg.tokenizer.steps, "tokenizer_seconds": time.perf_counter() - start}
 
 
 def world_model_config(cfg: TrainConfig, algebra: str) -> WorldModelConfig:
-    """The world model ``cfg`` trains for an ``algebra``'s actions (what its checkpoint's config holds).
+    """The world model ``cfg`` trains for an ``algebra``'s actions (what its checkpoint's config
+    holds): ``cfg.model`` with that algebra, a copy.
 
     Examples:
         >>> from coco_rl.training import parse_overrides
@@ -225,13 +227,7 @@ def world_model_config(cfg: TrainConfig, algebra: str) -> WorldModelConfig:
         >>> c.context_frames, c.transformer.max_frames, c.tokenizer.encoder_kernel, c.transformer.readout
         (2, 4, 1, 'mean')
     """
-    return WorldModelConfig.preset(cfg.size, algebra=algebra, context_frames=cfg.context_frames,
-                                   horizon=max(cfg.horizon, 1), decoding=cfg.decoding,
-                                   grid_conv=cfg.grid_conv, tokenizer_grid=cfg.tokenizer_grid,
-                                   copy_logit=cfg.copy_logit, tokenizer_norm=cfg.tokenizer_norm,
-                                   tokenizer_kernel=cfg.tokenizer_kernel, factored_head=cfg.factored_head,
-                                   readout=cfg.readout, detach_heads=cfg.detach_heads,
-                                   reward_head=cfg.reward_head)
+    return set_options(cfg.model, {"algebra": algebra})
 
 
 def build_model(cfg: TrainConfig, data: _Data, ddp: Distributed) -> tuple[CoCoWorldModel, dict]:
@@ -254,18 +250,18 @@ def fit_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, ddp: Dis
     meta: dict = {}
     if cfg.init:
         meta["tokenizer"] = f"from init {cfg.init}"
-    elif cfg.tokenizer:
-        model.tokenizer.load_state_dict(load_checkpoint(cfg.tokenizer).tokenizer.state_dict())
-        meta["tokenizer"] = f"loaded from {cfg.tokenizer}"
+    elif cfg.tokenizer.init:
+        model.tokenizer.load_state_dict(load_checkpoint(cfg.tokenizer.init).tokenizer.state_dict())
+        meta["tokenizer"] = f"loaded from {cfg.tokenizer.init}"
     elif (tok_path / "config.json").exists():
         model.tokenizer.load_state_dict(load_checkpoint(tok_path).tokenizer.state_dict())
         meta["tokenizer"] = "reused"
     else:
         frames = tokenizer_frames(data.train.data)  # uint8 in memory: random access is cheap
         meta.update(train_tokenizer(cfg, model, frames, ddp, logger))
-        if cfg.decoder_steps:
-            meta.update(refine_decoder(model.tokenizer, frames, cfg.decoder_steps,
-                                       lr=cfg.decoder_lr, batch=cfg.tokenizer_batch, warmup=cfg.warmup,
+        if cfg.tokenizer.decoder_steps:
+            meta.update(refine_decoder(model.tokenizer, frames, cfg.tokenizer.decoder_steps,
+                                       lr=cfg.tokenizer.decoder_lr, batch=cfg.tokenizer.batch, warmup=cfg.optim.warmup,
                                        seed=cfg.seed * 1000 + 7 + ddp.rank, device=ddp.device,
                                        average_gradients=ddp.average_gradients, progress=cfg.progress and ddp.main))
         if ddp.main:
@@ -318,7 +314,7 @@ def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -
 
 def _saves_at(cfg: TrainConfig, step: int) -> bool:
     """Whether the train state is saved after ``step`` steps (not the last: that one always is)."""
-    return any(every > 0 and step % every == 0 for every in (cfg.eval_every, cfg.save_every))
+    return any(every > 0 and step % every == 0 for every in (cfg.eval.every, cfg.save_every))
 
 
 def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream: TensorDict, ddp: Distributed,
@@ -326,11 +322,11 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
     """Phase 3: ``cfg.steps`` optimisation steps of ``model.transformer`` on clips of ``stream``,
     evaluating every ``eval_every`` steps and saving ``<out>/train_state`` (resumed from when
     ``cfg.resume``). Returns ``{"history", "train_seconds"}`` and ``"resumed_from"`` on a resume."""
-    slice_len = cfg.context_frames - 1 + cfg.horizon
-    rb = slice_replay_buffer(stream, cfg.batch, slice_len)
-    loss_fn = make_loss(cfg.loss, model, cfg.horizon, **loss_options(cfg))
+    slice_len = cfg.model.context_frames - 1 + cfg.horizon
+    rb = slice_replay_buffer(stream, cfg.optim.batch, slice_len)
+    loss_fn = make_loss(cfg.loss, model, cfg.horizon)
     params = [p for p in model.transformer.parameters()]
-    opt = torch.optim.AdamW(decay_param_groups(model.transformer, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
+    opt = torch.optim.AdamW(decay_param_groups(model.transformer, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=(0.9, 0.95))
     state_path = Path(cfg.out) / "train_state"
     start, history, info, before = 0, [], {}, 0.0
     if cfg.resume and (state_path / "state.json").exists():
@@ -338,22 +334,22 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
         info["resumed_from"] = start
 
     def evaluate(step):
-        table = data.evaluate(model, cfg.eval_states, progress=False)
+        table = data.evaluate(model, cfg.eval.states, progress=False)
         history.append({"step": step, **{k: table[k] for k in data.columns}})
         for k in data.columns:
             logger.log_scalar(f"eval/{k}", table[k], step=step)
 
     model.train()
     t_train = time.perf_counter()
-    bar = tqdm(range(start, cfg.steps), desc=f"world model ({cfg.loss})", initial=start, total=cfg.steps,
+    bar = tqdm(range(start, cfg.steps), desc=f"world model ({cfg.loss.kind})", initial=start, total=cfg.steps,
                disable=not (cfg.progress and ddp.main))
     for step in bar:
-        if ddp.main and cfg.eval_every > 0 and step % cfg.eval_every == 0 and not any(h["step"] == step for h in history):
+        if ddp.main and cfg.eval.every > 0 and step % cfg.eval.every == 0 and not any(h["step"] == step for h in history):
             evaluate(step)
             model.train()
         torch.manual_seed(step_seed(cfg.seed, ddp.rank, step))  # per-rank batches, the same after a resume
         for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg.steps, cfg.lr, cfg.warmup)
+            g["lr"] = _lr(step, cfg.steps, cfg.optim.lr, cfg.optim.warmup)
         batch = rb.sample().to(ddp.device)
         loss_fn.set_step(step)  # the loss ramps its counterfactual terms (cf_warmup)
         losses = loss_fn(batch)
@@ -383,14 +379,14 @@ def finalise(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, history: list
     """Phase 4 (rank 0): the final evaluation, ``<out>/checkpoint``, the plots and
     ``<out>/metrics.json``; returns what ``metrics.json`` holds."""
     out = Path(cfg.out)
-    final = data.evaluate(model, cfg.final_eval_states, progress=cfg.progress)
+    final = data.evaluate(model, cfg.eval.final_states, progress=cfg.progress)
     if not history or history[-1]["step"] != cfg.steps:
         history.append({"step": cfg.steps, **{k: final[k] for k in data.columns}})
     for k in data.columns:
         logger.log_scalar(f"final/{k}", final[k], step=cfg.steps)
     ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
-    save_curves(history, out / "curves.png", title=f"{cfg.loss}: ARC and DE on the {data.name}")
-    data.save_grid(model, cfg.grid_states, out / "predictions.png")
+    save_curves(history, out / "curves.png", title=f"{cfg.loss.kind}: ARC and DE on the {data.name}")
+    data.save_grid(model, cfg.eval.grid_states, out / "predictions.png")
     result = {"final": final, "history": history, "meta": meta, "checkpoint": str(ckpt),
               "columns": list(data.columns), "evaluated_on": data.name}
     write_json(out / "metrics.json", result, default=float)
@@ -406,7 +402,7 @@ def _setup(cfg: TrainConfig):
         out.mkdir(parents=True, exist_ok=True)
     root = prepare_data(cfg, ddp)
     data = _Data(cfg, root)
-    logger = CSVLogger(exp_name="logs", log_dir=str(out)) if ddp.main else None
+    logger = make_logger(cfg.logger, out) if ddp.main else None
     model, meta = build_model(cfg, data, ddp)
     meta = {"config": asdict(cfg), "dataset": str(root), "world_size": ddp.world, **meta}
     meta.update(fit_tokenizer(cfg, model, data, ddp, logger))
@@ -415,12 +411,12 @@ def _setup(cfg: TrainConfig):
 
 def train_tokenizer_only(cfg: TrainConfig) -> Path:
     """Phase 1 alone, so that several runs can start from one tokenizer at once
-    (``tokenizer=<path>``): returns the checkpoint holding ``cfg``'s tokenizer, ``<out>/tokenizer``
-    when trained (for ``cfg``'s data and seed) or reused there, else ``cfg.init`` / ``cfg.tokenizer``."""
+    (``tokenizer.init=<path>``): returns the checkpoint holding ``cfg``'s tokenizer, ``<out>/tokenizer``
+    when trained (for ``cfg``'s data and seed) or reused there, else ``cfg.init`` / ``cfg.tokenizer.init``."""
     ddp, *_ = _setup(cfg)
     ddp.barrier()
     ddp.close()
-    return Path(cfg.init or cfg.tokenizer or Path(cfg.out) / "tokenizer")
+    return Path(cfg.init or cfg.tokenizer.init or Path(cfg.out) / "tokenizer")
 
 
 def run(cfg: TrainConfig) -> dict:
@@ -434,59 +430,39 @@ def run(cfg: TrainConfig) -> dict:
     result = {}
     if ddp.main:
         meta.update(train_seconds=fit["train_seconds"], total_seconds=time.perf_counter() - t_start,
-                    steps=cfg.steps, loss=cfg.loss, dataset_stats=data.train.stats)
+                    steps=cfg.steps, loss=cfg.loss.kind, dataset_stats=data.train.stats)
         result = finalise(cfg, model, data, fit["history"], meta, logger)
     ddp.barrier()
     ddp.close()
     return result
 
 
-def loss_options(cfg: TrainConfig) -> dict:
-    """The keyword arguments of ``make_loss(cfg.loss, ...)`` that ``cfg`` sets."""
-    # every objective's reference-branch terms (only what differs from the losses' defaults)
-    common = {"lambda_pix": cfg.lambda_pix} if cfg.lambda_pix > 0 else {}
-    if cfg.lambda_reward != 1.0:
-        common["lambda_reward"] = cfg.lambda_reward
-    if cfg.loss == "baseline":
-        return common
-    if cfg.loss == "asc2":
-        return {"lambda_mir": cfg.lambda_mir, "cf_fraction": cfg.cf_fraction, "cf_warmup": cfg.cf_warmup, **common}
-    kw = {**common, "lambda_ref": cfg.lambda_ref, "lambda_cyc": cfg.lambda_cyc, "lambda_zero": cfg.lambda_zero,
-          "cf_fraction": cfg.cf_fraction, "cycle_context": cfg.cycle_context, "cycle_target": cfg.cycle_target,
-          "cf_warmup": cfg.cf_warmup, "cycle_gate": cfg.cycle_gate}
-    if cfg.loss == "coco":
-        kw["lambda_mir"] = cfg.lambda_mir
-    return kw
-
-
 def describe_objective(cfg: TrainConfig) -> str:
     """One line naming the objective, its terms and the protocol that produced a model."""
-    kw = loss_options(cfg)
-    extra = []
-    if kw.get("lambda_pix", 0) > 0:
-        extra.append(f"decoded pixels x{kw['lambda_pix']:g}")
-    if "lambda_reward" in kw:
-        extra.append(f"reward x{kw['lambda_reward']:g}")
-    if cfg.loss == "baseline":
+    loss, kind = cfg.loss.effective(), cfg.loss.kind
+    extra = [f"decoded pixels x{loss.lambda_pix:g}"] if loss.lambda_pix > 0 else []
+    if loss.lambda_reward != 1.0:
+        extra.append(f"reward x{loss.lambda_reward:g}")
+    if kind == "baseline":
         terms = " + ".join(["reference cross-entropy", *extra]) if extra else "reference cross-entropy only"
     else:
-        terms = ["reference", *extra]
-        if kw.get("lambda_zero", 0) > 0:
-            terms.append(f"zero x{kw['lambda_zero']:g}")
-        if kw.get("lambda_cyc", 0) > 0:
-            how = f"from the {'true frame' if kw['cycle_context'] == 'true' else 'greedy rollout'}"
-            if kw.get("cycle_gate", 0) > 0:
-                how += f", gated at token accuracy {kw['cycle_gate']:g}"
-            terms.append(f"cycle x{kw['lambda_cyc']:g} ({how}, target {kw['cycle_target']})")
-        if kw.get("lambda_mir", 0) > 0:
-            terms.append(f"mirror x{kw['lambda_mir']:g}")
-        terms = " + ".join(terms)
-        if kw.get("cf_fraction", 1.0) < 1:
-            terms += f"; counterfactual branches on {kw['cf_fraction']:g} of each batch"
-        if kw.get("cf_warmup", 0) > 0:
-            terms += f"; ramp over {kw['cf_warmup']} steps"
+        parts = ["reference", *extra]
+        if loss.lambda_zero > 0:
+            parts.append(f"zero x{loss.lambda_zero:g}")
+        if loss.lambda_cyc > 0:
+            how = f"from the {'true frame' if loss.cycle_context == 'true' else 'greedy rollout'}"
+            parts.append(f"cycle x{loss.lambda_cyc:g} ({how}, target {loss.cycle_target})")
+        if loss.lambda_mir > 0:
+            parts.append(f"mirror x{loss.lambda_mir:g}")
+        terms = " + ".join(parts)
+        if loss.cf_fraction < 1:
+            terms += f"; counterfactual branches on {loss.cf_fraction:g} of each batch"
+        if loss.cf_warmup > 0:
+            terms += f"; ramp over {loss.cf_warmup} steps"
     protocol = f"fine-tuned from {cfg.init}" if cfg.init else "from scratch"
-    return f"objective: {cfg.loss} ({terms}); protocol: {protocol}, {cfg.steps} steps of batch {cfg.batch}, {cfg.decoding} decoding, {cfg.readout} readout"
+    tf = cfg.model.transformer
+    return (f"objective: {kind} ({terms}); protocol: {protocol}, {cfg.steps} steps of batch {cfg.optim.batch}, "
+            f"{tf.decoding} decoding, {tf.readout} readout")
 
 
 def format_table(final: dict, columns=branch.COLUMNS) -> str:

@@ -1,0 +1,45 @@
+"""The recipes' scalar loggers: TorchRL's ``get_logger``, selected by every recipe's ``logger=`` option.
+
+``csv`` (the default, no dependency) writes ``<out>/<name>/scalars/<tag>.csv``; ``tensorboard``,
+``wandb`` and ``mlflow`` need their package (the extras of the same names in pyproject), and a
+missing one is an error that names the install command.
+
+Examples:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from coco_rl.loggers import make_logger
+    >>> out = Path(tempfile.mkdtemp())
+    >>> log = make_logger("csv", out)
+    >>> log.log_scalar("train/loss", 0.5, step=3)
+    >>> sorted(p.name for p in (out / "logs" / "scalars").rglob("*.csv"))
+    ['loss.csv']
+    >>> make_logger("paper", out)
+    Traceback (most recent call last):
+    ...
+    ValueError: logger='paper': choose one of csv, tensorboard, wandb, mlflow
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+from torchrl.record.loggers import Logger, get_logger
+
+__all__ = ["LOGGERS", "make_logger"]
+
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
+"""The ``logger=`` values: TorchRL's loggers (``csv`` needs no package)."""
+
+_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def make_logger(kind: str, out: str | os.PathLike, name: str = "logs") -> Logger:
+    """The ``kind`` logger of a run writing under ``out`` (its experiment ``name``)."""
+    if kind not in LOGGERS:
+        raise ValueError(f"logger={kind!r}: choose one of {', '.join(LOGGERS)}")
+    package = _PACKAGES.get(kind)
+    if package and importlib.util.find_spec(package) is None:
+        raise ImportError(f"logger={kind} needs the {package!r} package: pip install 'coco_rl[{kind}]' "
+                          f"(or logger=csv, which needs none)")
+    return get_logger(kind, logger_name=str(out), experiment_name=name)
