@@ -13,20 +13,20 @@ and writes ``<out>/results.json``, ``<out>/table.md`` and ``<out>/comparison.png
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import time
 from pathlib import Path
 
 from coco_rl.training import run
-from coco_rl.training.config import PRESETS, apply_overrides, split_pairs
+from coco_rl.cli import apply_overrides, set_options, split_pairs
+from coco_rl.training.config import DERIVED, PRESETS
 
 COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse", "PSNR", "SSIM")
 BUDGETS = {
     # steps per run, test states in the final evaluation, dataset
-    "cpu": {"steps": 800, "final_eval_states": 600, "data": "small", "preset": "cpu", "tokenizer_steps": 1000},
-    "full": {"steps": 50_000, "final_eval_states": 0, "data": "full", "preset": "full", "tokenizer_steps": 20_000},
+    "cpu": {"steps": 800, "eval.final_states": 600, "data.name": "small", "preset": "cpu", "tokenizer.steps": 1000},
+    "full": {"steps": 50_000, "eval.final_states": 0, "data.name": "full", "preset": "full", "tokenizer.steps": 20_000},
 }
 
 
@@ -45,29 +45,28 @@ def main() -> None:
     parser.add_argument("--device", default=None)
     parser.add_argument("--out", default="outputs/controllability")
     parser.add_argument("--data-dir", default="data")
-    parser.add_argument("extra", nargs="*", help="more key=value options for every run (e.g. lambda_zero=2)")
+    parser.add_argument("extra", nargs="*", help="more key=value options for every run (e.g. loss.lambda_zero=2)")
     args = parser.parse_args()
     budget = dict(BUDGETS[args.budget])
     if args.steps is not None:
         budget["steps"] = args.steps
     out = Path(args.out)
     common = PRESETS[budget["preset"]]()
-    common = dataclasses.replace(common, data=budget["data"], data_dir=args.data_dir, steps=budget["steps"],
-                                 final_eval_states=budget["final_eval_states"], eval_every=0,
-                                 tokenizer_steps=budget["tokenizer_steps"], progress=False)
+    common = set_options(common, {**{k: v for k, v in budget.items() if k != "preset"}, "data.dir": args.data_dir,
+                                  "eval.every": 0, "progress": False})
     pairs = split_pairs(args.extra)
     if any(k == "preset" for k, _ in pairs):
         raise SystemExit("pick the preset with --budget, not preset=")
-    common = apply_overrides(common, pairs)
+    common = apply_overrides(common, pairs, fixed=DERIVED)
     if args.device:
-        common = dataclasses.replace(common, device=args.device)
+        common = set_options(common, {"device": args.device})
     results: dict[str, list[dict]] = {loss: [] for loss in args.losses}
     tokenizer = ""
     start = time.perf_counter()
     for seed in args.seeds:
         for loss in args.losses:
             run_out = out / f"{loss}_seed{seed}"
-            cfg = dataclasses.replace(common, loss=loss, seed=seed, out=str(run_out), tokenizer=tokenizer)
+            cfg = set_options(common, {"loss.kind": loss, "seed": seed, "out": str(run_out), "tokenizer.init": tokenizer})
             t0 = time.perf_counter()
             res = run(cfg)
             if not tokenizer:

@@ -25,7 +25,6 @@ agree on every option neither run sets itself (steps, evaluation states, tokeniz
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shutil
 import statistics
@@ -34,47 +33,48 @@ from pathlib import Path
 
 from coco_rl.io import differing_options as _differing, label_slug
 from coco_rl.training import TrainConfig, run
-from coco_rl.training.config import apply_overrides, split_pairs
+from coco_rl.cli import apply_overrides, flatten, set_options, split_pairs
+from coco_rl.training.config import DERIVED, recorded_options
 
 COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "PSNR")
 
-# name -> (runs); a run is (label, init-from label or None, TrainConfig fields it sets)
+# name -> (runs); a run is (label, init-from label or None, the TrainConfig options it sets, dotted)
 STUDIES = {
     "warmstart": [
-        ("pretrain: baseline", None, {"loss": "baseline"}),
-        ("+ baseline", "pretrain: baseline", {"loss": "baseline"}),
-        ("+ coco", "pretrain: baseline", {"loss": "coco"}),
-        ("+ coco, ramp", "pretrain: baseline", {"loss": "coco", "cf_warmup": 400}),
+        ("pretrain: baseline", None, {"loss.kind": "baseline"}),
+        ("+ baseline", "pretrain: baseline", {"loss.kind": "baseline"}),
+        ("+ coco", "pretrain: baseline", {"loss.kind": "coco"}),
+        ("+ coco, ramp", "pretrain: baseline", {"loss.kind": "coco", "loss.cf_warmup": 400}),
     ],
     "cycle": [
         # the cycle term starts from the model's own rollout endpoint: while that rollout is
         # wrong (a copy of s_t), "inverse action from the copy -> s_t" teaches turns to copy
-        ("+ coco, lambda_cyc=0", "pretrain: baseline", {"loss": "coco", "lambda_cyc": 0.0}),
-        ("+ coco, cycle from the true frame", "pretrain: baseline", {"loss": "coco", "cycle_context": "true"}),
-        ("coco, cycle from the true frame", None, {"loss": "coco", "cycle_context": "true"}),
-        ("+ coco, lambda_cyc=0, cf_fraction=0.25", "pretrain: baseline", {"loss": "coco", "lambda_cyc": 0.0, "cf_fraction": 0.25}),
+        ("+ coco, lambda_cyc=0", "pretrain: baseline", {"loss.kind": "coco", "loss.lambda_cyc": 0.0}),
+        ("+ coco, cycle from the true frame", "pretrain: baseline", {"loss.kind": "coco", "loss.cycle_context": "true"}),
+        ("coco, cycle from the true frame", None, {"loss.kind": "coco", "loss.cycle_context": "true"}),
+        ("+ coco, lambda_cyc=0, cf_fraction=0.25", "pretrain: baseline", {"loss.kind": "coco", "loss.lambda_cyc": 0.0, "loss.cf_fraction": 0.25}),
     ],
     "strong": [
         # the same comparison one stage later, from the (much better) 1,600-step baseline
-        ("++ baseline", "+ baseline", {"loss": "baseline"}),
-        ("++ coco", "+ baseline", {"loss": "coco"}),
-        ("++ coco, lambda_cyc=0", "+ baseline", {"loss": "coco", "lambda_cyc": 0.0}),
+        ("++ baseline", "+ baseline", {"loss.kind": "baseline"}),
+        ("++ coco", "+ baseline", {"loss.kind": "coco"}),
+        ("++ coco, lambda_cyc=0", "+ baseline", {"loss.kind": "coco", "loss.lambda_cyc": 0.0}),
     ],
     "weights": [
-        ("coco, lambda_zero=0.25", None, {"loss": "coco", "lambda_zero": 0.25}),
-        ("coco, lambda_cyc=0.25", None, {"loss": "coco", "lambda_cyc": 0.25}),
-        ("coco, ramp 400", None, {"loss": "coco", "cf_warmup": 400}),
-        ("coco, cf_fraction=0.25", None, {"loss": "coco", "cf_fraction": 0.25}),
+        ("coco, lambda_zero=0.25", None, {"loss.kind": "coco", "loss.lambda_zero": 0.25}),
+        ("coco, lambda_cyc=0.25", None, {"loss.kind": "coco", "loss.lambda_cyc": 0.25}),
+        ("coco, ramp 400", None, {"loss.kind": "coco", "loss.cf_warmup": 400}),
+        ("coco, cf_fraction=0.25", None, {"loss.kind": "coco", "loss.cf_fraction": 0.25}),
     ],
-    "policy": [
-        ("baseline, uniform policy", None, {"loss": "baseline", "policy": "uniform"}),
-        ("coco, uniform policy", None, {"loss": "coco", "policy": "uniform"}),
+    "data.policy": [
+        ("baseline, uniform policy", None, {"loss.kind": "baseline", "data.policy": "uniform"}),
+        ("coco, uniform policy", None, {"loss.kind": "coco", "data.policy": "uniform"}),
     ],
     "horizon": [
-        ("baseline, K=2", None, {"loss": "baseline", "horizon": 2}),
-        ("coco, K=2", None, {"loss": "coco", "horizon": 2}),
-        ("baseline, 2 context frames", None, {"loss": "baseline", "context_frames": 2}),
-        ("coco, 2 context frames", None, {"loss": "coco", "context_frames": 2}),
+        ("baseline, K=2", None, {"loss.kind": "baseline", "horizon": 2}),
+        ("coco, K=2", None, {"loss.kind": "coco", "horizon": 2}),
+        ("baseline, 2 context frames", None, {"loss.kind": "baseline", "model.context_frames": 2}),
+        ("coco, 2 context frames", None, {"loss.kind": "coco", "model.context_frames": 2}),
     ],
 }
 
@@ -90,7 +90,7 @@ def _slug(label: str) -> str:
     return label_slug(label.replace("+", "plus"))
 
 
-LOCATION_KEYS = ("out", "data_dir", "tokenizer", "init", "progress", "resume")
+LOCATION_KEYS = ("out", "data.dir", "tokenizer.init", "init", "progress", "resume")
 """``TrainConfig`` fields that say where files live, not what is trained: never compared
 (``init`` is compared as the label of the run it starts from, ``row["options"]["from"]``)."""
 
@@ -98,24 +98,29 @@ LOCATION_KEYS = ("out", "data_dir", "tokenizer", "init", "progress", "resume")
 def run_config(common: dict, extra: list[str], overrides: dict, seed: int, out: Path) -> TrainConfig:
     """The ``TrainConfig`` of one run: the CPU preset, the study's ``common`` fields, the
     command line's ``key=value`` ``extra`` options, then the run's own ``overrides``."""
-    cfg = dataclasses.replace(TrainConfig.cpu(), **common)
+    cfg = set_options(TrainConfig.cpu(), common)
     pairs = split_pairs(extra)
     if any(k == "preset" for k, _ in pairs):
         raise ValueError("the study runs the cpu preset; set its fields one by one instead of preset=")
-    cfg = apply_overrides(cfg, pairs)
-    return dataclasses.replace(cfg, **overrides, seed=seed, out=str(out))
+    cfg = apply_overrides(cfg, pairs, fixed=DERIVED)
+    return set_options(cfg, {**overrides, "seed": seed, "out": str(out)})
 
 
 def row_options(cfg: TrainConfig, init_label: str | None) -> dict:
-    """The full option set recorded with a row: every ``TrainConfig`` field and the label of
-    the run it was initialised from."""
-    return {**dataclasses.asdict(cfg), "from": init_label}
+    """The full option set recorded with a row: every ``TrainConfig`` option (dotted) and the
+    label of the run it was initialised from."""
+    return {**flatten(cfg), "from": init_label}
 
 
 def differing_options(a: dict, b: dict, ignore=()) -> dict[str, tuple]:
     """``{key: (a's value, b's value)}`` for every option other than ``ignore`` and
     :data:`LOCATION_KEYS` where the two option sets disagree (a missing key reads ``None``)."""
-    return _differing(a, b, ignore=(*ignore, *LOCATION_KEYS, "seed"))
+    return _differing(_options(a), _options(b), ignore=(*ignore, *LOCATION_KEYS, "seed"))
+
+
+def _options(row: dict) -> dict:
+    """A row's options, dotted (rows recorded before the config was composed hold the flat names)."""
+    return {**recorded_options({k: v for k, v in row.items() if k != "from"}), **({"from": row["from"]} if "from" in row else {})}
 
 
 def _own_keys(label: str) -> set[str]:
@@ -211,8 +216,8 @@ def main() -> None:
         print(f"plot: {_plot_paired(merged, out / 'study_paired.png')}")
         return
     out = Path(args.out)
-    common = {"preset": "cpu", "data": "small", "data_dir": args.data_dir, "steps": args.steps,
-              "final_eval_states": args.final_eval_states, "eval_every": 0, "tokenizer_steps": args.tokenizer_steps,
+    common = {"preset": "cpu", "data.name": "small", "data.dir": args.data_dir, "steps": args.steps,
+              "eval.final_states": args.final_eval_states, "eval.every": 0, "tokenizer.steps": args.tokenizer_steps,
               "progress": False}
     results: dict[str, dict[str, list[dict]]] = {}
     done_path = out / "study.json"
@@ -235,9 +240,9 @@ def main() -> None:
                 check_rows([(str(done_path), name, row) for rows in results.values() for name, rs in rows.items()
                             for row in rs] + [("this run", label, {"seed": seed, "options": options})])
                 if init:
-                    cfg = dataclasses.replace(cfg, init=str(out / f"seed{seed}" / _slug(init) / "checkpoint"))
+                    cfg = set_options(cfg, {"init": str(out / f"seed{seed}" / _slug(init) / "checkpoint")})
                 elif (tokenizer / "config.json").exists():
-                    cfg = dataclasses.replace(cfg, tokenizer=str(tokenizer))
+                    cfg = set_options(cfg, {"tokenizer.init": str(tokenizer)})
                 t0 = time.perf_counter()
                 res = run(cfg)
                 if not (tokenizer / "config.json").exists():

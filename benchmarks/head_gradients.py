@@ -21,6 +21,7 @@ import argparse
 
 import torch
 
+from coco_rl.cli import set_options
 from coco_rl.data.trajectories import TrajectoryDataset
 from coco_rl.models import CoCoWorldModel, WorldModelConfig, load_checkpoint
 from coco_rl.objectives import PredictionLoss
@@ -67,8 +68,9 @@ def main(argv=None) -> dict[str, float]:
             raise SystemExit(f"--set {pair!r}: options are {sorted(kinds)}")
         kw[key] = kinds[key](value)
     t = tok.config.tokenizer
-    cfg = WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1, tokenizer_norm=t.encoder_norm,
-                                  tokenizer_kernel=t.encoder_kernel, tokenizer_grid=t.grid, **kw)
+    cfg = set_options(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1),
+                      {"tokenizer.encoder_norm": t.encoder_norm, "tokenizer.encoder_kernel": t.encoder_kernel,
+                       "tokenizer.grid": t.grid, **{f"transformer.{k}": v for k, v in kw.items()}})
     model = CoCoWorldModel(cfg)
     model.tokenizer.load_state_dict(tok.tokenizer.state_dict())
     batch = TrajectoryDataset(args.data, "train").replay_buffer(args.batch, 2).sample()

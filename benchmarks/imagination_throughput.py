@@ -53,7 +53,7 @@ def build(args):
     from coco_rl.models.transformer import WorldTransformer
 
     device = torch.device(args.device)
-    config = WorldModelConfig.preset(args.size, horizon=args.horizon, decoding=args.decoding)
+    config = set_options(WorldModelConfig.preset(args.size, horizon=args.horizon), {"transformer.decoding": args.decoding})
     tf = config.transformer
     if args.tokens_per_frame:  # smoke tests only: token rows at a smaller frame
         if args.what not in ("tokens", "peer"):

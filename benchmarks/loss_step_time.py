@@ -33,7 +33,7 @@ import torch
 
 from coco_rl.data import MiniSSMB, make_mini_ssmb
 from coco_rl.models import CoCoWorldModel, WorldModelConfig
-from coco_rl.objectives import make_loss
+from coco_rl.objectives import LossConfig, make_loss
 
 LOSSES = ("baseline", "msc2", "asc2", "coco")
 
@@ -70,19 +70,17 @@ def main() -> None:
         b["tokens"], b["next", "tokens"] = tok[:, :-1], tok[:, 1:]
         b["mirror_tokens"], b["next", "mirror_tokens"] = mtok[:, :-1], mtok[:, 1:]
         batches.append(b)
-    losses = {name: make_loss(name, model, args.horizon) for name in LOSSES}
+    losses = {name: make_loss(LossConfig(kind=name), model, args.horizon) for name in LOSSES}
     for f in args.cf_fractions:
-        losses[f"coco@{f:g}"] = make_loss("coco", model, args.horizon, cf_fraction=f)
+        losses[f"coco@{f:g}"] = make_loss(LossConfig(cf_fraction=f), model, args.horizon)
     # the variant the controllability study recommends: no cycle term (zero + mirror only)
-    losses["coco-nocyc"] = make_loss("coco", model, args.horizon, lambda_cyc=0.0)
+    losses["coco-nocyc"] = make_loss(LossConfig(lambda_cyc=0.0), model, args.horizon)
     for f in args.cf_fractions:
-        losses[f"coco-nocyc@{f:g}"] = make_loss("coco", model, args.horizon, lambda_cyc=0.0, cf_fraction=f)
+        losses[f"coco-nocyc@{f:g}"] = make_loss(LossConfig(lambda_cyc=0.0, cf_fraction=f), model, args.horizon)
     # the main job's own objective (TrainConfig.cpu(): its loss, weights, cf_fraction, cycle options)
     from coco_rl.training import TrainConfig
-    from coco_rl.training.trainer import loss_options
 
-    main_job = TrainConfig.cpu()
-    losses["main job"] = make_loss(main_job.loss, model, args.horizon, **loss_options(main_job))
+    losses["main job"] = make_loss(TrainConfig.cpu().loss, model, args.horizon)
     names = list(losses)
     opt = torch.optim.AdamW(model.transformer.parameters(), lr=1e-4)
 

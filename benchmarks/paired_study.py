@@ -15,11 +15,9 @@ t-interval.
     python benchmarks/paired_study.py --study metaworld_local --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local_ctx2 --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50 --steps 12000 --seeds 0 --out outputs/paired_metaworld_local
-    python benchmarks/paired_study.py --study metaworld_local_factored --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local_pix --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_detached --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_lag --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
-    python benchmarks/paired_study.py --study metaworld_local50_factored --steps 4000 --seeds 0 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2 --steps 4000 --seeds 0 1 2 --jobs 3 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nozero --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
     python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_nomirror --steps 4000 --seeds 0 1 2 --out outputs/paired_metaworld_local
@@ -70,160 +68,149 @@ import torch
 
 from coco_rl.evaluation.stats import format_difference, paired_difference
 from coco_rl.io import differing_options, label_slug, read_json, write_json
-from coco_rl.models import TokenizerConfig, WorldModelConfig
+from coco_rl.models import TokenizerConfig
+from coco_rl.cli import flatten, set_options
 from coco_rl.training import TrainConfig
+from coco_rl.training.config import DERIVED, recorded_options
 from coco_rl.training.trainer import train_tokenizer_only
 
 ROOT = Path(__file__).resolve().parents[1]
 METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
 
 # the MetaWorld runs: "{data_dir}" is --data-dir; a longer tokenizer (the arm moves a few pixels a step)
-_METAWORLD = {"data": "{data_dir}/metaworld", "eval_horizon": 4, "tokenizer_steps": 2000}
+_METAWORLD = {"data.name": "{data_dir}/metaworld", "eval.horizon": 4, "tokenizer.steps": 2000}
 # the collection with half its steps random (python -m coco_rl.data.metaworld --root <data-dir>/metaworld_explore ...)
-_EXPLORE = {**_METAWORLD, "data": "{data_dir}/metaworld_explore"}
-_LOCAL = {**_EXPLORE, "tokenizer_norm": "channel", "tokenizer_kernel": 1, "copy_logit": 6.0}
+_EXPLORE = {**_METAWORLD, "data.name": "{data_dir}/metaworld_explore"}
+_LOCAL = {**_EXPLORE, "model.tokenizer.encoder_norm": "channel", "model.tokenizer.encoder_kernel": 1, "model.transformer.copy_logit": 6.0}
 # five times the data (metaworld_explore50), then with the heads detached, then also with two
 # context frames and two-step windows
-_LOCAL50 = {**_LOCAL, "data": "{data_dir}/metaworld_explore50"}
-_DETACHED50 = {**_LOCAL50, "detach_heads": True}
-_LAG = {**_DETACHED50, "context_frames": 2, "horizon": 2}
+_LOCAL50 = {**_LOCAL, "data.name": "{data_dir}/metaworld_explore50"}
+_DETACHED50 = {**_LOCAL50, "model.transformer.detach_heads": True}
+_LAG = {**_DETACHED50, "model.context_frames": 2, "horizon": 2}
 # the two runs of metaworld_local50_ctx2k2, which its term-by-term studies hold beside a variant
-_CTX2K2 = {"baseline": {"loss": "baseline", **_LAG}, "coco": {**_LAG}}
+_CTX2K2 = {"baseline": {"loss.kind": "baseline", **_LAG}, "coco": {**_LAG}}
 # study -> (control label, {label: options}); "steps": "ratio" marks the equal-compute control
 STUDIES = {
     "equal_compute": ("baseline", {
-        "baseline": {"loss": "baseline", "steps": "ratio"},
+        "baseline": {"loss.kind": "baseline", "steps": "ratio"},
         "coco": {},
     }),
     "cycle": ("coco, no cycle", {
-        "coco, no cycle": {"lambda_cyc": 0.0},
-        "coco, paper's cycle": {"lambda_cyc": 1.0, "cycle_gate": 0.0},
-        "coco, gated cycle": {"lambda_cyc": 1.0, "cycle_gate": 1.0},
-        "coco, cycle from the true frame": {"lambda_cyc": 1.0, "cycle_context": "true", "cycle_gate": 0.0},
+        "coco, no cycle": {"loss.lambda_cyc": 0.0},
+        "coco, paper's cycle": {"loss.lambda_cyc": 1.0},
+        "coco, cycle from the true frame": {"loss.lambda_cyc": 1.0, "loss.cycle_context": "true"},
     }),
     # issue 10: the quality of frame decoding against token decoding at the same steps (plain loss)
-    "decoding": ("token decoding", {
-        "token decoding": {"loss": "baseline", "decoding": "token"},
-        "frame decoding": {"loss": "baseline"},
-        "frame decoding, no grid convolution": {"loss": "baseline", "grid_conv": False},
+    "model.transformer.decoding": ("token decoding", {
+        "token decoding": {"loss.kind": "baseline", "model.transformer.decoding": "token"},
+        "frame decoding": {"loss.kind": "baseline"},
+        "frame decoding, no grid convolution": {"loss.kind": "baseline", "model.transformer.grid_conv": False},
     }),
     # issue 12: equal compute on a Mini-SSMB whose policy acts at random half the time
     # (python -m coco_rl.data.mini_ssmb --root <data-dir>/mini_ssmb_eps05 --epsilon 0.5 --n-train 6000 --n-test 1000): ~4.7x
     # the blocked forward moves of the default data, which its models cannot plan around
     "equal_compute_eps05": ("baseline", {
-        "baseline": {"loss": "baseline", "steps": "ratio", "data": "{data_dir}/mini_ssmb_eps05"},
-        "coco": {"data": "{data_dir}/mini_ssmb_eps05"},
+        "baseline": {"loss.kind": "baseline", "steps": "ratio", "data.name": "{data_dir}/mini_ssmb_eps05"},
+        "coco": {"data.name": "{data_dir}/mini_ssmb_eps05"},
     }),
     # issue 11, target 4: continuous control on the library's MetaWorld collection
     # (python -m coco_rl.data.metaworld --root <data-dir>/metaworld), delta-form evaluation
     "metaworld": ("baseline", {
-        "baseline": {"loss": "baseline", **_METAWORLD},
+        "baseline": {"loss.kind": "baseline", **_METAWORLD},
         "coco": {**_METAWORLD},
         # the inverse actions supervised with real transitions: does the cycle make actions matter here?
-        "coco, cycle from the true frame": {"lambda_cyc": 1.0, "cycle_context": "true", **_METAWORLD},
+        "coco, cycle from the true frame": {"loss.lambda_cyc": 1.0, "loss.cycle_context": "true", **_METAWORLD},
     }),
     # the same on a 16 x 16 token grid (4x4-pixel patches): a tokenizer that draws the arm
     "metaworld_grid16": ("baseline", {
-        "baseline": {"loss": "baseline", "tokenizer_grid": 16, **_METAWORLD},
-        "coco": {"tokenizer_grid": 16, **_METAWORLD},
+        "baseline": {"loss.kind": "baseline", "model.tokenizer.grid": 16, **_METAWORLD},
+        "coco": {"model.tokenizer.grid": 16, **_METAWORLD},
     }),
     # behaviour data that decouples the action from the state: half the steps uniform random,
     # action repeat 4 so that a step moves the arm past the tokenizer's error
     # (python -m coco_rl.data.metaworld --root <data-dir>/metaworld_explore --action-repeat 4 --explore 0.5)
     "metaworld_explore": ("baseline", {
-        "baseline": {"loss": "baseline", **_EXPLORE},
+        "baseline": {"loss.kind": "baseline", **_EXPLORE},
         "coco": {**_EXPLORE},
     }),
     # the same with the copy logit: the slots start out copying their tokens, so the steps go to
     # what the action moves (same --out as metaworld_explore: the same tokenizer)
     "metaworld_explore_copy": ("baseline", {
-        "baseline": {"loss": "baseline", "copy_logit": 6.0, **_EXPLORE},
-        "coco": {"copy_logit": 6.0, **_EXPLORE},
+        "baseline": {"loss.kind": "baseline", "model.transformer.copy_logit": 6.0, **_EXPLORE},
+        "coco": {"model.transformer.copy_logit": 6.0, **_EXPLORE},
     }),
     # the same data on a per-patch tokenizer encoder (per-position norm, 1x1 residual
     # convolutions): a token changes only where its own patch does (GroupNorm's frame-wide
     # statistics and 3x3 reach flip a third of the tokens of unchanged patches), plus the copy
     # logit; its own tokenizer, so its own --out
     "metaworld_local": ("baseline", {
-        "baseline": {"loss": "baseline", **_LOCAL},
+        "baseline": {"loss.kind": "baseline", **_LOCAL},
         "coco": {**_LOCAL},
     }),
     # the same with two context frames: MetaWorld's hand follows its mocap target with a lag of
     # about one agent step (at action repeat 4 a pulse moves it 9, 18, 7 mm in the three steps
     # after), so one frame hides the motion already under way; two frames show it
     "metaworld_local_ctx2": ("baseline", {
-        "baseline": {"loss": "baseline", "context_frames": 2, **_LOCAL},
-        "coco": {"context_frames": 2, **_LOCAL},
+        "baseline": {"loss.kind": "baseline", "model.context_frames": 2, **_LOCAL},
+        "coco": {"model.context_frames": 2, **_LOCAL},
     }),
     # the same on five times the data (python -m coco_rl.data.metaworld --root
     # <data-dir>/metaworld_explore50 --action-repeat 4 --explore 0.5 --episodes 50: the same
     # test episodes, 30,000 training transitions instead of 6,000)
     "metaworld_local50": ("baseline", {
-        "baseline": {"loss": "baseline", **_LOCAL50},
+        "baseline": {"loss.kind": "baseline", **_LOCAL50},
         "coco": {**_LOCAL50},
-    }),
-    # the same with a head that predicts each FSQ digit (same --out: the same tokenizer)
-    "metaworld_local_factored": ("baseline", {
-        "baseline": {"loss": "baseline", "factored_head": True, **_LOCAL},
-        "coco": {"factored_head": True, **_LOCAL},
     }),
     # the reward head's MSE on MetaWorld's raw rewards (up to 40 a step at action repeat 4) has a
     # gradient ~60x the cross-entropy's at the start, and the step clips the total norm to 1:
     # without it, and with the decoded-pixel loss and its rounded-mean readout (same --out: the
     # same tokenizer)
     "metaworld_local_pix": ("baseline", {
-        "baseline": {"loss": "baseline", **_LOCAL},
-        "baseline, no reward loss": {"loss": "baseline", "lambda_reward": 0.0, **_LOCAL},
-        "baseline, no reward loss, decoded pixels": {"loss": "baseline", "lambda_reward": 0.0, "lambda_pix": 100.0,
-                                                     "readout": "mean", **_LOCAL},
-        "baseline, detached heads": {"loss": "baseline", "detach_heads": True, **_LOCAL},
+        "baseline": {"loss.kind": "baseline", **_LOCAL},
+        "baseline, no reward loss": {"loss.kind": "baseline", "loss.lambda_reward": 0.0, **_LOCAL},
+        "baseline, no reward loss, decoded pixels": {"loss.kind": "baseline", "loss.lambda_reward": 0.0, "loss.lambda_pix": 100.0,
+                                                     "model.transformer.readout": "mean", **_LOCAL},
+        "baseline, detached heads": {"loss.kind": "baseline", "model.transformer.detach_heads": True, **_LOCAL},
     }),
     # baseline against CoCo with the heads detached, on five times the data (the models of
     # metaworld_local_pix overfit 6,000 transitions); same --out: the same tokenizer
     "metaworld_local50_detached": ("baseline", {
-        "baseline": {"loss": "baseline", **_DETACHED50},
+        "baseline": {"loss.kind": "baseline", **_DETACHED50},
         "coco": {**_DETACHED50},
     }),
     # the hand lags its target by about a step: two context frames show the motion under way,
     # and two-step windows (horizon=2) teach what a_t does at t+2, where most of its effect is
     "metaworld_local50_lag": ("baseline", {
-        "baseline": {"loss": "baseline", **_DETACHED50},
-        "baseline, 2 context frames, K=2": {"loss": "baseline", **_LAG},
-    }),
-    # the digit head again, now that the reward no longer takes the gradient (metaworld_local_factored
-    # ran with the reward head on the trunk): a code one FSQ level off the target costs one
-    # digit's error instead of a whole wrong class
-    "metaworld_local50_factored": ("baseline", {
-        "baseline": {"loss": "baseline", **_DETACHED50},
-        "baseline, digit head": {"loss": "baseline", "factored_head": True, **_DETACHED50},
+        "baseline": {"loss.kind": "baseline", **_DETACHED50},
+        "baseline, 2 context frames, K=2": {"loss.kind": "baseline", **_LAG},
     }),
     # baseline against CoCo in metaworld_local50_lag's winning form (two context frames,
     # two-step windows, the heads detached)
     "metaworld_local50_ctx2k2": ("baseline", _CTX2K2),
     # the same CoCo without its zero term: the lagging hand goes on moving after a zero action
     # (the simulator's own DE is 0.71), so "the zero action leaves s_t" is not true here
-    "metaworld_local50_ctx2k2_nozero": ("baseline", {**_CTX2K2, "coco, no zero term": {**_LAG, "lambda_zero": 0.0}}),
+    "metaworld_local50_ctx2k2_nozero": ("baseline", {**_CTX2K2, "coco, no zero term": {**_LAG, "loss.lambda_zero": 0.0}}),
     # and without its mirror term: the mirrored corner view (dx and dy swapped) is not a scene
     # the simulator renders, and CoCo without the zero term (the mirror term alone) scored below
     # the baseline
-    "metaworld_local50_ctx2k2_nomirror": ("baseline", {**_CTX2K2, "coco, no mirror term": {**_LAG, "lambda_mir": 0.0}}),
+    "metaworld_local50_ctx2k2_nomirror": ("baseline", {**_CTX2K2, "coco, no mirror term": {**_LAG, "loss.lambda_mir": 0.0}}),
     # the baseline against the CoCo that the term-by-term study left for MetaWorld (zero term
     # only, the MBPO recipe's default): its runs are linked from the nomirror study when present
     "metaworld_local50_ctx2k2_zero": ("baseline", {"baseline": _CTX2K2["baseline"],
-                                                   "coco, no mirror term": {**_LAG, "lambda_mir": 0.0}}),
+                                                   "coco, no mirror term": {**_LAG, "loss.lambda_mir": 0.0}}),
     # the same with the tokenizer's decoder refined on its frozen codes after the tokenizer phase
     # (coco_rl.training.decoder): the same codes, sharper frames, so a higher delta-form ceiling
     "metaworld_local50_ctx2k2_zero_dec": ("baseline", {
-        "baseline": {**_CTX2K2["baseline"], "decoder_steps": 2000},
-        "coco, no mirror term": {**_LAG, "lambda_mir": 0.0, "decoder_steps": 2000}}),
+        "baseline": {**_CTX2K2["baseline"], "tokenizer.decoder_steps": 2000},
+        "coco, no mirror term": {**_LAG, "loss.lambda_mir": 0.0, "tokenizer.decoder_steps": 2000}}),
 }
-LOCATION_KEYS = ("out", "data_dir", "tokenizer", "progress", "resume", "save_every")
+LOCATION_KEYS = ("out", "data.dir", "tokenizer.init", "progress", "resume", "save_every")
 SAVE_EVERY = 250
 """Training steps between a run's saved train states: an interrupted study loses at most these."""
 
 
 def run_options(args, options: dict) -> dict:
-    """The full ``TrainConfig`` fields of one run (``steps="ratio"`` resolved)."""
+    """The full ``TrainConfig`` options of one run, dotted (``steps="ratio"`` resolved)."""
     opts = dict(options)
     if opts.get("steps") == "ratio":
         if args.ratio is None:
@@ -231,22 +218,25 @@ def run_options(args, options: dict) -> dict:
         opts["steps"] = round(args.ratio * (args.steps or TrainConfig.cpu().steps))
     elif args.steps:
         opts.setdefault("steps", args.steps)
-    if isinstance(opts.get("data"), str):
-        opts["data"] = opts["data"].format(data_dir=args.data_dir)
-    opts.update(eval_every=0, final_eval_states=args.final_eval_states, progress=False, resume=True, save_every=SAVE_EVERY)
-    return dataclasses.asdict(dataclasses.replace(TrainConfig.cpu(), **opts))
+    if isinstance(opts.get("data.name"), str):
+        opts["data.name"] = opts["data.name"].format(data_dir=args.data_dir)
+    opts.update({"eval.every": 0, "eval.final_states": args.final_eval_states, "progress": False, "resume": True,
+                 "save_every": SAVE_EVERY})
+    return flatten(set_options(TrainConfig.cpu(), opts))
 
 
 def differing(a: dict, b: dict) -> dict:
-    return differing_options(_located(a), _located(b), ignore=LOCATION_KEYS, defaults=dataclasses.asdict(TrainConfig()))
+    """The options on which two runs' configs (dotted, or as recorded) disagree."""
+    return differing_options(_located(recorded_options(a)), _located(recorded_options(b)), ignore=LOCATION_KEYS,
+                             defaults=flatten(TrainConfig()))
 
 
 def _located(options: dict) -> dict:
     """``options`` with a dataset path read as its folder name: a study's ``data`` is
     ``{data_dir}/<name>``, and ``--data-dir`` is a location (one run may be recorded from
     ``data``, another from ``/abs/data``), not an option."""
-    data = options.get("data")
-    return {**options, "data": Path(data).name} if isinstance(data, str) and "/" in data else options
+    data = options.get("data.name")
+    return {**options, "data.name": Path(data).name} if isinstance(data, str) and "/" in data else options
 
 
 def same_run_elsewhere(args, seed: int, want: dict) -> Path | None:
@@ -336,10 +326,11 @@ def train(args, label: str, seed: int, options: dict, tokenizer: Path | None) ->
         out.symlink_to(os.path.relpath(twin, out.parent), target_is_directory=True)
         print(f"reuse {label!r} seed {seed}: {twin}", flush=True)
         return json.loads(metrics.read_text())
-    pairs = [f"{k}={v}" for k, v in want.items() if k not in ("out", "tokenizer", "init") and v != ""]
-    pairs += [f"out={out}", f"data_dir={args.data_dir}"]
+    pairs = [f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}" for k, v in want.items()
+             if k not in ("out", "tokenizer.init", "init", "data.dir", *DERIVED) and v != ""]
+    pairs += [f"out={out}", f"data.dir={args.data_dir}"]
     if tokenizer is not None:
-        pairs.append(f"tokenizer={tokenizer}")
+        pairs.append(f"tokenizer.init={tokenizer}")
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
     cmd = [sys.executable, str(ROOT / "recipes" / "train_worldmodel.py"), *pairs]
     print(f"start {label!r} seed {seed}" + (f" from its saved step {unfinished}" if unfinished else ""), flush=True)
@@ -358,10 +349,10 @@ def train_shared_tokenizer(args, seed: int, options: dict, tokenizer: Path) -> N
     first run's options and seed; then all runs start from it at once."""
     job = Path(args.out) / ".tokenizer_job"
     shutil.rmtree(job, ignore_errors=True)
-    cfg = dataclasses.replace(TrainConfig(**options), seed=seed, out=str(job), data_dir=args.data_dir, progress=True)
+    cfg = set_options(TrainConfig(), {**options, "seed": seed, "out": str(job), "data.dir": args.data_dir, "progress": True})
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, args.threads * args.jobs))
-    print(f"tokenizer: {cfg.tokenizer_steps} steps on {cfg.data}", flush=True)
+    print(f"tokenizer: {cfg.tokenizer.steps} steps on {cfg.data.name}", flush=True)
     try:
         trained = train_tokenizer_only(cfg)
     finally:
@@ -377,9 +368,7 @@ def check_shared_tokenizer(tokenizer: Path, options: dict) -> None:
     have = {**dataclasses.asdict(TokenizerConfig()),
             **json.loads((tokenizer / "config.json").read_text())["model"]["tokenizer"]}
     have["levels"] = list(have["levels"])
-    want = dataclasses.asdict(WorldModelConfig.preset(options["size"], tokenizer_grid=options.get("tokenizer_grid", 0),
-                                                      tokenizer_norm=options.get("tokenizer_norm", "group"),
-                                                      tokenizer_kernel=options.get("tokenizer_kernel", 3)).tokenizer)
+    want = {k[len("model.tokenizer."):]: v for k, v in recorded_options(options).items() if k.startswith("model.tokenizer.")}
     want["levels"] = list(want["levels"])
     if have != want:
         raise SystemExit(f"{tokenizer} is a tokenizer {have}, the runs of this study need {want}: "

@@ -22,9 +22,9 @@ def args(**kw):
 
 def test_equal_compute_control_gets_ratio_times_the_steps():
     a = args(steps=1000, ratio=1.37)
-    assert study.run_options(a, {"loss": "baseline", "steps": "ratio"})["steps"] == 1370
+    assert study.run_options(a, {"loss.kind": "baseline", "steps": "ratio"})["steps"] == 1370
     assert study.run_options(a, {})["steps"] == 1000
-    assert study.run_options(args(), {})["loss"] == "coco"  # the main job's defaults underneath
+    assert study.run_options(args(), {})["loss.kind"] == "coco"  # the main job's defaults underneath
     with pytest.raises(SystemExit, match="--ratio"):
         study.run_options(args(ratio=None), {"steps": "ratio"})
 
@@ -54,14 +54,14 @@ def test_a_finished_run_with_other_options_is_refused(tmp_path):
     done.mkdir(parents=True)
     (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**opts, "seed": 0}}, "final": {}}))
     assert study.train(a, "coco", 0, opts, None)["meta"]["config"]["seed"] == 0  # equal options: reused
-    with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\)"):
-        study.train(a, "coco", 0, {**opts, "lr": 0.5}, None)
-    # recorded before tokenizer_grid existed: it ran as the default (0) does, not as 16
-    older = {k: v for k, v in opts.items() if k != "tokenizer_grid"}
+    with pytest.raises(SystemExit, match=r"other options: optim.lr=0\.001 \(now 0\.5\)"):
+        study.train(a, "coco", 0, {**opts, "optim.lr": 0.5}, None)
+    # recorded before model.tokenizer.grid existed: it ran as the default (8) does, not as 16
+    older = {k: v for k, v in opts.items() if k != "model.tokenizer.grid"}
     (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**older, "seed": 0}}, "final": {}}))
     assert study.train(a, "coco", 0, opts, None)["meta"]["config"]["seed"] == 0
-    with pytest.raises(SystemExit, match=r"tokenizer_grid=0 \(now 16\)"):
-        study.train(a, "coco", 0, {**opts, "tokenizer_grid": 16}, None)
+    with pytest.raises(SystemExit, match=r"model.tokenizer.grid=8 \(now 16\)"):
+        study.train(a, "coco", 0, {**opts, "model.tokenizer.grid": 16}, None)
 
 
 def test_a_run_recorded_from_another_data_dir_is_the_same_run(tmp_path):
@@ -70,25 +70,25 @@ def test_a_run_recorded_from_another_data_dir_is_the_same_run(tmp_path):
     a = args(out=str(tmp_path), study="metaworld_local50_ctx2k2_zero_dec", steps=7000)
     control, runs = study.STUDIES[a.study]
     opts = study.run_options(a, runs[control])
-    assert opts["data"] == "data/metaworld_explore50"
+    assert opts["data.name"] == "data/metaworld_explore50"
     done = tmp_path / a.study / "seed1" / "baseline"
     done.mkdir(parents=True)
-    elsewhere = {**opts, "seed": 1, "data": "/work/main/data/metaworld_explore50", "data_dir": "/work/main/data"}
+    elsewhere = {**opts, "seed": 1, "data.name": "/work/main/data/metaworld_explore50", "data.dir": "/work/main/data"}
     (done / "metrics.json").write_text(json.dumps({"meta": {"config": elsewhere}, "final": {"x": 4}}))
     assert study.train(a, "baseline", 1, opts, None)["final"] == {"x": 4}
-    (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**elsewhere, "data": "/d/metaworld_r2n01"}}}))
-    with pytest.raises(SystemExit, match="data='metaworld_r2n01' \\(now 'metaworld_explore50'\\)"):
+    (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**elsewhere, "data.name": "/d/metaworld_r2n01"}}}))
+    with pytest.raises(SystemExit, match="data.name='metaworld_r2n01' \\(now 'metaworld_explore50'\\)"):
         study.train(a, "baseline", 1, opts, None)
 
 
 def test_a_run_of_another_study_under_the_same_out_is_linked_in(tmp_path):
     a = args(out=str(tmp_path), study="metaworld_local50_ctx2k2_nozero")
-    opts = study.run_options(a, {"lr": 0.002})
+    opts = study.run_options(a, {"optim.lr": 0.002})
     twin = tmp_path / "metaworld_local50_ctx2k2" / "seed1" / "coco"
     twin.mkdir(parents=True)
     (twin / "metrics.json").write_text(json.dumps({"meta": {"config": {**opts, "seed": 1}}, "final": {"x": 3}}))
     # other options, or another seed: nothing to reuse, so the recipe would run (it cannot here)
-    assert study.same_run_elsewhere(a, 1, {**opts, "seed": 1, "lr": 0.003}) is None
+    assert study.same_run_elsewhere(a, 1, {**opts, "seed": 1, "optim.lr": 0.003}) is None
     assert study.same_run_elsewhere(a, 0, {**opts, "seed": 0}) is None
     done = study.train(a, "coco", 1, opts, None)
     assert done["final"] == {"x": 3}
@@ -110,8 +110,8 @@ def test_results_record_is_a_finished_run_and_gets_each_finished_run(tmp_path, m
     record.parent.mkdir(parents=True)
     record.write_text(json.dumps({"meta": {"config": {**opts, "seed": 2}}, "final": {"x": 1}}))
     assert study.train(a, "coco", 2, opts, None)["final"] == {"x": 1}
-    with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\)"):
-        study.train(a, "coco", 2, {**opts, "lr": 0.5}, None)
+    with pytest.raises(SystemExit, match=r"other options: optim.lr=0\.001 \(now 0\.5\)"):
+        study.train(a, "coco", 2, {**opts, "optim.lr": 0.5}, None)
     done = tmp_path / "out" / "equal_compute" / "seed0" / "coco"
     done.mkdir(parents=True)
     (done / "metrics.json").write_text(json.dumps({"meta": {"config": {**opts, "seed": 0}}, "final": {"x": 5}}))
@@ -141,8 +141,8 @@ def test_an_unfinished_run_resumes_from_its_saved_state_and_only_with_its_option
     assert study.train(a, "coco", 0, opts, None)["final"] == {"x": 2}
     assert "resume=True" in started[0] and f"save_every={study.SAVE_EVERY}" in started[0]
     (cut / "metrics.json").unlink()
-    with pytest.raises(SystemExit, match=r"unfinished run 'coco' seed 0 was started with other options: lr=0\.001 \(now 0\.5\)"):
-        study.train(a, "coco", 0, {**opts, "lr": 0.5}, None)
+    with pytest.raises(SystemExit, match=r"unfinished run 'coco' seed 0 was started with other options: optim.lr=0\.001 \(now 0\.5\)"):
+        study.train(a, "coco", 0, {**opts, "optim.lr": 0.5}, None)
     assert len(started) == 1
 
 
@@ -196,12 +196,12 @@ def test_every_run_differs_from_its_control_after_the_defaults(name):
             assert study.differing(study.run_options(a, opts), base), label
     if name == "cycle":
         for label, opts in runs.items():
-            assert (study.run_options(a, opts)["lambda_cyc"] > 0) == (label != control), label
+            assert (study.run_options(a, opts)["loss.lambda_cyc"] > 0) == (label != control), label
 
 
 def test_metaworld_study_reads_the_data_dir_and_reports_the_delta_metrics_only():
     opts = study.run_options(args(study="metaworld", data_dir="/d"), study.STUDIES["metaworld"][1]["coco"])
-    assert opts["data"] == "/d/metaworld" and opts["eval_horizon"] == 4
+    assert opts["data.name"] == "/d/metaworld" and opts["eval.horizon"] == 4
     rows = [{k: v for k, v in fake_row(label, s, arc, 1.0).items() if not k.startswith(("ARC_left", "ARC_right", "ARC_f"))}
             for label, arc in (("baseline", 0.2), ("coco", 0.5)) for s in range(2)]
     text = study.report("metaworld", rows)
@@ -211,11 +211,12 @@ def test_metaworld_study_reads_the_data_dir_and_reports_the_delta_metrics_only()
 def test_the_shared_tokenizer_is_trained_alone_and_reused_by_a_run(tmp_path, ssmb_root):
     import torch
 
+    from coco_rl.cli import flatten, set_options
     from coco_rl.models import load_checkpoint
     from coco_rl.training import TrainConfig
 
     a = args(out=str(tmp_path / "study"), data_dir=str(tmp_path))
-    opts = dataclasses.asdict(dataclasses.replace(TrainConfig.debug(), data=str(ssmb_root), tokenizer_steps=3))
+    opts = flatten(set_options(TrainConfig.debug(), {"data.name": str(ssmb_root), "tokenizer.steps": 3}))
     target = tmp_path / "study" / "tokenizer"
     target.parent.mkdir()
     threads = torch.get_num_threads()
@@ -228,11 +229,11 @@ def test_the_shared_tokenizer_is_trained_alone_and_reused_by_a_run(tmp_path, ssm
     # a run given that tokenizer loads it instead of training one; another seed trains another
     from coco_rl.training.trainer import train_tokenizer_only
 
-    again = dataclasses.replace(TrainConfig(**opts), out=str(tmp_path / "run"), tokenizer=str(target))
+    again = set_options(TrainConfig(), {**opts, "out": str(tmp_path / "run"), "tokenizer.init": str(target)})
     assert train_tokenizer_only(again) == target and not (tmp_path / "run" / "tokenizer").exists()
-    fresh = load_checkpoint(train_tokenizer_only(dataclasses.replace(again, tokenizer="", out=str(tmp_path / "b"))))
+    fresh = load_checkpoint(train_tokenizer_only(set_options(again, {"tokenizer.init": "", "out": str(tmp_path / "b")})))
     assert any(not torch.equal(v, fresh.tokenizer.state_dict()[k]) for k, v in tok.tokenizer.state_dict().items())
-    reused = load_checkpoint(train_tokenizer_only(dataclasses.replace(again, tokenizer="", out=str(tmp_path / "b"))))
+    reused = load_checkpoint(train_tokenizer_only(set_options(again, {"tokenizer.init": "", "out": str(tmp_path / "b")})))
     for k, v in fresh.tokenizer.state_dict().items():  # the second call reused <out>/tokenizer
         assert torch.equal(v, reused.tokenizer.state_dict()[k]), k
 

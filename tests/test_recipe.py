@@ -17,7 +17,7 @@ RECIPE = ROOT / "recipes" / "train_worldmodel.py"
 
 
 def debug_args(tmp_path, *extra):
-    return ["preset=debug", f"out={tmp_path / 'out'}", f"data_dir={tmp_path / 'data'}", "progress=false", *extra]
+    return ["preset=debug", f"out={tmp_path / 'out'}", f"data.dir={tmp_path / 'data'}", "progress=false", *extra]
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_smoke_writes_everything(smoke):
 def test_resume_continues_from_saved_state(smoke, tmp_path):
     tmp, _ = smoke
     # reuse the generated dataset; a short run, then a resumed longer one
-    base = ["preset=debug", f"out={tmp_path / 'out'}", f"data_dir={tmp / 'data'}", "progress=false", "loss=msc2"]
+    base = ["preset=debug", f"out={tmp_path / 'out'}", f"data.dir={tmp / 'data'}", "progress=false", "loss.kind=msc2"]
     first = run(parse_overrides(base + ["steps=6"]))
     assert first["meta"]["steps"] == 6
     model_state = tmp_path / "out" / "train_state"
@@ -74,7 +74,7 @@ def _state_tensors(path):
             **{f"opt.{k}": v for k, v in load_file(str(path / "optimizer.safetensors")).items()}}
 
 
-@pytest.mark.parametrize("saves", [["eval_every=4"], ["eval_every=0", "save_every=4"]], ids=["at_evals", "save_every"])
+@pytest.mark.parametrize("saves", [["eval.every=4"], ["eval.every=0", "save_every=4"]], ids=["at_evals", "save_every"])
 def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(smoke, tmp_path, monkeypatch, saves):
     """Killed right after writing the step-4 train state (saved at an evaluation, or by
     ``save_every`` in a run without evaluations), then resumed: the weights and every optimiser
@@ -84,9 +84,9 @@ def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(smoke, tmp_pat
 
     tmp, _ = smoke
     # cf_fraction < 1 and coco: the loss draws random sub-batches and counterfactual actions too
-    base = ["preset=debug", f"data_dir={tmp / 'data'}", "progress=false", "loss=coco", "cf_fraction=0.5",
-            f"tokenizer={tmp / 'out' / 'tokenizer'}", "steps=8", *saves, "eval_states=8",
-            "final_eval_states=8", "grid_states=1"]
+    base = ["preset=debug", f"data.dir={tmp / 'data'}", "progress=false", "loss.kind=coco", "loss.cf_fraction=0.5",
+            f"tokenizer.init={tmp / 'out' / 'tokenizer'}", "steps=8", *saves, "eval.states=8",
+            "eval.final_states=8", "eval.grid_states=1"]
     run(parse_overrides(base + [f"out={tmp_path / 'whole'}"]))
 
     real_save = trainer._save_state
@@ -151,14 +151,14 @@ def test_bad_options():
         parse_overrides(["colour=red"])
     with pytest.raises(ValueError, match="expected int"):
         parse_overrides(["steps=many"])
-    with pytest.raises(ValueError, match="loss="):
-        parse_overrides(["loss=dreamer"])
+    with pytest.raises(ValueError, match="loss.kind="):
+        parse_overrides(["loss.kind=dreamer"])
     with pytest.raises(ValueError, match="unknown preset"):
         parse_overrides(["preset=huge"])
     with pytest.raises(ValueError, match="key=value"):
         parse_overrides(["steps"])
     with pytest.raises(ValueError, match="decoder_steps"):
-        parse_overrides(["decoder_steps=-1"])
+        parse_overrides(["tokenizer.decoder_steps=-1"])
     with pytest.raises(ValueError, match="save_every=-5"):
         parse_overrides(["save_every=-5"])
 
@@ -174,7 +174,7 @@ def test_torchrun_two_cpu_processes(smoke, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
            "--master_port", str(_free_port()), str(RECIPE), "preset=debug", f"out={tmp_path / 'ddp'}",
-           f"data_dir={tmp / 'data'}", "progress=false", "steps=4", "tokenizer_steps=3", "eval_every=0"]
+           f"data.dir={tmp / 'data'}", "progress=false", "steps=4", "tokenizer.steps=3", "eval.every=0"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
@@ -185,7 +185,7 @@ def test_init_warm_starts_from_a_checkpoint(smoke, tmp_path):
     tmp, _ = smoke
     from coco_rl.models import load_checkpoint
 
-    base = ["preset=debug", f"data_dir={tmp / 'data'}", "progress=false", "eval_every=0"]
+    base = ["preset=debug", f"data.dir={tmp / 'data'}", "progress=false", "eval.every=0"]
     pre = load_checkpoint(tmp / "out" / "checkpoint")
     # zero steps of fine-tuning: the model is exactly the checkpoint it started from
     res = run(parse_overrides(base + [f"out={tmp_path / 'ft0'}", f"init={tmp / 'out' / 'checkpoint'}", "steps=0"]))
@@ -195,11 +195,11 @@ def test_init_warm_starts_from_a_checkpoint(smoke, tmp_path):
     assert res["meta"]["init"] == str(tmp / "out" / "checkpoint")
     # a few steps with the counterfactual ramp and a sub-batch change the weights
     res = run(parse_overrides(base + [f"out={tmp_path / 'ft'}", f"init={tmp / 'out' / 'checkpoint'}", "steps=3",
-                                      "cf_warmup=2", "cf_fraction=0.5"]))
+                                      "loss.cf_warmup=2", "loss.cf_fraction=0.5"]))
     moved = load_checkpoint(res["checkpoint"]).transformer.lm_head.weight
     assert not torch.equal(moved, pre.transformer.lm_head.weight)
     with pytest.raises(ValueError, match="differs"):
-        run(parse_overrides(base + [f"out={tmp_path / 'bad'}", f"init={tmp / 'out' / 'checkpoint'}", "context_frames=2"]))
+        run(parse_overrides(base + [f"out={tmp_path / 'bad'}", f"init={tmp / 'out' / 'checkpoint'}", "model.context_frames=2"]))
 
 
 def _square_trajectories(n_episodes, steps, seed):
@@ -227,8 +227,8 @@ def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
                                                      "test": _square_trajectories(2, 10, 1)}, source="metaworld",
                              algebra="metaworld")
-    res = run(parse_overrides(["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false",
-                               "loss=coco", "eval_horizon=3", "steps=4", "eval_every=2", "decoder_steps=3"]))
+    res = run(parse_overrides(["preset=debug", f"data.name={root}", f"out={tmp_path / 'out'}", "progress=false",
+                               "loss.kind=coco", "eval.horizon=3", "steps=4", "eval.every=2", "tokenizer.decoder_steps=3"]))
     assert res["meta"]["decoder_steps"] == 3 and res["meta"]["decoder_seconds"] > 0  # the refinement ran
     final = res["final"]
     for key in ("ARC_ref", "ARC_inv", "DE", "DE_mse", "PSNR", "SSIM"):
@@ -255,7 +255,7 @@ def test_the_model_algebra_comes_from_the_dataset_metadata(tmp_path):
     meta = json.loads(meta_path.read_text())
     del meta["algebra"]
     meta_path.write_text(json.dumps(meta))
-    cfg = ["preset=debug", f"data={root}", f"out={tmp_path / 'o'}", "progress=false", "steps=0", "eval_every=0"]
+    cfg = ["preset=debug", f"data.name={root}", f"out={tmp_path / 'o'}", "progress=false", "steps=0", "eval.every=0"]
     with pytest.raises(DatasetError, match=r"no 'algebra' field .*add \"algebra\": NAME .*or pass algebra=NAME"):
         run(parse_overrides(cfg))
     # recorded as null (no preset fits): the same advice
@@ -264,9 +264,9 @@ def test_the_model_algebra_comes_from_the_dataset_metadata(tmp_path):
     with pytest.raises(DatasetError, match="records no action algebra"):
         run(parse_overrides(cfg))
     # an unknown name is refused when written, and a preset of the wrong size too
-    with pytest.raises(ValueError, match="algebra='dreamer'"):
+    with pytest.raises(ValueError, match="data.algebra='dreamer'"):
         write_trajectories(tmp_path / "bad", {"train": _square_trajectories(1, 4, 3)}, source="x", algebra="dreamer")
-    with pytest.raises(ValueError, match="algebra='robonet' takes 5-D actions, the trajectories have 4-D"):
+    with pytest.raises(ValueError, match="data.algebra='robonet' takes 5-D actions, the trajectories have 4-D"):
         write_trajectories(tmp_path / "bad", {"train": _square_trajectories(1, 4, 3)}, source="x", algebra="robonet")
 
 
@@ -324,18 +324,19 @@ def test_tokenizer_frames_hold_the_agent_on_the_goal_tile(ssmb_train):
 def test_recipe_options_of_the_metaworld_fix(tmp_path):
     from coco_rl.data.trajectories import write_trajectories
     from coco_rl.models.checkpoint import load_checkpoint
-    from coco_rl.training.trainer import describe_objective, loss_options
+    from coco_rl.training.trainer import describe_objective
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
                                                      "test": _square_trajectories(2, 10, 1)}, source="metaworld",
                              algebra="metaworld")
-    opts = ["preset=debug", f"data={root}", f"out={tmp_path / 'out'}", "progress=false", "loss=baseline",
-            "eval_horizon=3", "steps=3", "eval_every=3", "detach_heads=true", "reward_head=slots", "readout=mean",
-            "lambda_pix=100", "lambda_reward=0.5"]
+    opts = ["preset=debug", f"data.name={root}", f"out={tmp_path / 'out'}", "progress=false", "loss.kind=baseline",
+            "eval.horizon=3", "steps=3", "eval.every=3", "model.transformer.detach_heads=true", "model.transformer.reward_head=slots", "model.transformer.readout=mean",
+            "loss.lambda_pix=100", "loss.lambda_reward=0.5"]
     cfg = parse_overrides(opts)
-    assert loss_options(cfg) == {"lambda_pix": 100.0, "lambda_reward": 0.5}
-    assert "decoded pixels x100 + reward x0.5" in describe_objective(cfg)
-    assert loss_options(parse_overrides(["preset=debug", "loss=baseline"])) == {}
+    assert (cfg.loss.lambda_pix, cfg.loss.lambda_reward) == (100.0, 0.5)
+    assert "objective: baseline (reference cross-entropy + decoded pixels x100 + reward x0.5)" in describe_objective(cfg)
+    assert "objective: baseline (reference cross-entropy only)" in describe_objective(
+        parse_overrides(["preset=debug", "loss.kind=baseline"]))
     res = run(cfg)
     tf = load_checkpoint(res["checkpoint"]).config.transformer
     assert (tf.detach_heads, tf.reward_head, tf.readout) == (True, "slots", "mean")
@@ -344,28 +345,6 @@ def test_recipe_options_of_the_metaworld_fix(tmp_path):
 
 
 # ---------------------------------------------------------------- preset=metaworld
-_LOCATION = ("out", "tokenizer", "progress", "data", "preset")
-
-
-def test_metaworld_preset_is_the_recorded_recipe():
-    """``preset=metaworld`` trains what issue 11's three-seed study recorded (its runs' own
-    configs, written by the recipe into the committed record): the baseline as it is, CoCo with
-    ``loss=coco``. Only places, the preset's name and the greedy readout differ."""
-    from coco_rl.training.trainer import _dataset_root
-
-    record = ROOT / "benchmarks" / "results" / "paired" / "metaworld_local50_ctx2k2_zero_dec" / "seed0"
-    for run_name, extra in (("baseline", []), ("coco__no_mirror_term", ["loss=coco"])):
-        recorded = json.loads((record / run_name / "metrics.json").read_text())["meta"]["config"]
-        cfg = parse_overrides(["preset=metaworld", *extra])
-        mine = dataclasses.asdict(cfg)
-        differ = {k for k in recorded if k not in _LOCATION and recorded[k] != mine[k]}
-        if run_name == "baseline":
-            differ.discard("lambda_mir")  # the plain loss reads no mirror weight
-        assert differ == {"readout"}, {k: (recorded[k], mine[k]) for k in differ}
-        assert (recorded["readout"], cfg.readout) == ("argmax", "mean")
-        assert _dataset_root(cfg) == Path(recorded["data"])  # data/metaworld_explore50
-
-
 def test_data_metaworld_is_collected_once_and_trains_with_the_preset(tmp_path, monkeypatch):
     from coco_rl.data import metaworld as metaworld_data
     from coco_rl.data.trajectories import write_trajectories
@@ -379,8 +358,8 @@ def test_data_metaworld_is_collected_once_and_trains_with_the_preset(tmp_path, m
                                   source="metaworld", algebra="metaworld")
 
     monkeypatch.setattr(metaworld_data, "collect_metaworld", fake_collect)
-    small = ["preset=metaworld", f"data_dir={tmp_path / 'data'}", "progress=false", "steps=3", "tokenizer_steps=3",
-             "decoder_steps=2", "batch=4", "tokenizer_batch=8", "eval_horizon=3", "grid_states=2"]
+    small = ["preset=metaworld", f"data.dir={tmp_path / 'data'}", "progress=false", "steps=3", "tokenizer.steps=3",
+             "tokenizer.decoder_steps=2", "optim.batch=4", "tokenizer.batch=8", "eval.horizon=3", "eval.grid_states=2"]
     res = run(parse_overrides([*small, f"out={tmp_path / 'a'}"]))
     # the collection of the docs' command: 50 + 2 episodes per task, action repeat 4, half the steps random
     assert calls == [(tmp_path / "data" / "metaworld_explore50",
@@ -389,7 +368,7 @@ def test_data_metaworld_is_collected_once_and_trains_with_the_preset(tmp_path, m
     trained = load_checkpoint(res["checkpoint"]).config
     assert (trained.context_frames, trained.transformer.readout, trained.transformer.copy_logit) == (2, "mean", 6.0)
     assert res["final"]["horizon"] == 3
-    run(parse_overrides([*small, f"out={tmp_path / 'b'}", "loss=coco"]))
+    run(parse_overrides([*small, f"out={tmp_path / 'b'}", "loss.kind=coco"]))
     assert len(calls) == 1  # present now: not collected again
 
 
@@ -405,9 +384,9 @@ def test_readout_is_decoding_only_the_weights_do_not_depend_on_it(tmp_path):
                              algebra="metaworld")
     states = {}
     for readout in ("argmax", "mean"):
-        res = run(parse_overrides(["preset=debug", f"data={root}", f"out={tmp_path / readout}", "progress=false",
-                                   "loss=coco", "lambda_mir=0", "context_frames=2", "horizon=2", "eval_horizon=3",
-                                   "steps=4", "eval_every=2", f"readout={readout}"]))
+        res = run(parse_overrides(["preset=debug", f"data.name={root}", f"out={tmp_path / readout}", "progress=false",
+                                   "loss.kind=coco", "loss.lambda_mir=0", "model.context_frames=2", "horizon=2", "eval.horizon=3",
+                                   "steps=4", "eval.every=2", f"model.transformer.readout={readout}"]))
         states[readout] = load_checkpoint(res["checkpoint"]).state_dict()
     assert states["argmax"].keys() == states["mean"].keys()
     for key, value in states["argmax"].items():

@@ -5,6 +5,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
+from coco_rl.cli import set_options
 from coco_rl.models import CheckpointError, CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 
 
@@ -97,7 +98,7 @@ def test_checkpoint_without_decoding_loads_token_decoded(tmp_path):
     """A config.json written before the decoding field existed describes the token layout
     (the only one then): it loads as such and predicts what the saved model predicted."""
     torch.manual_seed(0)
-    old = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2, decoding="token")).eval()
+    old = CoCoWorldModel(set_options(WorldModelConfig.preset("tiny", horizon=2), {"transformer.decoding": "token"})).eval()
     path = save_checkpoint(old, tmp_path / "old")
     cfg = json.loads((path / "config.json").read_text())
     del cfg["model"]["transformer"]["decoding"]
@@ -205,11 +206,11 @@ def test_imagine_any_horizon_slides_like_the_env(context_frames, horizon, cache)
 
 
 def test_a_finer_token_grid_gives_four_times_the_tokens():
-    """tokenizer_grid=16: 4x4-pixel patches, 256 tokens per frame, the transformer synced to them."""
-    model = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1, tokenizer_grid=16))
+    """tokenizer.grid=16: 4x4-pixel patches, 256 tokens per frame, the transformer synced to them."""
+    model = CoCoWorldModel(set_options(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1), {"tokenizer.grid": 16}))
     frames = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
     tokens = model.encode(frames)
     assert tokens.shape == (2, 256) and model.config.transformer.tokens_per_frame == 256
     assert model.decode(tokens).shape == (2, 3, 64, 64)
     with pytest.raises(ValueError, match="not a multiple of grid"):
-        WorldModelConfig.preset("tiny", tokenizer_grid=12)
+        set_options(WorldModelConfig.preset("tiny"), {"tokenizer.grid": 12})

@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 from ..actions import get_algebra
 from ..io import atomic_file, write_json
 from ..models.transformer import READOUTS
-from ..training.config import apply_overrides, preset_config, split_pairs
+from ..cli import parse
 from .cost import GoalImageCost
 from .planners import CategoricalCEMPlanner, CEMGoalPlanner, ExhaustivePlanner, MPPIGoalPlanner
 
@@ -145,8 +145,7 @@ PLAN_PRESETS = {"debug": PlanConfig.debug, "cpu": PlanConfig.cpu, "vp2": PlanCon
 
 def parse_plan_args(argv: Sequence[str]) -> PlanConfig:
     """``["key=value", ...]`` -> a checked :class:`PlanConfig` (``preset=`` first)."""
-    pairs = split_pairs(argv)
-    cfg = apply_overrides(preset_config(pairs, PLAN_PRESETS), pairs, skip=("preset",))
+    cfg = parse(argv, PLAN_PRESETS, default="cpu")
     check_config(cfg)
     return cfg
 

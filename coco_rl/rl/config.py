@@ -28,7 +28,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from ..training.config import _convert, preset_config, split_pairs
+from ..cli import convert, preset_config, split_pairs
 from .drqv2 import DrQV2Config
 from .mbpo import MBPOConfig
 
@@ -174,7 +174,7 @@ def parse_overrides(argv: Sequence[str]) -> RLConfig:
             continue
         for obj, fields in targets:
             if key in fields and key not in ("agent", "mbpo"):
-                setattr(obj, key, _convert(key, value, fields[key]))
+                setattr(obj, key, convert(key, value, fields[key]))
                 break
         else:
             raise ValueError(f"unknown option {key!r}; options are: {', '.join(names)}")

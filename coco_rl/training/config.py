@@ -31,13 +31,14 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from ..cli import parse
+from ..cli import flatten, parse
 from ..loggers import LOGGERS
 from ..models import WorldModelConfig
 from ..objectives import LossConfig
 
 __all__ = ["TrainConfig", "DataConfig", "OptimConfig", "TokenizerPhase", "EvalConfig", "parse_overrides", "PRESETS",
-           "METAWORLD_COLLECTION", "DERIVED"]
+           "METAWORLD_COLLECTION", "DERIVED",
+           "FLAT_NAMES", "RETIRED", "recorded_options"]
 
 METAWORLD_COLLECTION = {"episodes_per_task": 50, "test_episodes_per_task": 2, "noise": 0.1, "action_repeat": 4,
                         "explore": 0.5, "seed": 0}
@@ -212,6 +213,65 @@ class TrainConfig:
 
 PRESETS = {"debug": TrainConfig.debug, "cpu": TrainConfig.cpu, "metaworld": TrainConfig.metaworld,
            "full": TrainConfig.full}
+
+
+FLAT_NAMES = {
+    "loss": "loss.kind", "decoding": "model.transformer.decoding", "grid_conv": "model.transformer.grid_conv",
+    "detach_heads": "model.transformer.detach_heads", "reward_head": "model.transformer.reward_head",
+    "readout": "model.transformer.readout", "copy_logit": "model.transformer.copy_logit", "data": "data.name",
+    "data_dir": "data.dir", "algebra": "data.algebra", "policy": "data.policy", "tokenizer_steps": "tokenizer.steps",
+    "decoder_steps": "tokenizer.decoder_steps", "decoder_lr": "tokenizer.decoder_lr", "tokenizer": "tokenizer.init",
+    "tokenizer_grid": "model.tokenizer.grid", "tokenizer_norm": "model.tokenizer.encoder_norm",
+    "tokenizer_kernel": "model.tokenizer.encoder_kernel", "batch": "optim.batch", "tokenizer_batch": "tokenizer.batch",
+    "lr": "optim.lr", "tokenizer_lr": "tokenizer.lr", "warmup": "optim.warmup", "weight_decay": "optim.weight_decay",
+    "context_frames": "model.context_frames",
+    **{name: f"loss.{name}" for name in ("lambda_ref", "lambda_cyc", "lambda_zero", "lambda_mir", "lambda_reward",
+                                         "lambda_pix", "cf_fraction", "cycle_context", "cycle_target", "cf_warmup")},
+    "eval_every": "eval.every", "eval_states": "eval.states", "eval_horizon": "eval.horizon",
+    "final_eval_states": "eval.final_states", "grid_states": "eval.grid_states",
+}
+"""The recipe's flat option names before its config was composed -> their dotted keys (``size``
+was the model preset: ``WorldModelConfig.preset(size)``)."""
+
+RETIRED = {"cycle_gate": 0.0, "factored_head": False}
+"""Options retired after their studies (the value they ran with when not set)."""
+
+
+def recorded_options(config: dict) -> dict:
+    """The dotted options (:func:`coco_rl.cli.flatten`) of a run's recorded config (``metrics.json``'s
+    ``meta.config``, a train state's): a nested or dotted one as it is, a flat one (recorded before the config
+    was composed) under the dotted names of :data:`FLAT_NAMES`. A retired option at its default is
+    dropped, at another value kept under its old name (so that comparisons show it).
+
+    Examples:
+        >>> opts = recorded_options({"loss": "baseline", "size": "small", "tokenizer_grid": 0, "cycle_gate": 0.0})
+        >>> opts["loss.kind"], opts["model.transformer.n_layer"], opts["model.tokenizer.grid"], "cycle_gate" in opts
+        ('baseline', 6, 8, False)
+    """
+    if isinstance(config.get("model"), dict):
+        return _flatten_dict(config)
+    if any("." in key for key in config):  # dotted already (JSON made its tuples lists)
+        return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+    model = WorldModelConfig.preset(config.get("size", "tiny"))
+    out = {f"model.{k}": v for k, v in flatten(model).items() if k != "context_frames"}
+    out["model.transformer.max_frames"] = config.get("context_frames", 1) + config.get("horizon", 1)  # DERIVED
+    for old, value in config.items():
+        if old == "size" or (old in RETIRED and value == RETIRED[old]):
+            continue
+        if old == "tokenizer_grid" and value == 0:  # 0 was the preset's grid
+            value = model.tokenizer.grid
+        out[FLAT_NAMES.get(old, old)] = value
+    return out
+
+
+def _flatten_dict(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flatten_dict(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = tuple(value) if isinstance(value, list) else value
+    return out
 
 
 def parse_overrides(argv: Sequence[str]) -> TrainConfig:
