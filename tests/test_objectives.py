@@ -6,7 +6,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from coco_rl.models import CoCoWorldModel, WorldModelConfig
-from coco_rl.objectives import ASC2Loss, CoCoLoss, MSC2Loss, PredictionLoss, TokenizerLoss, make_loss
+from coco_rl.objectives import ASC2Loss, CoCoLoss, LossConfig, MSC2Loss, PredictionLoss, TokenizerLoss, make_loss
 
 L, R, FWD, NOOP = 0, 1, 2, 3
 
@@ -113,14 +113,13 @@ def test_known_cross_entropies_with_non_uniform_logits(cycle_target, cyc_frames)
 
 def test_cycle_target_default_and_config():
     from coco_rl.training.config import TrainConfig, parse_overrides
-    from coco_rl.training.trainer import loss_options
 
     m = model()
     assert CoCoLoss(m).cycle_target == "start" and MSC2Loss(m).cycle_target == "start"
-    assert TrainConfig().cycle_target == "start"
-    cfg = parse_overrides(["preset=debug", "loss=msc2", "cycle_target=all", "cf_warmup=5"])
-    built = make_loss(cfg.loss, m, cfg.horizon, **loss_options(cfg))
-    assert (built.cycle_target, built.cf_warmup) == ("all", 5)
+    assert TrainConfig().loss.cycle_target == "start"
+    cfg = parse_overrides(["preset=debug", "loss.kind=msc2", "loss.cycle_target=all", "loss.cf_warmup=5"])
+    built = make_loss(cfg.loss, m, cfg.horizon)
+    assert (type(built).__name__, built.cycle_target, built.cf_warmup, built.lambda_mir) == ("MSC2Loss", "all", 5, 0.0)
     with pytest.raises(ValueError, match="cycle_target must be 'start' or 'all', got 'last'"):
         CoCoLoss(m, cycle_target="last")
 
@@ -302,8 +301,10 @@ def test_set_keys_and_errors():
         PredictionLoss(m, horizon=3)(clip([[L]]))
     with pytest.raises(ValueError, match="lambda_mir > 0"):
         ASC2Loss(m, lambda_mir=0)
-    with pytest.raises(ValueError, match="unknown loss"):
-        make_loss("dreamer", m)
+    with pytest.raises(TypeError, match="make_loss takes a LossConfig"):
+        make_loss("coco", m)
+    with pytest.raises(ValueError, match="loss.kind='dreamer'"):
+        LossConfig(kind="dreamer")
     bad = clip([[L]])
     bad["action"] = torch.ones(1, 1, 4, dtype=torch.long)
     with pytest.raises(ValueError, match="not one-hot"):
@@ -416,10 +417,9 @@ def test_inverse_context_never_holds_a_cycle_target(monkeypatch, c, k, cycle_tar
         assert fut == list(range(t + k - 1, t - 1, -1))  # teacher-forced Z_{t+K-1}, ..., Z_t (true frames)
 
 
-def test_cycle_gate_keeps_only_sequences_whose_rollout_is_right(monkeypatch):
-    """``cycle_gate=1``: the cycle term of a clip counts only where the greedy reference
-    rollout equals the true next frame; the kept clips' term is the cross-entropy of the
-    inverse step from the (re-tokenized) rollout endpoint back to Z_t, by hand."""
+def test_cycle_term_starts_from_the_retokenized_rollout_endpoint(monkeypatch):
+    """The paper's cycle: the inverse step from the greedy rollout's endpoint (decoded and
+    tokenized again) back to Z_t, its cross-entropy by hand; a wrong rollout counts as well."""
     from coco_rl.frames import to_uint8
 
     m = model()
@@ -430,21 +430,14 @@ def test_cycle_gate_keeps_only_sequences_whose_rollout_is_right(monkeypatch):
     rollout = frames[:, 1:2].clone()
     rollout[2:, :, :5] = (rollout[2:, :, :5] + 1) % vocab  # clips 2 and 3 roll out wrongly
     monkeypatch.setattr(m.transformer, "generate", lambda ctx, act: {"tokens": rollout[: len(ctx)]})
-    out = MSC2Loss(m, horizon=1, lambda_zero=0.0, cycle_gate=1.0)(td.clone())
-    assert out["cycle_gate_fraction"].item() == pytest.approx(0.5)
-    end = m.encode(to_uint8(m.decode(rollout[:2, 0])))[:, None]  # the endpoint as a real frame would be
-    inv = F.one_hot(torch.tensor([[R], [L]]), 4)
-    pred = m.predict(end, inv, frames[:2, 0:1])
-    manual = F.cross_entropy(pred["logits"].flatten(0, 2), frames[:2, 0:1].flatten())
-    assert out["loss_cyc"].item() == pytest.approx(manual.item(), rel=1e-5)
-    # no rollout right: no cycle term at all (and the graph stays connected)
-    monkeypatch.setattr(m.transformer, "generate", lambda ctx, act: {"tokens": (frames[: len(ctx), 1:2] + 1) % vocab})
-    none = MSC2Loss(m, horizon=1, lambda_zero=0.0, cycle_gate=1.0)(td.clone())
-    assert none["loss_cyc"].item() == 0.0 and none["cycle_gate_fraction"].item() == 0.0
-    with pytest.raises(ValueError, match="cycle_gate must be in"):
-        CoCoLoss(m, cycle_gate=1.5)
-    with pytest.raises(ValueError, match="needs cycle_context='rollout'"):
-        CoCoLoss(m, cycle_gate=0.5, cycle_context="true")
+    out = MSC2Loss(m, horizon=1, lambda_zero=0.0)(td.clone())
+    end = m.encode(to_uint8(m.decode(rollout[:, 0])))[:, None]  # the endpoint as a real frame would be
+    inv = F.one_hot(torch.tensor([[R], [L], [R], [L]]), 4)
+    pred = m.predict(end, inv, frames[:, 0:1])
+    per_clip = F.cross_entropy(pred["logits"].flatten(0, 2), frames[:, 0:1].flatten(), reduction="none").view(4, -1)
+    assert out["loss_cyc"].item() == pytest.approx(per_clip.mean(1).mean().item(), rel=1e-5)
+    with pytest.raises(TypeError, match=r"unknown options \['cycle_gate'\]"):
+        CoCoLoss(m, cycle_gate=1.0)  # retired (docs/training.md, paired over seeds: tied)
 
 
 def test_decoded_pixel_loss_matches_a_hand_mixed_code_and_trains_only_the_transformer(monkeypatch):
