@@ -48,7 +48,7 @@ import typing
 from typing import Any, Callable, Mapping, Sequence
 
 __all__ = ["split_pairs", "convert", "apply_overrides", "set_options", "preset_config", "parse", "flatten",
-           "option_names", "rebuild"]
+           "option_names", "rebuild", "flatten_dict"]
 
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 
@@ -190,6 +190,23 @@ def parse(argv: Sequence[str], presets: Mapping[str, Callable[[], Any]], default
     other keys set, rebuilt (see the module docstring)."""
     pairs = split_pairs(argv)
     return apply_overrides(preset_config(pairs, presets, default), pairs, fixed=fixed)
+
+
+def flatten_dict(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{dotted key: value}`` of a nested mapping, such as a config tree written to JSON
+    (whose tuples came back as lists: they are tuples again).
+
+    Examples:
+        >>> flatten_dict({"steps": 3, "model": {"tokenizer": {"levels": [8, 5]}}})
+        {'steps': 3, 'model.tokenizer.levels': (8, 5)}
+    """
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(flatten_dict(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = tuple(value) if isinstance(value, list) else value
+    return out
 
 
 def flatten(cfg, prefix: str = "") -> dict[str, Any]:

@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 from torchrl.envs import CatFrames
 
+from coco_rl.cli import set_options
 from coco_rl.rl import DrQV2Agent, DrQV2Config, HistoryStack, MBPOConfig, RandomShift, WorldModelLearner, linear_std
 from coco_rl.rl.config import parse_overrides
 from coco_rl.rl.mbpo import IMAGINED_KEYS
@@ -200,10 +201,10 @@ def test_imagined_buffer_data_contract():
 def test_clip_horizon_shortens_the_clips_not_the_rollouts():
     real = make_storage(200)
     EpisodeWriter(real).add_episodes(toy_episode(8, batch=3, size=64))
-    cfg = MBPOConfig(**{**MBPOConfig.debug().to_dict(), "horizon": 5, "clip_horizon": 2})
+    cfg = set_options(MBPOConfig.debug(), {"horizon": 5, "clip_horizon": 2})
     learner = WorldModelLearner(real, cfg, frame_stack=3, seed=0)
-    assert learner.model.config.transformer.max_frames == cfg.context_frames + 2  # the window: 1 + 2 frames
-    assert learner.clips.sample()["pixels"].shape[1] == cfg.context_frames - 1 + 2  # clips of 2 transitions
+    assert learner.model.config.transformer.max_frames == 1 + 2  # the window: 1 context frame + 2
+    assert learner.clips.sample()["pixels"].shape[1] == 1 - 1 + 2  # clips of 2 transitions
     learner.update_transformer()
     agent = DrQV2Agent(SPEC, (3, 64, 64), DrQV2Config.debug(), seed=0)
     imagined = EpisodeWriter(make_storage(200), keys=IMAGINED_KEYS)
@@ -216,18 +217,24 @@ def test_clip_horizon_shortens_the_clips_not_the_rollouts():
 def test_config_errors_name_the_value():
     with pytest.raises(ValueError, match="algo='ppo': choose drqv2 or mbpo"):
         parse_overrides(["algo=ppo"])
-    with pytest.raises(ValueError, match="world_model='dreamer'"):
-        parse_overrides(["world_model=dreamer"])
+    with pytest.raises(ValueError, match="mbpo.loss.kind='msc2'"):
+        parse_overrides(["mbpo.loss.kind=msc2"])
+    with pytest.raises(ValueError, match=r"unknown option 'world_model' \(did you mean 'mbpo.loss.kind'\?\)|unknown option 'world_model'"):
+        parse_overrides(["world_model=coco"])
+    with pytest.raises(ValueError, match="mbpo.model.transformer.max_frames is not set directly"):
+        parse_overrides(["mbpo.model.transformer.max_frames=5"])
     with pytest.raises(ValueError, match="backend='slurm'"):
         parse_overrides(["backend=slurm"])
     with pytest.raises(ValueError, match="unknown option 'colour'"):
         parse_overrides(["colour=red"])
     with pytest.raises(ValueError, match="collect_steps=7 must divide episode_steps=100"):
         parse_overrides(["collect_steps=7"])
-    with pytest.raises(ValueError, match="horizon=2 < n_step=3"):
-        parse_overrides(["algo=mbpo", "horizon=2"])
+    with pytest.raises(ValueError, match="mbpo.horizon=2 < agent.n_step=3"):
+        parse_overrides(["algo=mbpo", "mbpo.horizon=2"])
     with pytest.raises(ValueError, match="hidden_dim must be >= 1, got 0"):
-        parse_overrides(["hidden_dim=0"])
+        parse_overrides(["agent.hidden_dim=0"])
+    with pytest.raises(ValueError, match=r"did you mean 'agent.hidden_dim'"):
+        parse_overrides(["hidden_dim=16"])
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
@@ -295,13 +302,13 @@ def test_recipe_debug_end_to_end(tmp_path, algo):
     assert state["frames"] == 60
     _check_world_model_export(out, algo, tmp_path)
     with pytest.raises(ValueError, match=r"agent.hidden_dim=32 there, 64 here"):
-        main(args + ["total_frames=80", "resume=true", "hidden_dim=64"])
+        main(args + ["total_frames=80", "resume=true", "agent.hidden_dim=64"])
     # a CoCo weight changes an MBPO-CoCo run, not a DrQ-v2 one (nor an MBPO-baseline one)
     if algo == "mbpo":
-        with pytest.raises(ValueError, match=r"mbpo.lambda_mir=0.0 there, 0.3 here"):
-            main(args + ["total_frames=80", "resume=true", "lambda_mir=0.3"])
+        with pytest.raises(ValueError, match=r"mbpo.loss.lambda_mir=0.0 there, 0.3 here"):
+            main(args + ["total_frames=80", "resume=true", "mbpo.loss.lambda_mir=0.3"])
     else:
-        assert main(args + ["total_frames=80", "resume=true", "lambda_mir=0.3"])["frames"] == 80
+        assert main(args + ["total_frames=80", "resume=true", "mbpo.loss.lambda_mir=0.3"])["frames"] == 80
 
 
 @pytest.mark.parametrize("algo", ["drqv2", "mbpo"])
@@ -336,11 +343,30 @@ def test_one_seed_gives_one_run(tmp_path, algo):
 def test_a_resumed_run_ignores_only_the_options_it_never_reads():
     from coco_rl.rl.runner import _unused_options
 
-    drq = {"algo": "drqv2", "seed": 0, "agent.lr": 1e-4, "mbpo.world_model": "coco", "mbpo.lambda_mir": 0.1}
-    assert _unused_options(drq) == {"mbpo.world_model", "mbpo.lambda_mir"}
-    base = {"algo": "mbpo", "mbpo.world_model": "baseline", "mbpo.lambda_mir": 0.1, "mbpo.wm_lr": 3e-4}
-    assert _unused_options(base) == {"mbpo.lambda_zero", "mbpo.lambda_mir", "mbpo.lambda_cyc", "mbpo.cf_fraction"}
-    assert _unused_options({**base, "mbpo.world_model": "coco"}) == set()
+    drq = {"algo": "drqv2", "seed": 0, "agent.lr": 1e-4, "mbpo.loss.kind": "coco", "mbpo.loss.lambda_mir": 0.1}
+    assert _unused_options(drq) == {"mbpo.loss.kind", "mbpo.loss.lambda_mir"}
+    base = {"algo": "mbpo", "mbpo.loss.kind": "baseline", "mbpo.loss.lambda_mir": 0.1, "mbpo.lr": 3e-4}
+    assert _unused_options(base) == {f"mbpo.loss.{k}" for k in ("lambda_zero", "lambda_mir", "lambda_cyc", "cf_fraction",
+                                                                "cf_warmup", "cycle_context", "cycle_target")}
+    assert _unused_options({**base, "mbpo.loss.kind": "coco"}) == set()
+
+
+def test_a_state_of_the_flat_mbpo_config_reads_as_the_nested_one():
+    """A state saved before MBPO's config was composed (flat names, ``wm_`` prefixes) is the same
+    run as the nested config of those values: it resumes, and its world model exports."""
+    from coco_rl.rl.runner import config_differences
+
+    cfg = parse_overrides(["preset=debug", "algo=mbpo", "mbpo.model.transformer.copy_logit=6", "mbpo.batch=3"])
+    flat_mbpo = {"world_model": "coco", "wm_size": "tiny", "wm_init": "", "context_frames": 1, "horizon": 3,
+                 "clip_horizon": 0, "tokenizer_norm": "group", "tokenizer_kernel": 3, "copy_logit": 6.0,
+                 "pretrain_updates": 2, "rollout_every": 10, "rollouts": 2, "transformer_every": 4, "tokenizer_every": 8,
+                 "wm_batch": 3, "tokenizer_batch": 4, "wm_lr": 3e-4, "tokenizer_lr": 1e-3, "weight_decay": 0.01,
+                 "imagined_fraction": 0.5, "imagined_capacity": 1000, "temperature": 1.0, "top_k": 10,
+                 "lambda_zero": 1.0, "lambda_mir": 0.0, "lambda_cyc": 0.0, "cf_fraction": 0.25,
+                 "detach_heads": True, "reward_head": "slots"}
+    saved = {**cfg.to_dict(), "mbpo": flat_mbpo}
+    assert config_differences(saved, cfg) == ""
+    assert config_differences({**saved, "mbpo": {**flat_mbpo, "wm_batch": 5}}, cfg) == "mbpo.batch=5 there, 3 here"
 
 
 def _check_world_model_export(out, algo, tmp_path):
@@ -392,18 +418,19 @@ def test_world_model_init_from_a_checkpoint(tmp_path):
     cfg = MBPOConfig.debug()
     trained = CoCoWorldModel(world_model_config(cfg))
     path = save_checkpoint(trained, tmp_path / "ckpt")
-    learner = WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path)}), seed=1)
+    learner = WorldModelLearner(real, set_options(cfg, {"init": str(path)}), seed=1)
     for key, value in trained.state_dict().items():
         assert torch.equal(learner.model.state_dict()[key], value)
-    with pytest.raises(ValueError, match="differs from this run's"):
-        WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path), "horizon": 4}))
-    # a main-job checkpoint (linear reward head on the trunk's gradient) needs the heads' options to match
+    with pytest.raises(ValueError, match=r"differs from this run's in transformer.max_frames \(4 there, 5 here\)"):
+        WorldModelLearner(real, set_options(cfg, {"init": str(path), "horizon": 4}))
+    # a main-job checkpoint (linear reward head on the trunk's gradient): the error names the options to set
     plain = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=cfg.horizon)),
                             tmp_path / "plain")
-    with pytest.raises(ValueError, match="detach_heads"):
-        WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(plain)}))
-    WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(plain), "detach_heads": False,
-                                          "reward_head": "linear"}))
+    with pytest.raises(ValueError, match=r"set mbpo.model.transformer.detach_heads=False "
+                                         r"mbpo.model.transformer.reward_head=linear$"):
+        WorldModelLearner(real, set_options(cfg, {"init": str(plain)}))
+    WorldModelLearner(real, set_options(cfg, {"init": str(plain), "model.transformer.detach_heads": False,
+                                              "model.transformer.reward_head": "linear"}))
 
 
 def _encoder_residual_kernels(learner):
@@ -421,9 +448,9 @@ def test_world_model_takes_the_metaworld_recipe_tokenizer_and_copy_logit(tmp_pat
 
     real = make_storage(50)
     EpisodeWriter(real).add_episodes(toy_episode(8, batch=1, size=64))
-    recipe = {"context_frames": 2, "clip_horizon": 2, "tokenizer_norm": "channel", "tokenizer_kernel": 1,
-              "copy_logit": 6.0}
-    cfg = MBPOConfig(**{**MBPOConfig.debug().to_dict(), **recipe})
+    recipe = {"model.context_frames": 2, "clip_horizon": 2, "model.tokenizer.encoder_norm": "channel",
+              "model.tokenizer.encoder_kernel": 1, "model.transformer.copy_logit": 6.0}
+    cfg = set_options(MBPOConfig.debug(), recipe)
     learner = WorldModelLearner(real, cfg, seed=0)
     assert _encoder_residual_kernels(learner) == {(1, 1)}
     assert _encoder_residual_kernels(WorldModelLearner(real, MBPOConfig.debug(), seed=0)) == {(3, 3)}
@@ -432,28 +459,31 @@ def test_world_model_takes_the_metaworld_recipe_tokenizer_and_copy_logit(tmp_pat
     assert learner.clips.sample()["pixels"].shape[1] == 2 - 1 + 2  # clips of ctx 2 + 2 steps
     learner.update_transformer()
     path = save_checkpoint(CoCoWorldModel(world_model_config(cfg)), tmp_path / "recipe")
-    WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path)}))
-    with pytest.raises(ValueError, match="the tokenizer options, copy_logit"):
-        WorldModelLearner(real, MBPOConfig(**{**cfg.to_dict(), "wm_init": str(path), "copy_logit": 0.0}))
-    with pytest.raises(ValueError, match="tokenizer_kernel must be 1 or 3, got 5"):
-        MBPOConfig(tokenizer_kernel=5)
-    with pytest.raises(ValueError, match="tokenizer_norm='batch'"):
-        MBPOConfig(tokenizer_norm="batch")
+    WorldModelLearner(real, set_options(cfg, {"init": str(path)}))
+    with pytest.raises(ValueError, match=r"set mbpo.model.transformer.copy_logit=6.0$"):
+        WorldModelLearner(real, set_options(cfg, {"init": str(path), "model.transformer.copy_logit": 0.0}))
+    with pytest.raises(ValueError, match="kernel"):
+        set_options(cfg, {"model.tokenizer.encoder_kernel": 5})
+    with pytest.raises(ValueError, match="'batch'"):
+        set_options(cfg, {"model.tokenizer.encoder_norm": "batch"})
 
 
 def test_the_documented_pretraining_command_gives_mbpo_s_world_model():
-    """docs/rl.md's pretraining command (``preset=metaworld ... reward_head=slots readout=argmax``)
-    trains the world model that MBPO with the recipe's options builds, so ``wm_init=`` takes it."""
+    """docs/rl.md's pretraining command (``preset=metaworld ... model.transformer.reward_head=slots
+    model.transformer.readout=argmax``) trains the world model that MBPO with the recipe's options
+    builds, so ``mbpo.init=`` takes it."""
     from coco_rl.rl.mbpo import world_model_config as mbpo_world_model
     from coco_rl.training import parse_overrides as train_overrides
     from coco_rl.training.trainer import world_model_config as trained_world_model
 
-    pretrained = trained_world_model(train_overrides(["preset=metaworld", "data=data/metaworld_r2explore50",
-                                                      "reward_head=slots", "readout=argmax"]), "metaworld")
-    mbpo = parse_overrides(["algo=mbpo", "demos=5", "context_frames=2", "clip_horizon=2", "tokenizer_norm=channel",
-                            "tokenizer_kernel=1", "copy_logit=6"]).mbpo
+    pretrained = trained_world_model(train_overrides(
+        ["preset=metaworld", "data.name=data/metaworld_r2explore50", "model.transformer.reward_head=slots",
+         "model.transformer.readout=argmax"]), "metaworld")
+    mbpo = parse_overrides(["algo=mbpo", "demos=5", "mbpo.model.context_frames=2", "mbpo.clip_horizon=2",
+                            "mbpo.model.tokenizer.encoder_norm=channel", "mbpo.model.tokenizer.encoder_kernel=1",
+                            "mbpo.model.transformer.copy_logit=6"]).mbpo
     assert pretrained == mbpo_world_model(mbpo)
-    # the preset's own readout and reward head are another model for wm_init
+    # the preset's own readout and reward head are another model for mbpo.init
     assert trained_world_model(train_overrides(["preset=metaworld"]), "metaworld") != mbpo_world_model(mbpo)
 
 

@@ -1,6 +1,9 @@
 """Configuration of ``recipes/mbpo_metaworld.py``: the run's own fields plus the agent's
-(:class:`~coco_rl.rl.drqv2.DrQV2Config`) and the world model's
-(:class:`~coco_rl.rl.mbpo.MBPOConfig`), set from one flat ``key=value`` list.
+(``agent``: :class:`~coco_rl.rl.drqv2.DrQV2Config`) and MBPO's (``mbpo``:
+:class:`~coco_rl.rl.mbpo.MBPOConfig`, itself holding the world model's
+:class:`~coco_rl.models.WorldModelConfig` and its :class:`~coco_rl.objectives.LossConfig`), set by
+dotted ``key=value`` options (:mod:`coco_rl.cli`): ``agent.hidden_dim=64``,
+``mbpo.loss.kind=baseline``, ``mbpo.model.transformer.copy_logit=6``.
 
 Frame counts are simulator frames, as DrQ-v2 and the peers count them (an agent step is
 ``action_repeat`` frames): ``total_frames``, ``eval_every``, ``seed_frames``,
@@ -8,31 +11,32 @@ Frame counts are simulator frames, as DrQ-v2 and the peers count them (an agent 
 
 Examples:
     >>> from coco_rl.rl.config import parse_overrides
-    >>> cfg = parse_overrides(["preset=debug", "algo=mbpo", "world_model=baseline", "hidden_dim=16", "seed=3"])
-    >>> cfg.algo, cfg.mbpo.world_model, cfg.agent.hidden_dim, cfg.seed, cfg.episode_steps
+    >>> cfg = parse_overrides(["preset=debug", "algo=mbpo", "mbpo.loss.kind=baseline", "agent.hidden_dim=16", "seed=3"])
+    >>> cfg.algo, cfg.mbpo.loss.kind, cfg.agent.hidden_dim, cfg.seed, cfg.episode_steps
     ('mbpo', 'baseline', 16, 3, 10)
     >>> parse_overrides(["algo=ppo"])
     Traceback (most recent call last):
     ...
     ValueError: algo='ppo': choose drqv2 or mbpo
-    >>> parse_overrides(["colour=red"])
+    >>> parse_overrides(["hidden_dim=16"])
     Traceback (most recent call last):
     ...
-    ValueError: unknown option 'colour'; options are: ...
+    ValueError: unknown option 'hidden_dim' (did you mean 'agent.hidden_dim'?); options are: ...
 """
 
 from __future__ import annotations
 
 import dataclasses
-import typing
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from ..cli import convert, preset_config, split_pairs
+from ..cli import parse
+from ..loggers import LOGGERS
 from .drqv2 import DrQV2Config
+from .mbpo import DERIVED as MBPO_DERIVED
 from .mbpo import MBPOConfig
 
-__all__ = ["RLConfig", "parse_overrides", "PRESETS", "ALGOS", "BACKENDS"]
+__all__ = ["RLConfig", "parse_overrides", "PRESETS", "ALGOS", "BACKENDS", "DERIVED"]
 
 ALGOS = ("drqv2", "mbpo")
 BACKENDS = ("process", "ray")
@@ -89,10 +93,12 @@ class RLConfig:
     """Continue from ``<out>/state`` after an interruption."""
     progress: bool = True
     """tqdm progress bar."""
+    logger: str = "csv"
+    """Where the scalars go: ``csv`` (``<out>/logs/``), ``tensorboard``, ``wandb`` or ``mlflow`` (TorchRL's loggers)."""
     agent: DrQV2Config = field(default_factory=DrQV2Config.cpu)
-    """DrQ-v2's hyperparameters (set by their own names: ``hidden_dim=``, ``batch_size=``, ...)."""
+    """DrQ-v2's hyperparameters (``agent.hidden_dim=``, ``agent.batch_size=``, ...)."""
     mbpo: MBPOConfig = field(default_factory=MBPOConfig.cpu)
-    """The world model and its schedule (``world_model=``, ``horizon=``, ``rollouts=``, ...)."""
+    """The world model, its objective and its schedule (``mbpo.loss.kind=``, ``mbpo.horizon=``, ``mbpo.model.*``, ...)."""
 
     @classmethod
     def debug(cls) -> "RLConfig":
@@ -113,12 +119,14 @@ class RLConfig:
                    device="cuda", agent=DrQV2Config.paper(), mbpo=MBPOConfig.paper())
 
     def default_out(self) -> str:
-        name = self.algo if self.algo == "drqv2" else f"{self.algo}_{self.mbpo.world_model}"
+        name = self.algo if self.algo == "drqv2" else f"{self.algo}_{self.mbpo.loss.kind}"
         return f"outputs/mbpo_metaworld/{self.task}/{name}/seed{self.seed}"
 
     def validate(self) -> "RLConfig":
         if self.algo not in ALGOS:
             raise ValueError(f"algo={self.algo!r}: choose {' or '.join(ALGOS)}")
+        if self.logger not in LOGGERS:
+            raise ValueError(f"logger={self.logger!r}: choose one of {', '.join(LOGGERS)}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend={self.backend!r}: choose {' or '.join(BACKENDS)}")
         for name in ("total_frames", "action_repeat", "episode_steps", "image_size", "eval_every", "workers",
@@ -134,51 +142,30 @@ class RLConfig:
         if self.episode_steps < need:
             raise ValueError(f"episode_steps={self.episode_steps} is shorter than frame_stack - 1 + n_step = {need}")
         if self.algo == "mbpo":
-            need = max(self.mbpo.context_frames - 1 + self.mbpo.train_horizon, self.agent.frame_stack, self.mbpo.context_frames)
+            c = self.mbpo.model.context_frames
+            need = max(c - 1 + self.mbpo.train_horizon, self.agent.frame_stack, c)
             if self.episode_steps < need:
                 raise ValueError(f"episode_steps={self.episode_steps} is shorter than the world model's clips ({need})")
             if self.mbpo.horizon < self.agent.n_step:
-                raise ValueError(f"horizon={self.mbpo.horizon} < n_step={self.agent.n_step}: an imagined rollout must "
+                raise ValueError(f"mbpo.horizon={self.mbpo.horizon} < agent.n_step={self.agent.n_step}: an imagined rollout must "
                                  "hold at least one n-step transition")
         return self
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def sync(self) -> None:
+        """Set the fields other options determine (the world model's window, :data:`DERIVED`)."""
+        self.mbpo.sync()
+
 
 PRESETS = {"debug": RLConfig.debug, "cpu": RLConfig.cpu, "paper": RLConfig.paper}
 
 
-def _fields(obj) -> dict[str, type]:
-    hints = typing.get_type_hints(type(obj))
-    return {f.name: hints[f.name] for f in dataclasses.fields(obj)}
-
-
-def _check_unique_names() -> None:
-    run, agent, mbpo = (set(_fields(c())) for c in (RLConfig, DrQV2Config, MBPOConfig))
-    clash = (run & agent) | (run & mbpo) | (agent & mbpo)
-    if clash:  # a flat key=value list needs every name in one place only
-        raise RuntimeError(f"option names defined twice: {sorted(clash)}")
+DERIVED = {f"mbpo.{key}": why for key, why in MBPO_DERIVED.items()}
+"""Keys that other options determine: setting one is an error that says which."""
 
 
 def parse_overrides(argv: Sequence[str]) -> RLConfig:
-    """``["key=value", ...]`` -> a validated :class:`RLConfig`; ``preset=`` is applied first,
-    then each key sets the run's field of that name, else the agent's, else the world model's."""
-    _check_unique_names()
-    pairs = split_pairs(argv)
-    cfg = preset_config(pairs, PRESETS)
-    targets = [(cfg, _fields(cfg)), (cfg.agent, _fields(cfg.agent)), (cfg.mbpo, _fields(cfg.mbpo))]
-    names = [n for _, f in targets for n in f if n not in ("preset", "agent", "mbpo")]
-    for key, value in pairs:
-        if key == "preset":
-            continue
-        for obj, fields in targets:
-            if key in fields and key not in ("agent", "mbpo"):
-                setattr(obj, key, convert(key, value, fields[key]))
-                break
-        else:
-            raise ValueError(f"unknown option {key!r}; options are: {', '.join(names)}")
-    # the sub-configs check their values on construction: rebuild them from the set values
-    cfg.agent = DrQV2Config(**dataclasses.asdict(cfg.agent))
-    cfg.mbpo = MBPOConfig(**dataclasses.asdict(cfg.mbpo))
-    return cfg.validate()
+    """``["key=value", ...]`` -> a validated :class:`RLConfig`; ``preset=`` (default ``cpu``) is applied first."""
+    return parse(argv, PRESETS, default="cpu", fixed=DERIVED).validate()

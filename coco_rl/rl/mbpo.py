@@ -4,7 +4,7 @@ rollouts from real observations under the actor, and the actor learns from both.
 :class:`WorldModelLearner` holds a :class:`~coco_rl.models.CoCoWorldModel`, its losses
 and optimisers, and three samplers over the real storage (TorchRL replay buffers):
 ``[B, C - 1 + H]`` ``SliceSampler`` clips for the transformer (``PredictionLoss`` for
-``world_model="baseline"``, ``CoCoLoss`` with the main job's objective for ``"coco"``),
+``loss.kind="baseline"``, ``CoCoLoss`` for ``"coco"``),
 uniform frames for the tokenizer (``TokenizerLoss``), and slices ending at imagination
 start states. The reward head is trained with MSE on ``symlog(reward)`` (an agent step's
 reward reaches 2 x 10 + 10 here: two simulator steps and the success bonus); imagined
@@ -49,24 +49,35 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ExplorationType, TransformedEnv, set_exploration_type
 
+from ..cli import flatten, set_options
 from ..envs.world_model_env import CoCoWorldModelEnv
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint
-from ..models.tokenizer import ENCODER_KERNELS, ENCODER_NORMS
-from ..models.world_model import PRESETS as WM_SIZES
-from ..objectives import TokenizerLoss, make_loss
+from ..objectives import LossConfig, TokenizerLoss, make_loss
 from ..training.optim import decay_param_groups
 from .env import PIXELS, STACK, HistoryStack
 from .replay import EpisodeWriter, frame_buffer, slice_buffer
 
-__all__ = ["MBPOConfig", "WorldModelLearner", "world_model_config", "IMAGINED_KEYS", "symlog", "symexp"]
+__all__ = ["MBPOConfig", "WorldModelLearner", "world_model_config", "IMAGINED_KEYS", "symlog", "symexp", "DERIVED",
+           "FLAT_NAMES"]
 
 WORLD_MODELS = ("baseline", "coco")
+_SYNCED_NAMES = ("vocab_size", "code_levels", "tokens_per_frame", "action_dim", "discrete")
+DERIVED = {"model.algebra": "MBPO's world model takes MetaWorld's actions",
+           "model.transformer.max_frames": "the run sets it to model.context_frames + train_horizon",
+           **{f"model.transformer.{name}": "WorldModelConfig syncs it from model.tokenizer and the action algebra"
+              for name in _SYNCED_NAMES}}
+"""Model fields (under ``mbpo.``) that other options determine: setting one is an error that says which."""
+_SYNCED = tuple(f"transformer.{name}" for name in _SYNCED_NAMES)  # a difference there shows in what they follow
+
+
+def _cli_value(value) -> str:
+    return ",".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)
 IMAGINED_KEYS = (PIXELS, "action", ("next", PIXELS), ("next", "reward"), ("next", "done"), ("next", "terminated"),
                  ("next", "truncated"))
 """What an imagined transition stores: the data contract."""
@@ -89,33 +100,41 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.expm1(x.abs())
 
 
+def _mbpo_model(size: str = "tiny") -> WorldModelConfig:
+    """MBPO's world model: the heads on stop-gradient features (the reward MSE's gradient would
+    otherwise take most of each clipped update from the dynamics; docs/rl.md) and the slot
+    reward head (MetaWorld's reward depends on positions)."""
+    model = WorldModelConfig.preset(size, algebra="metaworld")
+    model.transformer.detach_heads, model.transformer.reward_head = True, "slots"
+    return model
+
+
+def _mbpo_loss() -> LossConfig:
+    """MBPO's CoCo: its zero term on a quarter of each clip batch, no cycle (as the main job:
+    docs/training.md) and no mirror (the mirrored corner view is no scene MetaWorld renders, and
+    the term cost CoCo its branch score on the library's MetaWorld collection: docs/evaluation.md)."""
+    return LossConfig(lambda_cyc=0.0, lambda_mir=0.0, cf_fraction=0.25)
+
+
 @dataclass
 class MBPOConfig:
-    """The world model and its schedule in MBPO (defaults: iVideoGPT's MBPO on MetaWorld)."""
+    """The world model and its schedule in MBPO (the presets: iVideoGPT's MBPO on MetaWorld)."""
 
-    world_model: str = "coco"
-    """``baseline`` (teacher-forced cross-entropy, ``PredictionLoss``) or ``coco`` (``CoCoLoss``, the main job's objective)."""
-    wm_size: str = "tiny"
-    """World-model size preset (``tiny``, ``small``, ``medium``, ``ivideogpt``)."""
-    wm_init: str = ""
-    """A world-model checkpoint to start from (e.g. trained with ``torchrun recipes/train_worldmodel.py`` on
-    MetaWorld demonstrations; its config must be this one's: size, ``metaworld`` actions, context, horizon)."""
-    context_frames: int = 1
-    """Real frames the world model conditions on."""
+    model: WorldModelConfig = field(default_factory=lambda: WorldModelConfig(algebra="metaworld"))
+    """The world model (what its checkpoint stores); ``DERIVED`` lists the fields the run sets."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Its objective: ``loss.kind`` ``baseline`` (teacher-forced cross-entropy, ``PredictionLoss``) or
+    ``coco`` (``CoCoLoss``), and the weights."""
+    init: str = ""
+    """A world-model checkpoint to start from, e.g. one trained by ``recipes/train_worldmodel.py`` on
+    MetaWorld demonstrations; ``model`` must be its config (the error names the options that differ)."""
     horizon: int = 10
-    """Imagined steps per rollout; the world model trains on clips of ``context_frames + horizon`` frames
-    (``context_frames + clip_horizon`` when that is set)."""
+    """Imagined steps per rollout; the world model trains on clips of ``model.context_frames + horizon``
+    frames (``model.context_frames + clip_horizon`` when that is set)."""
     clip_horizon: int = 0
     """Future frames per training clip and in the world model's window (0: ``horizon``). Shorter
     clips make each transformer update cheaper (attention over fewer frames); imagination still
     runs ``horizon`` steps, the window dropping its oldest frame once full."""
-    tokenizer_norm: str = "group"
-    """The tokenizer encoder's normalisation: ``"group"`` or ``"channel"`` (per position; with
-    ``tokenizer_kernel=1`` the per-patch tokenizer of the main job's MetaWorld recipe)."""
-    tokenizer_kernel: int = 3
-    """The tokenizer encoder's residual convolution kernel: 3, or 1 (a token changes only where its own patch does)."""
-    copy_logit: float = 0.0
-    """The starting bonus on the logit of each slot's current token (0: none; the MetaWorld recipe's is 6)."""
     pretrain_updates: int = 1_000
     """World-model updates (tokenizer and transformer each) once the seed frames are in."""
     rollout_every: int = 200
@@ -126,11 +145,11 @@ class MBPOConfig:
     """Frames between transformer updates after the pretraining."""
     tokenizer_every: int = 40
     """Frames between tokenizer updates after the pretraining."""
-    wm_batch: int = 16
+    batch: int = 16
     """Clips per transformer update."""
     tokenizer_batch: int = 64
     """Frames per tokenizer update."""
-    wm_lr: float = 3e-4
+    lr: float = 3e-4
     """AdamW learning rate of the transformer."""
     tokenizer_lr: float = 1e-3
     """AdamW learning rate of the tokenizer."""
@@ -144,79 +163,95 @@ class MBPOConfig:
     """Sampling temperature of imagination (0: greedy)."""
     top_k: int = 100
     """Sample among the ``top_k`` most likely tokens (0: all)."""
-    lambda_zero: float = 1.0
-    """CoCo: weight of the zero-action term."""
-    lambda_mir: float = 0.0
-    """CoCo: weight of the mirror term (0: off; the mirrored corner view is no scene MetaWorld renders, and the
-    term cost CoCo its branch score on the library's MetaWorld collection: docs/evaluation.md, term by term)."""
-    lambda_cyc: float = 0.0
-    """CoCo: weight of the cycle term (0, as the main job: docs/training.md)."""
-    cf_fraction: float = 0.25
-    """CoCo: share of each clip batch that gets the counterfactual branches."""
-    detach_heads: bool = True
-    """The reward and termination heads train on stop-gradient trunk features: the reward MSE's
-    gradient would otherwise take most of each clipped update from the dynamics (false: the
-    runs before this option; docs/rl.md)."""
-    reward_head: str = "slots"
-    """The world model's reward head: ``"slots"`` (an MLP over every slot's state) or ``"linear"``
-    (on the frame's mean state, the runs before this option)."""
 
     def __post_init__(self):
-        if self.world_model not in WORLD_MODELS:
-            raise ValueError(f"world_model={self.world_model!r}: choose one of {WORLD_MODELS}")
-        if self.wm_size not in WM_SIZES:
-            raise ValueError(f"wm_size={self.wm_size!r}: choose one of {WM_SIZES}")
-        for name in ("context_frames", "horizon", "rollout_every", "rollouts", "transformer_every", "tokenizer_every",
-                     "wm_batch", "tokenizer_batch", "imagined_capacity"):
+        if self.loss.kind not in WORLD_MODELS:
+            raise ValueError(f"mbpo.loss.kind={self.loss.kind!r}: choose one of {WORLD_MODELS}")
+        for name in ("horizon", "rollout_every", "rollouts", "transformer_every", "tokenizer_every",
+                     "batch", "tokenizer_batch", "imagined_capacity"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        # checked here too, so that the error names MBPO's option rather than the tokenizer's field
-        if self.tokenizer_norm not in ENCODER_NORMS:
-            raise ValueError(f"tokenizer_norm={self.tokenizer_norm!r}: choose 'group' or 'channel'")
-        if self.tokenizer_kernel not in ENCODER_KERNELS:
-            raise ValueError(f"tokenizer_kernel must be 1 or 3, got {self.tokenizer_kernel}")
+                raise ValueError(f"mbpo.{name} must be >= 1, got {getattr(self, name)}")
         if self.clip_horizon < 0:
-            raise ValueError(f"clip_horizon must be >= 0 (0: horizon), got {self.clip_horizon}")
+            raise ValueError(f"mbpo.clip_horizon must be >= 0 (0: horizon), got {self.clip_horizon}")
         if not 0.0 <= self.imagined_fraction < 1.0:
-            raise ValueError(f"imagined_fraction must be in [0, 1), got {self.imagined_fraction}")
+            raise ValueError(f"mbpo.imagined_fraction must be in [0, 1), got {self.imagined_fraction}")
         if self.pretrain_updates < 0 or self.temperature < 0 or self.top_k < 0:
-            raise ValueError("pretrain_updates, temperature and top_k must be >= 0")
+            raise ValueError("mbpo.pretrain_updates, mbpo.temperature and mbpo.top_k must be >= 0")
+        self.sync()
 
-    @classmethod
-    def paper(cls) -> "MBPOConfig":
-        """iVideoGPT's schedule with the iVideoGPT-sized transformer (a GPU job)."""
-        return cls(wm_size="ivideogpt")
+    def sync(self) -> None:
+        """Set the model fields the run determines (``DERIVED``): MetaWorld's actions, a window of
+        ``model.context_frames + train_horizon`` frames."""
+        if (self.model.algebra, self.model.transformer.max_frames) != ("metaworld", self.window):
+            self.model = set_options(self.model, {"algebra": "metaworld", "transformer.max_frames": self.window})
 
-    @classmethod
-    def cpu(cls) -> "MBPOConfig":
-        """The peers' schedule, scaled to 2 CPU cores: the tiny model, fewer pretraining updates, clips of 3
-        transitions (a transformer update costs 0.22x the 10-transition clip's; ``benchmarks/mbpo_update_cost.py``)."""
-        return cls(pretrain_updates=300, rollouts=16, wm_batch=8, tokenizer_batch=32, clip_horizon=3)
-
-    @classmethod
-    def debug(cls) -> "MBPOConfig":
-        """Seconds: every code path."""
-        return cls(horizon=3, pretrain_updates=2, rollout_every=10, rollouts=2, transformer_every=4, tokenizer_every=8,
-                   wm_batch=2, tokenizer_batch=4, imagined_capacity=1_000, top_k=10)
+    @property
+    def window(self) -> int:
+        """Frames in the world model's window: ``model.context_frames + train_horizon``."""
+        return self.model.context_frames + self.train_horizon
 
     @property
     def train_horizon(self) -> int:
         """Future frames per training clip: ``clip_horizon``, or ``horizon`` when it is 0."""
         return self.clip_horizon or self.horizon
 
+    @classmethod
+    def paper(cls) -> "MBPOConfig":
+        """iVideoGPT's schedule with the iVideoGPT-sized transformer (a GPU job)."""
+        return cls(model=_mbpo_model("ivideogpt"), loss=_mbpo_loss())
+
+    @classmethod
+    def cpu(cls) -> "MBPOConfig":
+        """The peers' schedule, scaled to 2 CPU cores: the tiny model, fewer pretraining updates, clips of 3
+        transitions (a transformer update costs 0.22x the 10-transition clip's; ``benchmarks/mbpo_update_cost.py``)."""
+        return cls(model=_mbpo_model(), loss=_mbpo_loss(), pretrain_updates=300, rollouts=16, batch=8,
+                   tokenizer_batch=32, clip_horizon=3)
+
+    @classmethod
+    def debug(cls) -> "MBPOConfig":
+        """Seconds: every code path."""
+        return cls(model=_mbpo_model(), loss=_mbpo_loss(), horizon=3, pretrain_updates=2, rollout_every=10, rollouts=2,
+                   transformer_every=4, tokenizer_every=8, batch=2, tokenizer_batch=4, imagined_capacity=1_000, top_k=10)
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def loss_options(self) -> dict:
-        if self.world_model == "baseline":
-            return {}
-        return {"lambda_zero": self.lambda_zero, "lambda_mir": self.lambda_mir, "lambda_cyc": self.lambda_cyc,
-                "cf_fraction": self.cf_fraction}
+    @classmethod
+    def from_dict(cls, data: dict) -> "MBPOConfig":
+        """The config a run's saved ``mbpo`` entry describes: nested as :meth:`to_dict` writes it, or
+        flat with the names of before the config was composed (``wm_size``, ``wm_batch``,
+        ``world_model``, ``lambda_zero``, ...; :data:`FLAT_NAMES`)."""
+        if "model" not in data:
+            return _from_flat(data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        nested = {k: v for k, v in data.items() if k in known}
+        return cls(**{**nested, "model": WorldModelConfig.from_dict(nested["model"]), "loss": LossConfig(**nested["loss"])})
+
+
+FLAT_NAMES = {"world_model": "loss.kind", "wm_init": "init", "wm_batch": "batch", "wm_lr": "lr",
+              "context_frames": "model.context_frames", "tokenizer_norm": "model.tokenizer.encoder_norm",
+              "tokenizer_kernel": "model.tokenizer.encoder_kernel", "copy_logit": "model.transformer.copy_logit",
+              "detach_heads": "model.transformer.detach_heads", "reward_head": "model.transformer.reward_head",
+              **{k: f"loss.{k}" for k in ("lambda_zero", "lambda_mir", "lambda_cyc", "cf_fraction")}}
+"""MBPO's flat option names before its config was composed -> their keys under ``mbpo.`` now
+(``wm_size`` was the model preset, ``WorldModelConfig.preset(wm_size)``)."""
+
+# the flat MBPOConfig's last defaults where they differ from the nested one's (a saved run's
+# missing option reads as its default, as the runner compared configs before)
+_FLAT_DEFAULTS = {"wm_size": "tiny", "lambda_zero": 1.0, "lambda_mir": 0.0, "lambda_cyc": 0.0, "cf_fraction": 0.25,
+                  "detach_heads": True, "reward_head": "slots"}
+
+
+def _from_flat(data: dict) -> MBPOConfig:
+    data = {**_FLAT_DEFAULTS, **data}
+    cfg = MBPOConfig(model=WorldModelConfig.preset(data.pop("wm_size"), algebra="metaworld"))
+    known = {f.name for f in dataclasses.fields(MBPOConfig)}
+    return set_options(cfg, {FLAT_NAMES.get(k, k): v for k, v in data.items() if k in FLAT_NAMES or k in known})
 
 
 def world_model_config(cfg: MBPOConfig) -> WorldModelConfig:
-    """The world model an MBPO run with ``cfg`` trains: ``wm_size``, MetaWorld actions, a
-    window of ``context_frames + train_horizon`` frames.
+    """The world model an MBPO run with ``cfg`` trains: ``cfg.model`` (MetaWorld actions, a
+    window of ``model.context_frames + train_horizon`` frames), a copy.
 
     Examples:
         >>> from coco_rl.rl.mbpo import MBPOConfig, world_model_config
@@ -226,10 +261,7 @@ def world_model_config(cfg: MBPOConfig) -> WorldModelConfig:
         >>> c.transformer.detach_heads, c.transformer.reward_head
         (True, 'slots')
     """
-    return WorldModelConfig.preset(cfg.wm_size, algebra="metaworld", context_frames=cfg.context_frames,
-                                   horizon=cfg.train_horizon, detach_heads=cfg.detach_heads,
-                                   reward_head=cfg.reward_head, tokenizer_norm=cfg.tokenizer_norm,
-                                   tokenizer_kernel=cfg.tokenizer_kernel, copy_logit=cfg.copy_logit)
+    return set_options(cfg.model, {})
 
 
 def model_weights(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -261,26 +293,22 @@ class WorldModelLearner:
         self.frame_stack = int(frame_stack)
         wm_cfg = world_model_config(cfg)
         if wm_cfg.tokenizer.image_size != image_size:
-            raise ValueError(f"the {cfg.wm_size} world model's tokenizer takes {wm_cfg.tokenizer.image_size}px frames, "
+            raise ValueError(f"the world model's tokenizer takes {wm_cfg.tokenizer.image_size}px frames, "
                              f"the env renders {image_size}px: set image_size={wm_cfg.tokenizer.image_size}")
         with torch.random.fork_rng() if seed is not None else contextlib.nullcontext():
             if seed is not None:
                 torch.manual_seed(seed)
             self.model = CoCoWorldModel(wm_cfg, device=self.device)
-        if cfg.wm_init:
-            init = load_checkpoint(cfg.wm_init, device=self.device)
-            if init.config != self.model.config:
-                raise ValueError(f"wm_init={cfg.wm_init}: its world-model config {init.config} differs from this run's "
-                                 f"{self.model.config} (wm_size, context_frames, horizon, detach_heads, reward_head, the tokenizer options, copy_logit and the metaworld actions must match)")
-            self.model.load_state_dict(init.state_dict())
-        self.loss = make_loss(cfg.world_model, self.model, cfg.train_horizon, **cfg.loss_options())
+        if cfg.init:
+            self._load_init(cfg.init)
+        self.loss = make_loss(cfg.loss, self.model, cfg.train_horizon)
         self.tokenizer_loss = TokenizerLoss(self.model.tokenizer)
         self.transformer_optim = torch.optim.AdamW(decay_param_groups(self.model.transformer, cfg.weight_decay),
-                                                   lr=cfg.wm_lr, betas=(0.9, 0.95))
+                                                   lr=cfg.lr, betas=(0.9, 0.95))
         self.tokenizer_optim = torch.optim.AdamW(self.model.tokenizer.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
-        self.clips = slice_buffer(storage, cfg.wm_batch, cfg.context_frames - 1 + cfg.train_horizon)
+        self.clips = slice_buffer(storage, cfg.batch, cfg.model.context_frames - 1 + cfg.train_horizon)
         self.frame_samples = frame_buffer(storage, cfg.tokenizer_batch)
-        self.start_len = max(self.frame_stack, cfg.context_frames)
+        self.start_len = max(self.frame_stack, cfg.model.context_frames)
         self.starts = slice_buffer(storage, cfg.rollouts, self.start_len)
         self.model_env = CoCoWorldModelEnv(self.model, device=self.device, temperature=cfg.temperature,
                                            top_k=cfg.top_k or None, terminate=False)
@@ -292,6 +320,21 @@ class WorldModelLearner:
         # the range of symlog rewards seen in training clips: imagined rewards are clamped to it,
         # so an untrained reward head cannot hand the critic symexp of a large prediction
         self.reward_range = torch.tensor([float("inf"), float("-inf")], device=self.device)
+
+    def _load_init(self, path: str) -> None:
+        """Start from the checkpoint ``path``, whose model config must be this run's."""
+        init = load_checkpoint(path, device=self.device)
+        theirs, ours = flatten(init.config), flatten(self.model.config)
+        differ = [k for k in ours if theirs.get(k) != ours[k] and k not in _SYNCED]
+        if differ:
+            settable = [k for k in differ if f"model.{k}" not in DERIVED]
+            detail = ", ".join(f"{k} ({theirs.get(k)!r} there, {ours[k]!r} here)" for k in differ)
+            fix = [f"set {' '.join(f'mbpo.model.{k}={_cli_value(theirs[k])}' for k in settable)}"] if settable else []
+            if len(settable) < len(differ):
+                fix.append("its actions must be metaworld's and its window (max_frames) model.context_frames + "
+                           "train_horizon frames")
+            raise ValueError(f"mbpo.init={path}: its world model differs from this run's in {detail}; {'; '.join(fix)}")
+        self.model.load_state_dict(init.state_dict())
 
     # ------------------------------------------------------------------ training
     def update_transformer(self) -> dict[str, torch.Tensor]:
@@ -337,7 +380,7 @@ class WorldModelLearner:
         cfg, k = self.config, self.frame_stack
         start = self.starts.sample()  # [R, start_len]: real transitions ending at the start state
         frames = start.get(PIXELS).to(self.device)  # frames t - start_len + 1 .. t
-        td = self.model_env.context(frames[:, self.start_len - cfg.context_frames :])
+        td = self.model_env.context(frames[:, self.start_len - cfg.model.context_frames :])
         td.set(STACK, frames[:, self.start_len - k :].flatten(1, 2))
         with set_exploration_type(ExplorationType.RANDOM):
             roll = self.env.rollout(cfg.horizon, policy, tensordict=td, auto_reset=False, break_when_any_done=False)

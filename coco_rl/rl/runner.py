@@ -23,7 +23,7 @@ Multi-process and Ray collection are the same ``Collector`` with ``num_collector
 ``backend``: environment stepping scales out, the learner stays in this process.
 
 Outputs under ``out``: ``metrics.json`` (the evaluation history, the final evaluation,
-the throughput), ``logs/`` (TorchRL ``CSVLogger`` scalars), ``success.png`` (the success
+the throughput), ``logs/`` (the scalars of TorchRL's logger ``logger=``, CSV by default), ``success.png`` (the success
 curve), for MBPO ``world_model/`` (the trained world model as a checkpoint folder:
 ``CoCoWorldModelEnv(out / "world_model")``, :func:`export_world_model` for a run's latest
 state) and ``state/`` (the resumable state: agent, optimisers, world model, both replay
@@ -47,11 +47,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import ExplorationType, set_exploration_type
-from torchrl.record.loggers.csv import CSVLogger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm.auto import tqdm
 
+from ..cli import flatten_dict
 from ..io import atomic_directory, read_json, write_json
+from ..loggers import make_logger
 from ..models import CoCoWorldModel, save_checkpoint
 from ..training.state import load_optimizer, load_tensors, rng_state, save_optimizer, save_tensors, set_rng_state
 from .config import RLConfig
@@ -69,12 +70,12 @@ WORLD_MODEL_DIR = "world_model"
 AGENT_KEYS = (STACK, "action", ("next", STACK), ("next", "reward"), ("next", "done"), ("next", "terminated"),
               "steps_to_next_obs")
 # fields a resumed run may change; any other difference means another experiment
-_RESUMABLE = {"resume", "progress", "total_frames", "workers", "backend", "ray_address", "device", "out", "eval_every",
+_RESUMABLE = {"resume", "progress", "logger", "total_frames", "workers", "backend", "ray_address", "device", "out", "eval_every",
               "eval_episodes", "checkpoint_every", "log_every"}
 
 
-# the CoCo objective's fields, which a baseline world model never reads
-_COCO_ONLY = tuple(MBPOConfig(world_model="coco").loss_options())
+# the counterfactual terms' options, which a baseline world model never reads
+_COCO_ONLY = ("lambda_cyc", "lambda_zero", "lambda_mir", "cf_fraction", "cf_warmup", "cycle_context", "cycle_target")
 
 
 def _unused_options(flat: dict) -> set[str]:
@@ -82,8 +83,8 @@ def _unused_options(flat: dict) -> set[str]:
     default changed since a DrQ-v2 or baseline-MBPO run's state was written must not stop it."""
     if flat.get("algo") == "drqv2":
         return {k for k in flat if k.startswith("mbpo.")}
-    if flat.get("mbpo.world_model") == "baseline":
-        return {f"mbpo.{k}" for k in _COCO_ONLY}
+    if flat.get("mbpo.loss.kind") == "baseline":
+        return {f"mbpo.loss.{k}" for k in _COCO_ONLY}
     return set()
 
 
@@ -183,16 +184,6 @@ def ray_options(cfg: RLConfig) -> dict:
     return {"ray_init_config": {"address": cfg.ray_address}} if cfg.ray_address else {}
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_differences(saved: dict, cfg: RLConfig) -> str:
     """The options that make a run recorded with config ``saved`` (its ``metrics.json`` or
     state's ``"config"``) another run than ``cfg``'s, as ``"key=old there, new here"`` pairs
@@ -208,8 +199,10 @@ def config_differences(saved: dict, cfg: RLConfig) -> str:
         >>> config_differences(a.to_dict(), parse_overrides(["preset=debug", "algo=drqv2", "seed=3"]))
         'seed=0 there, 3 here'
     """
-    saved, now = _flat(saved), _flat(cfg.to_dict())
-    saved = {**{k: v for k, v in _flat(type(cfg)().to_dict()).items() if k not in saved}, **saved}
+    if isinstance(saved.get("mbpo"), dict):  # a state written before MBPO's config was composed: its names now
+        saved = {**saved, "mbpo": MBPOConfig.from_dict(saved["mbpo"]).to_dict()}
+    saved, now = flatten_dict(saved), flatten_dict(cfg.to_dict())
+    saved = {**{k: v for k, v in flatten_dict(type(cfg)().to_dict()).items() if k not in saved}, **saved}
     unused = _unused_options(now)
     diff = sorted(k for k in set(saved) | set(now)
                   if k not in _RESUMABLE and k not in unused and saved.get(k) != now.get(k))
@@ -237,17 +230,15 @@ def export_world_model(run_dir: str | Path, path: str | Path | None = None, *, d
     config = state.get("config", {})
     if config.get("algo") != "mbpo":
         raise ValueError(f"{run_dir} is a {config.get('algo')!r} run; only MBPO runs have a world model")
-    # options added since the state was written take their defaults (as they ran there);
-    # options since removed are dropped
-    mbpo = MBPOConfig(**{k: v for k, v in config["mbpo"].items() if k in MBPOConfig.__dataclass_fields__})
-    model = CoCoWorldModel(world_model_config(mbpo), device=device)
+    # options added since the state was written take their defaults (as they ran there)
+    model = CoCoWorldModel(world_model_config(MBPOConfig.from_dict(config["mbpo"])), device=device)
     model.load_state_dict(model_weights(load_tensors(run_dir / "state" / "world_model.safetensors", device or "cpu")))
     return save_checkpoint(model, Path(path) if path is not None else run_dir / WORLD_MODEL_DIR,
                            training=_world_model_meta(config, state["frames"]))
 
 
 def _world_model_meta(config: dict, frames: int) -> dict:
-    return {"source": "mbpo", "task": config["task"], "objective": config["mbpo"]["world_model"],
+    return {"source": "mbpo", "task": config["task"], "objective": MBPOConfig.from_dict(config["mbpo"]).loss.kind,
             "frames": frames, "seed": config["seed"], "action_repeat": config["action_repeat"]}
 
 
@@ -430,7 +421,7 @@ class _Run:
     def train(self) -> dict:
         cfg = self.cfg
         self.out.mkdir(parents=True, exist_ok=True)
-        self.logger = CSVLogger(exp_name="logs", log_dir=str(self.out))
+        self.logger = make_logger(cfg.logger, self.out)
         if cfg.demos and not len(self.real.storage):
             with self.timed("demos"):
                 demos, self.demo_success = collect_demos(self.eval_env, cfg.task, cfg.demos, cfg.seed, cfg.demo_noise,
@@ -491,7 +482,7 @@ class _Run:
     def finish(self, session_frames: int, session_seconds: float) -> dict:
         cfg = self.cfg
         result = {
-            "task": cfg.task, "algo": cfg.algo, "world_model": cfg.mbpo.world_model if cfg.algo == "mbpo" else None,
+            "task": cfg.task, "algo": cfg.algo, "world_model": cfg.mbpo.loss.kind if cfg.algo == "mbpo" else None,
             "frames": self.frames, "final": self.history[-1], "history": self.history,
             "frames_per_second": session_frames / session_seconds if session_frames else None,
             "session_seconds": session_seconds, "seconds_all_sessions": self.elapsed + session_seconds,
@@ -506,7 +497,7 @@ class _Run:
             save_checkpoint(self.learner.model, self.out / WORLD_MODEL_DIR,
                             training=_world_model_meta(cfg.to_dict(), self.frames))
         write_json(self.out / "metrics.json", result, default=float)
-        title = f"{cfg.task}: {cfg.algo}" + (f" ({cfg.mbpo.world_model} world model)" if cfg.algo == "mbpo" else "")
+        title = f"{cfg.task}: {cfg.algo}" + (f" ({cfg.mbpo.loss.kind} world model)" if cfg.algo == "mbpo" else "")
         save_success_curve(self.history, self.out / "success.png", title)
         return result
 

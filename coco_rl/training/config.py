@@ -31,7 +31,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from ..cli import flatten, parse
+from ..cli import flatten, flatten_dict, parse
 from ..loggers import LOGGERS
 from ..models import WorldModelConfig
 from ..objectives import LossConfig
@@ -248,10 +248,8 @@ def recorded_options(config: dict) -> dict:
         >>> opts["loss.kind"], opts["model.transformer.n_layer"], opts["model.tokenizer.grid"], "cycle_gate" in opts
         ('baseline', 6, 8, False)
     """
-    if isinstance(config.get("model"), dict):
-        return _flatten_dict(config)
-    if any("." in key for key in config):  # dotted already (JSON made its tuples lists)
-        return {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+    if isinstance(config.get("model"), dict) or any("." in key for key in config):  # nested, or dotted already
+        return flatten_dict(config)
     model = WorldModelConfig.preset(config.get("size", "tiny"))
     out = {f"model.{k}": v for k, v in flatten(model).items() if k != "context_frames"}
     out["model.transformer.max_frames"] = config.get("context_frames", 1) + config.get("horizon", 1)  # DERIVED
@@ -261,16 +259,6 @@ def recorded_options(config: dict) -> dict:
         if old == "tokenizer_grid" and value == 0:  # 0 was the preset's grid
             value = model.tokenizer.grid
         out[FLAT_NAMES.get(old, old)] = value
-    return out
-
-
-def _flatten_dict(tree: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            out.update(_flatten_dict(value, f"{prefix}{key}."))
-        else:
-            out[prefix + key] = tuple(value) if isinstance(value, list) else value
     return out
 
 
