@@ -34,7 +34,7 @@ reads, such as a world-model option for ``drqv2``, does not count); cells of oth
 there are passed over. New runs are recorded in the first folder only. So MBPO studies that
 change only the world model pair with the DrQ-v2 cells recorded once::
 
-    python benchmarks/mbpo.py --report --set demos=5 context_frames=2 ... --methods drqv2 mbpo-baseline mbpo-coco \
+    python benchmarks/mbpo.py --report --set demos=5 mbpo.model.context_frames=2 ... --methods drqv2 mbpo-baseline mbpo-coco \
         --results benchmarks/results/mbpo_recipe benchmarks/results/mbpo
 
 ``--versus DIR`` (with the report) sets this study against another of other options: each
@@ -43,7 +43,7 @@ folder) join the table and the curves as ``<method> @ <DIR's name>``, and each m
 with its own cells there, seed by seed (``<method> - <method> @ <name>``). So a change of one
 option (a shorter exploration schedule, say) is measured against the cells it changes::
 
-    python benchmarks/mbpo.py --report --set demos=5 std_frames=5000 --methods drqv2 \
+    python benchmarks/mbpo.py --report --set demos=5 agent.std_frames=5000 --methods drqv2 \
         --results benchmarks/results/mbpo_drq_std5k --versus benchmarks/results/mbpo
 
 ``--mean-from F`` adds a column (and its paired differences): each run's mean success over
@@ -67,8 +67,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = {"drqv2": ["algo=drqv2"], "mbpo-baseline": ["algo=mbpo", "world_model=baseline"],
-           "mbpo-coco": ["algo=mbpo", "world_model=coco"]}
+METHODS = {"drqv2": ["algo=drqv2"], "mbpo-baseline": ["algo=mbpo", "mbpo.loss.kind=baseline"],
+           "mbpo-coco": ["algo=mbpo", "mbpo.loss.kind=coco"]}
 CPU_TASKS = ("button-press-topdown-wall", "plate-slide")
 
 

@@ -27,6 +27,7 @@ import time
 import torch
 from torchrl.data import Bounded
 
+from coco_rl.cli import set_options
 from coco_rl.rl import DrQV2Agent, DrQV2Config, MBPOConfig, WorldModelLearner
 from coco_rl.rl.mbpo import IMAGINED_KEYS
 from coco_rl.rl.replay import EpisodeWriter, make_storage, toy_episode
@@ -57,7 +58,7 @@ def main(argv=None) -> None:
     agent = DrQV2Agent(spec, (3, 64, 64), DrQV2Config.cpu(), seed=0)
     learners = {}
     for k in args.clip_horizons:
-        cfg = MBPOConfig(**{**base.to_dict(), "world_model": args.world_model, "clip_horizon": k})
+        cfg = set_options(base, {"loss.kind": args.world_model, "clip_horizon": k})
         learners[k] = WorldModelLearner(real, cfg, frame_stack=3, seed=0)
     times = {k: {"transformer": [], "tokenizer": [], "imagine": []} for k in learners}
     ratios = {k: [] for k in learners}
@@ -96,7 +97,7 @@ def main(argv=None) -> None:
         n_im = 1 + after // cfg.rollout_every
         total = (n_tr * med["transformer"] + n_tok * med["tokenizer"] + n_im * med["imagine"]) / 60
         rs = ratios[k]
-        print(f"| {k or f'0 (= horizon {cfg.horizon})'} | {cfg.context_frames + cfg.train_horizon} "
+        print(f"| {k or f'0 (= horizon {cfg.horizon})'} | {cfg.window} "
               f"| {med['transformer']:.3f} | {statistics.median(rs):.2f} [{min(rs):.2f}, {max(rs):.2f}] "
               f"| {med['tokenizer']:.3f} | {med['imagine']:.2f} | {total:.1f} |")
 

@@ -105,7 +105,7 @@ def test_later_results_folders_lend_the_same_runs_and_pass_over_others(tmp_path,
     # DrQ-v2 reads no world-model option: a world-model --set leaves its recorded run the same run
     _cell(other, _config())
     monkeypatch.setattr(bench.subprocess, "run", lambda *a, **k: pytest.fail("a recorded run was started"))
-    args = [*ARGS, "--out", str(out), "--set", "copy_logit=6", "--results", str(mine), str(other)]
+    args = [*ARGS, "--out", str(out), "--set", "mbpo.model.transformer.copy_logit=6", "--results", str(mine), str(other)]
     summary = bench.main(args)
     assert summary["table"][0]["mean"] == 0.75
     assert not (mine / TASK).exists()
