@@ -65,14 +65,16 @@ def test_cpu_preset_keeps_the_main_jobs_values():
     assert as_flat_before(cfg) == before
     # the model's window: 1 context frame + K = 1; the heads' termination weight as the losses had it
     assert cfg.model.transformer.max_frames == 2 and cfg.loss.lambda_termination == 0.1
-    assert set(flatten(cfg)) - set(RENAMED.values()) - set(before) == {
-        "logger", "loss.lambda_termination",
-        *(f"model.tokenizer.{k}" for k in ("image_size", "grid", "channels", "res_blocks", "pixel_channels", "levels")),
-        *(f"model.transformer.{k}" for k in ("vocab_size", "tokens_per_frame", "action_dim", "discrete", "max_frames",
-                                              "n_layer", "n_head", "n_embd", "dropout", "bias", "factored_head",
-                                              "code_levels")),
-        "model.algebra"} - {"model.transformer.factored_head"} | (
-        {"model.transformer.factored_head"} if "model.transformer.factored_head" in flatten(cfg) else set())
+    # and the options the flat config did not have: the logger, the termination weight (the losses'
+    # 0.1), the model's architecture (the tiny preset's, above) and the fields the run derives
+    new = set(flatten(cfg)) - set(RENAMED.values()) - set(before) - {"model.transformer.factored_head"}
+    assert new == {"logger", "loss.lambda_termination", "model.algebra",
+                   *(f"model.tokenizer.{k}" for k in ("image_size", "grid", "channels", "res_blocks", "pixel_channels",
+                                                      "levels")),
+                   *(f"model.transformer.{k}" for k in ("vocab_size", "tokens_per_frame", "action_dim", "discrete",
+                                                        "max_frames", "n_layer", "n_head", "n_embd", "dropout", "bias",
+                                                        "code_levels"))}
+    assert (flatten(cfg)["model.tokenizer.pixel_channels"], flatten(cfg)["model.transformer.dropout"]) == (16, 0.0)
 
 
 def test_loss_defaults_are_the_papers_and_the_presets_override_them():
@@ -164,3 +166,20 @@ def test_logger_choice(tmp_path, monkeypatch):
     log.log_scalar("eval/ARC_ref", 0.5, step=2)
     rows = (tmp_path / "x" / "scalars" / "eval" / "ARC_ref.csv").read_text().split()
     assert rows == ["2,0.5"]
+
+
+def test_a_checkpoint_config_with_a_retired_field(tmp_path):
+    """A checkpoint written while ``factored_head`` existed loads when the field holds its no-op
+    value (false); true is an error that names the field and what to do."""
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
+
+    path = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)), tmp_path / "ckpt")
+    config = json.loads((path / "config.json").read_text())
+    for value, loads in ((False, True), (True, False)):
+        config["model"]["transformer"]["factored_head"] = value
+        (path / "config.json").write_text(json.dumps(config))
+        if loads:
+            assert load_checkpoint(path).config == WorldModelConfig.preset("tiny", horizon=1)
+        else:
+            with pytest.raises(Exception, match=r"transformer.factored_head=True is a retired option.*retrain"):
+                load_checkpoint(path)

@@ -144,7 +144,7 @@ def collect_metaworld(
         image_size: frame size (square).
         max_steps: steps per episode.
         action_repeat: simulator steps per recorded step (the RL recipes use 2: a world model
-            for ``recipes/mbpo_metaworld.py wm_init=`` must see the same steps).
+            for ``recipes/mbpo_metaworld.py mbpo.init=`` must see the same steps).
         explore: probability per step of a uniform random action in place of the noisy
             expert's (:class:`~coco_rl.envs.metaworld.MetaWorldExpertPolicy`); 0 keeps the
             expert-only data, whose actions are nearly a function of the state.

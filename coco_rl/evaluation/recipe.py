@@ -32,7 +32,7 @@ from ..data.storage import DatasetError
 from ..io import write_json
 from ..models import load_checkpoint
 from ..models.transformer import READOUTS
-from ..training.config import apply_overrides, split_pairs
+from ..cli import apply_overrides, split_pairs
 from . import branch, delta, spread_indices
 from .simulator_reference import (branch_form, branch_scores, load_branches, save_branches, simulator_branches,
                                   simulator_reference)
@@ -86,7 +86,7 @@ class EvalConfig:
 
 
 def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
-    cfg = apply_overrides(EvalConfig(), split_pairs(argv))
+    cfg = apply_overrides(EvalConfig(), split_pairs(argv), skip=())
     if not cfg.checkpoint:
         raise ValueError("checkpoint= is required")
     if not cfg.data:

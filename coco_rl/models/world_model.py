@@ -47,9 +47,15 @@ from ..frames import to_uint8
 from .tokenizer import TokenizerConfig, VideoTokenizer
 from .transformer import TransformerConfig, WorldTransformer
 
-__all__ = ["WorldModelConfig", "CoCoWorldModel", "PRESETS"]
+__all__ = ["WorldModelConfig", "CoCoWorldModel", "PRESETS", "RETIRED_FIELDS"]
 
 PRESETS = ("tiny", "small", "medium", "ivideogpt")
+
+RETIRED_FIELDS = {"factored_head": False}
+"""Transformer options retired after their studies, with the value that made them a no-op:
+a checkpoint holding that value loads (the field is dropped), any other is an error."""
+RETIRED_HOW = {"factored_head": "the FSQ digit head did not help (docs/studies/metaworld_context_frames.md); retrain with the "
+                                "joint head, or load it with a coco_rl release from before the option was retired"}
 
 
 @dataclass
@@ -109,6 +115,10 @@ class WorldModelConfig:
         tf = dict(data.get("transformer", {}))
         # configs written before frame decoding existed describe token-decoded models
         tf.setdefault("decoding", "token")
+        for name, default in RETIRED_FIELDS.items():  # a retired option at its default changed nothing
+            if name in tf and tf.pop(name) != default:
+                raise ValueError(f"world-model config: transformer.{name}={data['transformer'][name]!r} is a retired "
+                                 f"option (a model of it cannot be built); {RETIRED_HOW[name]}")
         try:
             return cls(
                 tokenizer=TokenizerConfig(**tok),

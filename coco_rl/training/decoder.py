@@ -5,7 +5,7 @@ so the decoder's reconstruction error enters every pixel metric and caps delta-f
 change smaller than that error is lost in it). The encoder fixes the codes; training only the
 decoder (and its refining convolutions) leaves every code, so every transformer target and
 every trained transformer, as it was, and sharpens the frames. Hence it can follow the
-tokenizer phase (``TrainConfig.decoder_steps``) or be applied to a finished world model
+tokenizer phase (``TrainConfig.tokenizer.decoder_steps``) or be applied to a finished world model
 (``recipes/refine_decoder.py``). Studies whose models share one tokenizer refine it once and
 hand the decoder on (:func:`transplant_decoder`, checked to come from the same encoder), so
 that their models stay paired.
