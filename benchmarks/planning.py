@@ -62,7 +62,7 @@ import torch
 from coco_rl.io import atomic_file, differing_options, label_slug, write_json
 from coco_rl.models.transformer import READOUTS
 from coco_rl.evaluation.stats import format_difference, mean_interval, paired_difference
-from coco_rl.planning.recipe import PLAN_PRESETS, PlanConfig, check_config, model_steps_per_decision, run_planning
+from coco_rl.planning.recipe import PLAN_PRESETS, RETIRED, PlanConfig, check_config, model_steps_per_decision, run_planning
 
 SIMULATOR, RANDOM = "true simulator", "random policy"
 # the planner options a --preset sets where they are not given
@@ -130,10 +130,9 @@ def cell_dir(args, task: str, label: str, seed: int) -> Path:
 def cell_config(args, checkpoint: str, seed: int, out: Path, task: str = "minigrid") -> PlanConfig:
     fields = dict(checkpoint=checkpoint, task=task, planner=args.planner, samples=args.samples,
                   iterations=args.iterations, elites=args.elites, horizon=args.horizon, episodes=args.episodes,
-                  tie_tolerance=getattr(args, "tie_tolerance", 0.0), blur=getattr(args, "blur", 0.0),
+                  tie_tolerance=getattr(args, "tie_tolerance", 0.0),
                   tile=getattr(args, "tile", 0), tile_threshold=getattr(args, "tile_threshold", 0.01),
-                  remember_stays=getattr(args, "remember_stays", False), moves_only=getattr(args, "moves_only", False),
-                  on_done=getattr(args, "on_done", "ignore"), avoid_stays=getattr(args, "avoid_stays", False),
+                  on_done=getattr(args, "on_done", "ignore"),
                   seed=seed, data_seed=args.data_seed, strips=args.strips, threads=args.threads, out=str(out),
                   device=args.device, progress=False, action_repeat=getattr(args, "action_repeat", 1),
                   # only a world model reads it: the simulator's and random policy's cells stay shared
@@ -154,6 +153,7 @@ def run_cell(args, label: str, seed: int, checkpoint: str, task: str = "minigrid
     done = out / "results.json"
     if done.exists():
         old = json.loads(done.read_text())["config"]
+        old = {k: v for k, v in old.items() if not (k in RETIRED and v == RETIRED[k])}  # retired, and off there
         unread = UNREAD["minigrid" if task == "minigrid" else "metaworld"]
         diff = differing_options(old, vars(cfg), ignore=IGNORED + unread, defaults=dataclasses.asdict(PlanConfig()))
         if diff:
@@ -393,17 +393,10 @@ def main(argv=None) -> None:
     parser.add_argument("--elites", type=int, default=None)
     parser.add_argument("--tie-tolerance", type=float, default=0.0,
                         help="categorical CEM: a random sample among those within this relative cost of the best")
-    parser.add_argument("--blur", type=float, default=0.0,
-                        help="add the error of frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost")
     parser.add_argument("--tile", type=int, default=0,
                         help="count the tiles of this side (pixels) that differ from the goal instead of VP²'s summed error")
     parser.add_argument("--tile-threshold", type=float, default=0.01,
                         help="--tile: mean squared difference (0..1) above which a tile differs")
-    parser.add_argument("--moves-only", action="store_true", help="MiniGrid, categorical CEM: never sample the no-op")
-    parser.add_argument("--remember-stays", action="store_true",
-                        help="MiniGrid: imagine a move the real env refuted from this frame as the no-op")
-    parser.add_argument("--avoid-stays", action="store_true",
-                        help="MiniGrid: never repeat, from a frame, an action the real env showed to leave it unchanged")
     parser.add_argument("--on-done", choices=["ignore", "fail"], default="ignore",
                         help="fail: a plan whose env ends its episode (a model's termination head; MiniGrid's GOAL tile "
                              "in the simulator and the real env) missed the goal")

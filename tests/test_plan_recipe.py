@@ -285,8 +285,10 @@ def test_bad_options_name_the_problem(tmp_path):
         parse_plan_args(["planner=beam"])
     with pytest.raises(ValueError, match="unknown option 'horizn'"):
         parse_plan_args(["horizn=3"])
-    with pytest.raises(ValueError, match="blur=-1.0: the blur sigma must be >= 0"):
-        parse_plan_args(["blur=-1"])
+    with pytest.raises(ValueError, match=r"unknown option 'blur'"):
+        parse_plan_args(["blur=8"])  # retired (docs/studies: the blurred cost helps the simulator more than a model)
+    with pytest.raises(ValueError, match=r"unknown option 'avoid_stays'"):
+        parse_plan_args(["avoid_stays=true"])
     with pytest.raises(ValueError, match=r"tile=-8, tile_threshold=0.01: tile >= 0"):
         parse_plan_args(["tile=-8"])
     assert parse_plan_args(["tile=8", "tile_threshold=0.02"]).tile_threshold == 0.02
@@ -374,6 +376,13 @@ def test_benchmark_paired_root_and_resume_refusal(tmp_path):
     # an option MiniGrid never reads (MetaWorld's step limit, whose default changed) is not a difference
     (cell / "results.json").write_text(json.dumps({"config": {**old, "max_steps": 50}, "summary": {"x": 1}}))
     assert bench.run_cell(args, bench.SIMULATOR, 0, "simulator")["summary"] == {"x": 1}
+    # a cell recorded while the retired planner options existed: the same cell when they were off
+    retired_off = {"blur": 0.0, "moves_only": False, "remember_stays": False, "avoid_stays": False}
+    (cell / "results.json").write_text(json.dumps({"config": {**old, **retired_off}, "summary": {"x": 3}}))
+    assert bench.run_cell(args, bench.SIMULATOR, 0, "simulator")["summary"] == {"x": 3}
+    (cell / "results.json").write_text(json.dumps({"config": {**old, **retired_off, "avoid_stays": True}, "summary": {}}))
+    with pytest.raises(SystemExit, match=r"avoid_stays=True \(now None\)"):
+        bench.run_cell(args, bench.SIMULATOR, 0, "simulator")
     # --readout is a world model's option: the simulator's cell run without it stays the same cell
     args.readout = "mean"
     (cell / "results.json").write_text(json.dumps({"config": old, "summary": {"x": 2}}))

@@ -31,17 +31,19 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..actions import get_algebra
 from ..io import atomic_file, write_json
 from ..models.transformer import READOUTS
 from ..cli import parse
 from .cost import GoalImageCost
 from .planners import CategoricalCEMPlanner, CEMGoalPlanner, ExhaustivePlanner, MPPIGoalPlanner
 
-__all__ = ["PlanConfig", "PLAN_PRESETS", "parse_plan_args", "run_planning", "format_summary", "summarise",
+__all__ = ["PlanConfig", "PLAN_PRESETS", "RETIRED", "parse_plan_args", "run_planning", "format_summary", "summarise",
            "model_steps_per_decision", "save_strip", "build_agent", "check_config"]
 
 PLANNERS = ("auto", "cem", "exhaustive", "mppi")
+RETIRED = {"blur": 0.0, "moves_only": False, "remember_stays": False, "avoid_stays": False}
+"""Options retired after their studies (docs/studies/), with the value they ran at when off: a
+recorded cell holding that value is a run of the current config."""
 
 
 @dataclass
@@ -66,18 +68,10 @@ class PlanConfig:
     """Categorical CEM: execute a random sample among those within this relative cost of the best (0: the best)."""
     horizon: int = 4
     """Planning horizon (model steps per candidate)."""
-    blur: float = 0.0
-    """Add the error of the frames blurred by a Gaussian of this sigma (pixels) to VP²'s cost (0: VP²'s cost)."""
     tile: int = 0
     """Count the tiles of this side (pixels) that differ from the goal instead of summing VP²'s error (0: VP²'s sum; MiniGrid's cell: 8)."""
     tile_threshold: float = 0.01
     """``tile > 0``: the mean squared difference (values in 0..1) above which a tile differs."""
-    moves_only: bool = False
-    """MiniGrid, categorical CEM: never sample the no-op (no shortest path uses it)."""
-    remember_stays: bool = False
-    """MiniGrid: imagine a move the real env showed to leave this exact frame unchanged as the no-op (per episode)."""
-    avoid_stays: bool = False
-    """MiniGrid: never take again, from a frame, an action the real env showed to leave that frame unchanged (per episode)."""
     on_done: str = "ignore"
     """``ignore`` (VP²: score every imagined frame) or ``fail``: a plan whose env says its episode ended (a model's termination head; on MiniGrid also the real env and the simulator, which then end episodes on the GOAL tile as MiniGrid does) missed the goal."""
     action_repeat: int = 1
@@ -159,8 +153,6 @@ def check_config(cfg: PlanConfig) -> None:
             raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")
     if cfg.on_done not in ("ignore", "fail"):
         raise ValueError(f"on_done={cfg.on_done!r}: 'ignore' (score every frame) or 'fail' (an ended episode missed the goal)")
-    if not cfg.blur >= 0.0:
-        raise ValueError(f"blur={cfg.blur}: the blur sigma must be >= 0 pixels (0: VP²'s sharp cost)")
     if cfg.tile < 0 or not 0.0 <= cfg.tile_threshold < 1.0:
         raise ValueError(f"tile={cfg.tile}, tile_threshold={cfg.tile_threshold}: tile >= 0 pixels (0: VP²'s summed "
                          "error), tile_threshold in [0, 1)")
@@ -168,13 +160,6 @@ def check_config(cfg: PlanConfig) -> None:
     if cfg.tie_tolerance and not categorical_cem:
         raise ValueError(f"tie_tolerance={cfg.tie_tolerance}: only categorical CEM (task=minigrid, planner=cem) "
                          f"breaks ties; task={cfg.task} planner={cfg.planner} would ignore it")
-    if cfg.moves_only and not categorical_cem:
-        raise ValueError(f"moves_only=true: only categorical CEM on task=minigrid leaves out the no-op "
-                         f"(task={cfg.task}, planner={cfg.planner})")
-    if cfg.remember_stays and cfg.task != "minigrid":
-        raise ValueError(f"remember_stays=true: needs a discrete no-op action (task=minigrid), not task={cfg.task}")
-    if cfg.avoid_stays and cfg.task != "minigrid":
-        raise ValueError(f"avoid_stays=true: needs discrete actions and exact frames (task=minigrid), not task={cfg.task}")
     if cfg.readout not in ("", *READOUTS):
         raise ValueError(f"readout={cfg.readout!r}: argmax, mean, or empty for the checkpoint's own")
     if cfg.elites > cfg.samples:
@@ -218,13 +203,12 @@ def _metaworld_task(name: str) -> str:
 # --------------------------------------------------------------------------- agents
 def _planner(cfg: PlanConfig, env, discrete: bool):
     kind = "cem" if cfg.planner == "auto" else cfg.planner
-    cost = GoalImageCost(blur=(cfg.blur,) if cfg.blur > 0 else (), tile=cfg.tile, tile_threshold=cfg.tile_threshold)
+    cost = GoalImageCost(tile=cfg.tile, tile_threshold=cfg.tile_threshold)
     if discrete:
         if kind == "cem":
-            exclude = (get_algebra("minigrid").zero,) if cfg.moves_only else ()
             return CategoricalCEMPlanner(env, cost=cost, horizon=cfg.horizon, samples=cfg.samples,
                                          iterations=cfg.iterations, elites=cfg.elites, seed=cfg.seed,
-                                         tie_tolerance=cfg.tie_tolerance, exclude=exclude, on_done=cfg.on_done)
+                                         tie_tolerance=cfg.tie_tolerance, on_done=cfg.on_done)
         if kind == "exhaustive":
             return ExhaustivePlanner(env, cost=cost, horizon=cfg.horizon, on_done=cfg.on_done)
         raise ValueError(f"planner={kind}: MPPI plans continuous actions; MiniGrid's are discrete (cem or exhaustive)")
@@ -255,8 +239,7 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
         env = MiniGridStateEnv(terminate_on_goal=cfg.on_done == "fail", device=cfg.device)
         planner = _planner(cfg, env, discrete=True)
         kind = type(planner).__name__
-        stays = get_algebra("minigrid").zero if cfg.remember_stays else None
-        return PlannerAgent(planner, simulator_start(env), remember_stays=stays, avoid_stays=cfg.avoid_stays), {
+        return PlannerAgent(planner, simulator_start(env)), {
             "agent": "simulator", "planner": kind, "budget": _budget(cfg, planner), "label": f"{kind} / true simulator"}
     from ..envs.world_model_env import CoCoWorldModelEnv
 
@@ -274,9 +257,7 @@ def build_agent(cfg: PlanConfig, minigrid: bool, real_action_spec):
                          f"task={cfg.task} needs a MetaWorld model (4-D continuous actions)")
     planner = _planner(cfg, env, discrete=minigrid)
     kind = type(planner).__name__
-    stays = alg.zero if cfg.remember_stays else None
-    return PlannerAgent(planner, world_model_start(env, mcfg.context_frames), remember_stays=stays,
-                        avoid_stays=cfg.avoid_stays), {
+    return PlannerAgent(planner, world_model_start(env, mcfg.context_frames)), {
         "agent": "world_model", "planner": kind, "budget": _budget(cfg, planner), "checkpoint": str(cfg.checkpoint),
         "context_frames": mcfg.context_frames, "readout": env.model.transformer.config.readout,
         "label": f"{kind} / {cfg.checkpoint}"}
