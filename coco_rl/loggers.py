@@ -11,8 +11,10 @@ Examples:
     >>> out = Path(tempfile.mkdtemp())
     >>> log = make_logger("csv", out)
     >>> log.log_scalar("train/loss", 0.5, step=3)
+    >>> log_scalars(log, "eval", {"ARC_ref": 0.9, "form": "branch", "n": 3}, step=0)   # numbers only
+    ['eval/ARC_ref', 'eval/n']
     >>> sorted(p.name for p in (out / "logs" / "scalars").rglob("*.csv"))
-    ['loss.csv']
+    ['ARC_ref.csv', 'loss.csv', 'n.csv']
     >>> make_logger("paper", out)
     Traceback (most recent call last):
     ...
@@ -26,7 +28,7 @@ import os
 
 from torchrl.record.loggers import Logger, get_logger
 
-__all__ = ["LOGGERS", "make_logger"]
+__all__ = ["LOGGERS", "make_logger", "log_scalars"]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
 """The ``logger=`` values: TorchRL's loggers (``csv`` needs no package)."""
@@ -43,3 +45,13 @@ def make_logger(kind: str, out: str | os.PathLike, name: str = "logs") -> Logger
         raise ImportError(f"logger={kind} needs the {package!r} package: pip install 'coco_rl[{kind}]' "
                           f"(or logger=csv, which needs none)")
     return get_logger(kind, logger_name=str(out), experiment_name=name)
+
+
+def log_scalars(logger: Logger, prefix: str, values: dict, step: int = 0) -> list[str]:
+    """Log every number of ``values`` (not bools) as ``<prefix>/<key>`` at ``step``; returns the tags."""
+    tags = []
+    for key, value in values.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            logger.log_scalar(f"{prefix}/{key}", float(value), step=step)
+            tags.append(f"{prefix}/{key}")
+    return tags

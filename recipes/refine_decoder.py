@@ -17,6 +17,7 @@ import torch
 
 from coco_rl.data.trajectories import TrajectoryDataset
 from coco_rl.evaluation.delta import tokenizer_ceiling
+from coco_rl.loggers import LOGGERS, log_scalars, make_logger
 from coco_rl.models.checkpoint import load_checkpoint, save_checkpoint
 from coco_rl.training.decoder import refine_decoder, transplant_decoder
 from coco_rl.training.trainer import tokenizer_frames
@@ -36,6 +37,8 @@ def main(argv=None) -> Path:
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--logger", choices=LOGGERS, default="csv",
+                        help="where the refinement's scalars also go (TorchRL's loggers; beside --out, in <out>_logs/)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -56,6 +59,8 @@ def main(argv=None) -> Path:
             info["ceiling"] = tokenizer_ceiling(model.tokenizer, test, horizon=4)
             print(f"tokenizer on {args.data}/test: {info['ceiling']}")
     out = save_checkpoint(model, args.out, training={"phase": "decoder refinement", **info})
+    log_scalars(make_logger(args.logger, Path(args.out).parent, name=f"{Path(args.out).name}_logs"), "decoder",
+                {**info, **info.get("ceiling", {})})
     print(f"refined checkpoint: {out}")
     return out
 

@@ -183,3 +183,29 @@ def test_a_checkpoint_config_with_a_retired_field(tmp_path):
         else:
             with pytest.raises(Exception, match=r"transformer.factored_head=True is a retired option.*retrain"):
                 load_checkpoint(path)
+
+
+def test_every_recipe_takes_the_logger_option(tmp_path):
+    """logger= (logger=csv the default) in the training, evaluation, planning and RL configs, and
+    --logger for the decoder refinement, whose scalars land in a CSV beside its checkpoint."""
+    import importlib.util
+
+    from coco_rl.evaluation.recipe import parse_eval_args
+    from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
+    from coco_rl.planning.recipe import parse_plan_args
+    from coco_rl.rl.config import parse_overrides as rl_overrides
+
+    assert parse_overrides(["logger=tensorboard"]).logger == "tensorboard"
+    assert rl_overrides(["logger=mlflow"]).logger == "mlflow"
+    assert parse_plan_args(["logger=wandb"]).logger == "wandb"
+    assert parse_eval_args(["checkpoint=c", "data=d", "logger=csv"]).logger == "csv"
+    for parse_args in (parse_overrides, rl_overrides, parse_plan_args):
+        with pytest.raises(ValueError, match="logger='txt'"):
+            parse_args(["logger=txt"])
+    spec = importlib.util.spec_from_file_location("refine", ROOT / "recipes" / "refine_decoder.py")
+    refine = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(refine)
+    model = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1))
+    a, b = save_checkpoint(model, tmp_path / "a"), save_checkpoint(model, tmp_path / "b")
+    refine.main(["--checkpoint", str(a), "--decoder-from", str(b), "--out", str(tmp_path / "refined")])
+    assert (tmp_path / "refined_logs").is_dir()  # the CSV logger's folder (no scalar: nothing was trained)

@@ -30,6 +30,7 @@ from typing import Sequence
 from ..data import MiniSSMB, open_dataset
 from ..data.storage import DatasetError
 from ..io import write_json
+from ..loggers import LOGGERS, log_scalars, make_logger
 from ..models import load_checkpoint
 from ..models.transformer import READOUTS
 from ..cli import apply_overrides, split_pairs
@@ -83,6 +84,8 @@ class EvalConfig:
     out: str = "outputs/eval_worldmodel"
     device: str = "cpu"
     progress: bool = True
+    logger: str = "csv"
+    """Where the metrics also go: ``csv`` (``<out>/logs/``), ``tensorboard``, ``wandb`` or ``mlflow`` (TorchRL's loggers)."""
 
 
 def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
@@ -91,6 +94,8 @@ def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
         raise ValueError("checkpoint= is required")
     if not cfg.data:
         raise ValueError("data= is required (a dataset folder, or raw files with format=)")
+    if cfg.logger not in LOGGERS:
+        raise ValueError(f"logger={cfg.logger!r}: choose one of {', '.join(LOGGERS)}")
     if cfg.aggregate not in ("best", "mean"):
         raise ValueError(f"aggregate={cfg.aggregate!r}: choose best or mean")
     if cfg.lpips not in ("auto", "alex", "vgg", "none"):
@@ -241,6 +246,7 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
               "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,
               "grid": str(grid)}
     write_json(out / "metrics.json", result, default=float)
+    log_scalars(make_logger(cfg.logger, out), "eval", table)
     return result
 
 

@@ -32,6 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..io import atomic_file, write_json
+from ..loggers import LOGGERS, log_scalars, make_logger
 from ..models.transformer import READOUTS
 from ..cli import parse
 from .cost import GoalImageCost
@@ -106,6 +107,8 @@ class PlanConfig:
     out: str = "outputs/plan_worldmodel"
     device: str = "cpu"
     progress: bool = True
+    logger: str = "csv"
+    """Where the summary also goes: ``csv`` (``<out>/logs/``), ``tensorboard``, ``wandb`` or ``mlflow`` (TorchRL's loggers)."""
 
     @classmethod
     def debug(cls) -> "PlanConfig":
@@ -148,6 +151,8 @@ def check_config(cfg: PlanConfig) -> None:
     """Raise ``ValueError`` naming the first bad option (``FileNotFoundError`` for a missing checkpoint)."""
     if cfg.horizon < 1:
         raise ValueError(f"horizon={cfg.horizon}: the planning horizon must be >= 1")
+    if cfg.logger not in LOGGERS:
+        raise ValueError(f"logger={cfg.logger!r}: choose one of {', '.join(LOGGERS)}")
     for name in ("samples", "iterations", "elites", "action_repeat", "episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")
@@ -424,6 +429,7 @@ def run_planning(cfg: PlanConfig) -> dict:
     result = {"config": asdict(cfg), "description": describe, "agent": about, "summary": summarise(records),
               "episodes": records, "seconds": time.perf_counter() - start_time}
     write_json(out / "results.json", result, default=float)
+    log_scalars(make_logger(cfg.logger, out), "plan", result["summary"])
     return result
 
 
