@@ -3,7 +3,7 @@
 # package with its extras) and reuses it afterwards; the install is redone when
 # pyproject.toml changes (the stamp file is older) or .venv is removed.
 #
-#   make train ARGS="loss=baseline out=outputs/baseline"   # options of recipes/train_worldmodel.py
+#   make train ARGS="loss.kind=baseline out=outputs/baseline"   # options of recipes/train_worldmodel.py
 #   make test PYTEST_ARGS="tests/test_actions.py"          # default: the whole suite
 
 PYTHON ?= python3
@@ -20,7 +20,7 @@ STAMP := $(VENV)/.coco_rl-installed
 .DEFAULT_GOAL := help
 
 help:
-	@echo "make train [ARGS='key=value ...']   the main job (recipes/train_worldmodel.py)"
+	@echo "make train [ARGS='key=value ...']   the main job (recipes/train_worldmodel.py; ARGS=help=true lists the options)"
 	@echo "make test [PYTEST_ARGS='...']       the tests (pytest)"
 	@echo "make install                        only the set-up of $(VENV)"
 

@@ -1,7 +1,6 @@
 """benchmarks/paired_study.py: options, resume checks and the paired table (fake runs)."""
 
 import argparse
-import dataclasses
 import importlib.util
 import json
 from pathlib import Path

@@ -162,26 +162,6 @@ def test_exhaustive_planner_on_the_simulator_reaches_a_three_move_goal():
     assert shortest_path(layout, pose(start), pose(goal)) == [FORWARD, FORWARD, RIGHT]
 
 
-def test_blurred_cost_reaches_a_goal_beyond_the_horizon_where_the_sharp_cost_cannot():
-    layout = empty_room()
-    start = MiniGridState(layout, (1, 1), 0)  # the north-west corner, facing east
-    goal = MiniGridState(layout, (5, 5), 1)  # four east, four south, facing south
-    d = pose_distances(layout, pose(start))[pose(goal)]
-    assert d == 9  # forward x4, right, forward x4 (by hand)
-    sim = MiniGridStateEnv()
-    reached = lambda td: pose(sim.states(td)[0]) == pose(goal)
-    results = {}
-    for blur in ((), (16.0,)):
-        planner = ExhaustivePlanner(sim, horizon=2, cost=GoalImageCost(blur=blur))
-        results[blur] = run_episode(sim, sim.start(start), PlannerAgent(planner, simulator_start(sim)), image(goal),
-                                    reached, step_limit=2 * d)
-    # sharp: every pose more than 2 moves away costs the same, so the first sequence (left, left)
-    # wins every tie and the agent turns in place; blurred: the cost falls towards the goal (in
-    # straight-line distance, so the path may zigzag: within the limit, not necessarily shortest)
-    assert not results[()].success and set(results[()].actions) <= {0, 1}
-    assert results[(16.0,)].success and results[(16.0,)].steps <= 2 * d
-
-
 def test_terminate_on_goal_ends_the_episode_only_on_a_step_onto_the_goal_tile():
     layout = empty_room()
     layout[1, 3] = GOAL  # (x=3, y=1)

@@ -6,7 +6,6 @@ goal cost of a frame is exactly ``16 * (2 * (dx / 2) ** 2 + (dy / 2) ** 2) = 8 d
 the optimal plans below follow by hand from that closed form.
 """
 
-import math
 
 import pytest
 import torch
@@ -23,7 +22,6 @@ from coco_rl.planning import (
     correlated_noise,
     shift_plan,
 )
-from coco_rl.planning.cost import gaussian_blur
 
 STEP = 0.25
 MOVES = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [0.0, 0.0]])  # +x, -x, +y, -y, noop
@@ -92,19 +90,6 @@ def test_goal_cost_by_hand():
     assert total.flatten().tolist() == [1.5, 7.5]
 
 
-def test_gaussian_blur_matches_a_2d_convolution():
-    # independent form: one 2-D convolution with the outer product of the normalised 1-D taps
-    x = torch.rand(2, 3, 9, 13, generator=torch.Generator().manual_seed(0))
-    for sigma in (0.7, 2.0, 5.0):
-        r = max(1, math.ceil(3 * sigma))
-        taps = torch.exp(-0.5 * (torch.arange(-r, r + 1.0) / sigma) ** 2)
-        taps = taps / taps.sum()
-        want = torch.nn.functional.conv2d(x.reshape(-1, 1, 9, 13), torch.outer(taps, taps)[None, None], padding=r)
-        assert torch.allclose(gaussian_blur(x, sigma), want.reshape(x.shape), atol=1e-6)
-    with pytest.raises(ValueError, match="sigma must be > 0"):
-        gaussian_blur(x, 0.0)
-
-
 def test_tiled_goal_cost_counts_the_differing_tiles_by_hand():
     goal = torch.zeros(3, 16, 16)  # four 8x8 tiles
     frame = goal.clone()
@@ -126,29 +111,6 @@ def test_tiled_goal_cost_counts_the_differing_tiles_by_hand():
         GoalImageCost(tile=-8)
     with pytest.raises(ValueError, match="tile_threshold must be in"):
         GoalImageCost(tile=8, tile_threshold=1.5)
-
-
-def test_blurred_goal_cost_by_hand_and_falls_with_distance():
-    # a 1x3 strip, sigma 1: taps w(d) = exp(-d^2 / 2) for |d| <= 3, Z = their sum; zero padding
-    # keeps only the taps inside the strip, so a dot at column j blurs to w(|i - j|) / Z along
-    # the row, times w(0) / Z = 1 / Z from the one-row column pass
-    z = sum(math.exp(-(d * d) / 2) for d in range(-3, 4))
-    dot = lambda j: torch.zeros(3, 1, 3).index_fill_(2, torch.tensor([j]), 1.0)
-    cost = GoalImageCost(dot(0), blur=(1.0,))
-    for j in (1, 2):
-        blurred = [(math.exp(-(i ** 2) / 2) - math.exp(-((i - j) ** 2) / 2)) / z**2 for i in range(3)]
-        want = 3 * 2 + 3 * sum(b * b for b in blurred)  # the sharp error (two values of 1 per channel) + blurred
-        assert cost.frame_cost(dot(j)).item() == pytest.approx(want, rel=1e-5)
-    assert cost.frame_cost(dot(0)).item() == 0.0
-    # on a wider floor the sharp cost is flat beyond the goal's cell, the blurred one falls with
-    # distance (the dots stay 3 sigma from the edges, where zero padding would take blur mass away)
-    wide = [torch.zeros(3, 1, 100).index_fill_(2, torch.tensor([j]), 1.0) for j in (30, 40, 50, 60)]
-    sharp, blurred = GoalImageCost(wide[-1]), GoalImageCost(wide[-1], blur=(8.0,))
-    assert len({sharp.frame_cost(w).item() for w in wide[:-1]}) == 1
-    costs = [blurred.frame_cost(w).item() for w in wide]
-    assert costs == sorted(costs, reverse=True) and costs[-1] == 0.0
-    with pytest.raises(ValueError, match="blur sigmas must be > 0"):
-        GoalImageCost(blur=(2.0, -1.0))
 
 
 def test_goal_cost_errors_name_the_shapes():
@@ -223,75 +185,6 @@ class WalledPointEnv(PointEnv):
         blocked = (td["action"].argmax(-1) == 0) & (td["position"][..., 0] >= 0)
         pos = torch.where(blocked[..., None], td["position"], out["position"])
         return out.update({"position": pos, "pixels": render(pos)})
-
-
-def test_remember_stays_imagines_a_refuted_move_as_the_noop():
-    from coco_rl.planning.mpc import PlannerAgent, run_episode
-
-    real, model = WalledPointEnv(discrete=True), PointEnv(discrete=True)  # the model misses the wall
-    goal = render(torch.tensor(GOAL_D))
-    start = lambda frames, state: model.start(state["position"].tolist())
-    runs = {}
-    for stays in (None, 4):  # MOVES[4] is the no-op
-        agent = PlannerAgent(ExhaustivePlanner(model, horizon=2), start, remember_stays=stays)
-        runs[stays] = (run_episode(real, real.start(), agent, goal, lambda td: False, step_limit=4), agent)
-    # the model says +x leads to the goal: without the memory the agent walks into the wall every step
-    assert runs[None][0].actions == [0, 0, 0, 0]
-    # with it: +x once (refuted: the real frame stayed), then -y, the best move with +x imagined as a
-    # no-op; from the new frame +x is tried once more and refuted; then it ties with the no-op (the
-    # real outcome), and the exhaustive planner's lexicographic tie-break picks it
-    result, agent = runs[4]
-    assert result.actions == [0, 3, 0, 0]
-    assert result.frames[-1].equal(render(torch.tensor([0.0, -0.25])))
-    assert [sorted(v) for v in agent.stays.values()] == [[0], [0]]  # +x at the start frame, +x below it
-    with pytest.raises(TypeError, match="remember_stays needs a discrete planner"):
-        PlannerAgent(CEMGoalPlanner(PointEnv(discrete=False), horizon=2), start, remember_stays=0)
-
-
-def test_avoid_stays_never_repeats_a_stay_from_the_same_frame():
-    from coco_rl.planning.mpc import PlannerAgent, run_episode
-
-    real, model = WalledPointEnv(discrete=True), PointEnv(discrete=True)  # the model misses the wall
-    goal = render(torch.tensor(GOAL_D))
-    start = lambda frames, state: model.start(state["position"].tolist())
-    agent = PlannerAgent(ExhaustivePlanner(model, horizon=2), start, avoid_stays=True)
-    result = run_episode(real, real.start(), agent, goal, lambda td: False, step_limit=5)
-    # by hand (frame cost 8 dx² + 4 dy² to the goal (0.5, -0.25)): +x from (0, 0), refuted by the
-    # wall; then the best plan not starting with +x: -y, +x (2.0 + 0.5); from (0, -0.25) +x again,
-    # refuted; then noop, +x (2.0 + 0.5) beats -y, +x and +y, +x (2.25 + 0.75); the noop stays too,
-    # so with +x and noop barred the tie of +y, +x and -y, +x goes to +y (lexicographic)
-    assert result.actions == [0, 3, 0, 4, 2]
-    assert [sorted(v) for v in agent.stays.values()] == [[0], [0, 4]]
-    with pytest.raises(TypeError, match="avoid_stays needs a discrete planner"):
-        PlannerAgent(CEMGoalPlanner(PointEnv(discrete=False), horizon=2), start, avoid_stays=True)
-
-
-def test_categorical_cem_first_step_exclude_bars_only_the_first_step():
-    env = PointEnv(discrete=True)
-    planner = CategoricalCEMPlanner(env, goal=render(torch.tensor(GOAL_D)), horizon=3, samples=64, iterations=2,
-                                    elites=8, seed=0)
-    planner.first_step_exclude = (0,)
-    action = planner(env.start())["action"]
-    first = [a[..., 0, :] if a.ndim == 3 else a for a in env.seen[::3]]  # every rollout's first step
-    assert all(int(f.argmax(-1).eq(0).sum()) == 0 for f in first)
-    assert planner.plan[0, 0].item() == 0.0 and action.argmax().item() != 0
-    assert planner.plan[1:, 0].max().item() > 0.0  # later steps still take +x
-    planner.first_step_exclude = (0, 1, 2, 3, 4)  # nothing left: nothing is excluded
-    planner(env.start())
-
-
-def test_categorical_cem_exclude_never_samples_an_action():
-    env = PointEnv(discrete=True)
-    goal = render(torch.tensor(GOAL_D))
-    planner = CategoricalCEMPlanner(env, goal=goal, horizon=3, samples=64, iterations=2, elites=8, exclude=(0,), seed=0)
-    action = planner(env.start())["action"]
-    # +x (0) is the best first move (see the exhaustive test); left out, every sample avoids it
-    assert env.seen and all(int(a.argmax(-1).eq(0).sum()) == 0 for a in env.seen)
-    assert action.argmax().item() != 0 and planner.plan[..., 0].max().item() == 0.0
-    with pytest.raises(ValueError, match=r"exclude=\(5,\)"):
-        CategoricalCEMPlanner(env, horizon=2, exclude=(5,))
-    with pytest.raises(ValueError, match="leaving at least one"):
-        CategoricalCEMPlanner(env, horizon=2, exclude=(0, 1, 2, 3, 4))
 
 
 def test_categorical_cem_tie_tolerance_draws_among_near_ties():

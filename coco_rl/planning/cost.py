@@ -9,21 +9,11 @@ float in ``[0, 1]`` (uint8 frames are divided by 255; float frames are taken as 
 and the cost of a plan is the sum over every predicted frame ``t = 1..T``. Lower is better
 (a planner's score is ``-cost``).
 
-``blur=(sigma, ...)`` adds, for every ``sigma`` (pixels), the same error between the frame and
-the goal both blurred by a Gaussian of that ``sigma`` (zero padding, truncated at ``3 sigma``)::
-
-    cost_t = sum (frame_t - goal) ** 2  +  sum_sigma sum (G_sigma * frame_t - G_sigma * goal) ** 2
-
-VP²'s cost (``blur=()``, the default) carries no distance where the scene is fully observed and
-only a small part moves: every pose of a MiniGrid agent off the goal differs from the goal image
-in the same two tiles, so beyond the planning horizon all plans cost the same. Blurred, the
-agent's blob overlaps the goal's blob more the nearer it is, so the cost falls with distance.
-
 ``tile=k`` replaces the sharp term by a count of the ``k x k`` tiles that differ from the goal:
 a tile counts when the mean of its ``3 k^2`` squared differences exceeds ``tile_threshold``, and
 each counted tile adds ``3 k^2`` (as if every value in it were off by 1)::
 
-    cost_t = 3 k^2 * #{tiles j : mean_{c, h, w in j} (frame_t - goal)^2 > tile_threshold}  (+ the blur terms)
+    cost_t = 3 k^2 * #{tiles j : mean_{c, h, w in j} (frame_t - goal)^2 > tile_threshold}
 
 A world model's small rendering errors (below the threshold) then cost nothing, where in VP²'s
 sum they make a plan whose frames the model draws less exactly look worse than one it draws
@@ -49,13 +39,6 @@ Examples:
     ([0.0, 3.0], [3.0])
     >>> rollout["next", "goal_cost"].shape
     torch.Size([2, 1])
-    >>> far, near, goal = (torch.zeros(3, 1, 32) for _ in range(3))   # a dot at x = 0, 8 and 16
-    >>> far[:, 0, 0], near[:, 0, 8], goal[:, 0, 16] = 1.0, 1.0, 1.0
-    >>> GoalImageCost(goal)(TensorDict({"next": {"pixels": torch.stack([far, near])}}, [2]))[0].flatten().tolist()
-    [6.0, 6.0]
-    >>> blurred = GoalImageCost(goal, blur=(4.0,))(TensorDict({"next": {"pixels": torch.stack([far, near])}}, [2]))[0]
-    >>> bool(blurred[1] < blurred[0])                                 # the nearer dot costs less
-    True
     >>> goal, near = torch.zeros(3, 8, 16), torch.zeros(3, 8, 16)     # two 8x8 tiles side by side
     >>> goal[0, 2:6, 10:14], near[0, 2:6, 2:6] = 1.0, 1.0             # a red square in the right / left one
     >>> noisy = goal + 0.01 * torch.randn(goal.shape)                 # rendering noise, no wrong tile
@@ -66,15 +49,11 @@ Examples:
 
 from __future__ import annotations
 
-import functools
-import math
-from collections.abc import Sequence
-
 import torch
 from tensordict import NestedKey, TensorDictBase
 from torch import nn
 
-__all__ = ["GoalImageCost", "as_unit_float", "gaussian_blur"]
+__all__ = ["GoalImageCost", "as_unit_float"]
 
 
 def as_unit_float(frames: torch.Tensor, name: str = "frames") -> torch.Tensor:
@@ -86,34 +65,6 @@ def as_unit_float(frames: torch.Tensor, name: str = "frames") -> torch.Tensor:
     raise TypeError(f"{name} must be uint8 (0..255) or floating point (0..1), got {frames.dtype} {tuple(frames.shape)}")
 
 
-@functools.lru_cache(maxsize=32)
-def _blur_matrix(n: int, sigma: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """``[n, n]``: row ``i`` holds the normalised Gaussian taps centred on ``i`` (zero padding,
-    truncated at ``3 sigma``), so ``M @ x`` blurs ``x`` along its first axis. Cached: a planner
-    blurs every imagined step with the same few matrices (callers never write to them)."""
-    radius = max(1, math.ceil(3.0 * sigma))
-    i = torch.arange(n, dtype=dtype, device=device)
-    d = i.view(-1, 1) - i.view(1, -1)
-    taps = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
-    norm = torch.exp(-0.5 * (taps / sigma) ** 2).sum()
-    return torch.where(d.abs() <= radius, torch.exp(-0.5 * (d / sigma) ** 2), torch.zeros((), dtype=dtype)) / norm
-
-
-def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
-    """``images`` ``[..., H, W]`` (float) blurred by a separable Gaussian of ``sigma`` pixels,
-    zero padding, kernel truncated at ``3 sigma``; the same shape back.
-
-    The two 1-D passes are products with ``[H, H]`` and ``[W, W]`` banded matrices: a wide
-    kernel on a 64x64 frame is then two small matrix products instead of a slow convolution.
-    """
-    if not sigma > 0:
-        raise ValueError(f"the blur sigma must be > 0 pixels, got {sigma}")
-    h, w = images.shape[-2:]
-    rows = _blur_matrix(h, float(sigma), images.dtype, images.device)  # (H, H)
-    cols = _blur_matrix(w, float(sigma), images.dtype, images.device)  # (W, W)
-    return rows @ images @ cols.T
-
-
 class GoalImageCost(nn.Module):
     """Summed squared RGB error between predicted frames and a goal image.
 
@@ -123,8 +74,6 @@ class GoalImageCost(nn.Module):
             passed per call.
         pixels_key: where a rollout holds its predicted frames.
         out_key: where :meth:`forward` writes the per-step cost (``None``: write nothing).
-        blur: Gaussian sigmas (pixels) whose blurred errors are added to the sharp one
-            (``()``: VP²'s cost).
         tile: side in pixels of the tiles counted instead of the sharp error (0: VP²'s summed
             error); the frames' height and width must be multiples of it.
         tile_threshold: the mean squared difference (values in ``[0, 1]``) above which a tile
@@ -137,17 +86,12 @@ class GoalImageCost(nn.Module):
         *,
         pixels_key: NestedKey = ("next", "pixels"),
         out_key: NestedKey | None = ("next", "goal_cost"),
-        blur: Sequence[float] = (),
         tile: int = 0,
         tile_threshold: float = 0.01,
     ):
         super().__init__()
         self.pixels_key = pixels_key
         self.out_key = out_key
-        self.blur = tuple(float(s) for s in blur)
-        bad = [s for s in self.blur if not s > 0]
-        if bad:
-            raise ValueError(f"blur sigmas must be > 0 pixels, got {list(blur)}")
         if int(tile) != tile or tile < 0:
             raise ValueError(f"tile must be a whole number of pixels >= 0 (0: VP²'s summed error), got {tile}")
         if not 0.0 <= tile_threshold < 1.0:
@@ -161,16 +105,15 @@ class GoalImageCost(nn.Module):
 
     def max_frame_cost(self, frame: torch.Tensor) -> float:
         """An upper bound on :meth:`frame_cost` for frames shaped like ``frame`` ``[..., 3, H, W]``:
-        ``3 * H * W * (1 + len(blur))``. Every value of a frame, a goal and their blurs (a
-        normalised Gaussian with zero padding) lies in ``[0, 1]``, so each squared difference
-        is at most 1.
+        ``3 * H * W``. Every value of a frame and a goal lies in ``[0, 1]``, so each squared
+        difference is at most 1.
 
         Examples:
-            >>> GoalImageCost(blur=(2.0,)).max_frame_cost(torch.zeros(5, 3, 4, 4))
-            96.0
+            >>> GoalImageCost().max_frame_cost(torch.zeros(5, 3, 4, 4))
+            48.0
         """
         c, h, w = frame.shape[-3:]
-        return float(c * h * w * (1 + len(self.blur)))
+        return float(c * h * w)
 
     def set_goal(self, goal: torch.Tensor) -> None:
         """Store ``goal`` (``[..., 3, H, W]``, uint8 or float) as float in ``[0, 1]``."""
@@ -207,8 +150,6 @@ class GoalImageCost(nn.Module):
             ) from None
         diff = x - g
         cost = diff.square().sum(dim=(-3, -2, -1)) if not self.tile else self._tile_count(diff.square())
-        for sigma in self.blur:  # the blur is linear: blurring the difference blurs frame and goal alike
-            cost = cost + gaussian_blur(diff, sigma).square().sum(dim=(-3, -2, -1))
         return cost.unsqueeze(-1)
 
     def _tile_count(self, sq: torch.Tensor) -> torch.Tensor:

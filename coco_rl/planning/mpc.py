@@ -87,62 +87,21 @@ class PlannerAgent:
         planner: a planner of :mod:`coco_rl.planning` over a model env.
         start: builds the planner's start state from the real frames so far and the real
             env's TensorDict (:func:`world_model_start`, :func:`simulator_start`).
-        remember_stays: the no-op action's index, to remember within an episode every
-            (frame, discrete action) whose execution left the real frame unchanged and to
-            imagine that action as the no-op when planning from that frame again (``None``:
-            off). In a deterministic, fully observed env this is what the real env showed; it
-            stops a planner from choosing, step after step, a move the model gets wrong (a
-            move into a wall that the model shows passing through it, or erasing the agent).
-        avoid_stays: never take, as the first action from a frame, an action the real env
-            showed to leave that exact frame unchanged this episode (the no-op included). In a
-            deterministic env it would stay again, and a goal-reaching episode has no use for
-            staying: it ends at the goal. Stops the loops in which a model's error makes one
-            move into a wall look best decision after decision.
     """
 
-    def __init__(self, planner, start: StartFn, remember_stays: int | None = None, avoid_stays: bool = False):
-        for name, on in (("remember_stays", remember_stays is not None), ("avoid_stays", avoid_stays)):
-            if on and not hasattr(planner, "first_step_as"):
-                raise TypeError(f"{name} needs a discrete planner (categorical CEM, exhaustive), got "
-                                f"{type(planner).__name__}")
+    def __init__(self, planner, start: StartFn):
         self.planner = planner
         self.start = start
-        self.remember_stays = remember_stays
-        self.avoid_stays = bool(avoid_stays)
-        self.stays: dict[bytes, set[int]] = {}
-        """``frame bytes -> actions`` seen to leave that real frame unchanged (this episode)."""
-        self._last: tuple[torch.Tensor, int] | None = None
 
     def begin(self, goal: torch.Tensor) -> None:
         """A new episode towards the goal image ``[3, H, W]``."""
         self.planner.reset()
         self.planner.set_goal(goal)
-        self.stays, self._last = {}, None
 
     def act(self, frames: list[torch.Tensor], state: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         """The action and the start state it was planned from."""
         start = self.start(frames, state)
-        memory = self.remember_stays is not None or self.avoid_stays
-        if memory:
-            self._remember(frames[-1])
-        action = self.planner(start.clone()).get("action")
-        if memory:
-            self._last = (frames[-1], int(action.argmax()) if action.ndim else int(action))
-        return action, start
-
-    def _remember(self, frame: torch.Tensor) -> None:
-        """Record the previous decision if it left the frame unchanged; set the planner's
-        first-step map for planning from ``frame``."""
-        key = frame.cpu().numpy().tobytes()
-        if self._last is not None and torch.equal(self._last[0], frame):
-            self.stays.setdefault(key, set()).add(self._last[1])
-        stays = self.stays.get(key)
-        first = None
-        if stays and self.remember_stays is not None:
-            first = torch.arange(self.planner._n_actions())
-            first[sorted(stays)] = self.remember_stays
-        self.planner.first_step_as = first
-        self.planner.first_step_exclude = tuple(sorted(stays)) if stays and self.avoid_stays else ()
+        return self.planner(start.clone()).get("action"), start
 
     def imagined(self, start: TensorDictBase) -> torch.Tensor | None:
         """The frames the model predicts for the latest plan from ``start``."""

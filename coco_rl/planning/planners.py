@@ -143,10 +143,6 @@ class CategoricalCEMConfig:
     """``execute="best"``: a uniformly random sample among those whose cost is at most
     ``(1 + tie_tolerance) x`` the best (0: the best itself). A model's rendering errors
     otherwise decide between plans its cost cannot tell apart, the same way every step."""
-    exclude: tuple[int, ...] = ()
-    """Action indices never sampled (e.g. a no-op that no shortest path uses: a model that
-    copies the frame exactly under it, as CoCo's zero term trains, makes staying look safest
-    whenever the cost cannot tell the moves apart)."""
 
 
 @dataclass
@@ -451,24 +447,8 @@ class MPPIGoalPlanner(_ContinuousPlanner):
 
 # ------------------------------------------------------------------ discrete planners
 class _DiscretePlanner(_GoalPlanner):
-    first_step_as: torch.Tensor | None = None
-    """``[A]`` action indices (``None``: as they are): the action each first action is
-    imagined as, the executed action being the original one. :class:`~coco_rl.planning.mpc.PlannerAgent`
-    sets it to imagine a move the real env refuted from this observation as the no-op."""
-    first_step_exclude: tuple[int, ...] = ()
-    """Action indices the first step never takes (the later steps may):
-    :class:`~coco_rl.planning.mpc.PlannerAgent` (``avoid_stays``) sets it to the actions the
-    real env showed to leave this observation unchanged."""
-
     def _check_spec(self) -> None:
         self._n_actions()
-
-    def _imagined(self, idx: torch.Tensor) -> torch.Tensor:
-        """Index sequences ``[..., H]`` as imagined: the first step through ``first_step_as``."""
-        if self.first_step_as is None:
-            return idx
-        first = self.first_step_as.to(idx.device)[idx[..., :1]]
-        return torch.cat([first, idx[..., 1:]], -1)
 
     def _n_actions(self) -> int:
         spec = self.action_spec
@@ -512,31 +492,20 @@ class CategoricalCEMPlanner(_DiscretePlanner):
         if not self.config.tie_tolerance >= 0.0:
             raise ValueError(f"tie_tolerance must be >= 0, got {self.config.tie_tolerance}")
         super()._check_spec()
-        n = self._n_actions()
-        self.config.exclude = tuple(int(a) for a in self.config.exclude)
-        if any(not 0 <= a < n for a in self.config.exclude) or len(set(self.config.exclude)) >= n:
-            raise ValueError(f"exclude={self.config.exclude}: action indices in [0, {n}), leaving at least one")
 
     @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         cfg, batch = self.config, tensordict.batch_size
         nb, n = len(batch), self._n_actions()
         gen = self._generator(cfg.seed)
-        allowed = torch.ones(n, device=self.env.device)
-        allowed[list(cfg.exclude)] = 0.0
-        fresh = (allowed / allowed.sum()).expand(*batch, cfg.horizon, n).clone()
+        fresh = torch.full((*batch, cfg.horizon, n), 1.0 / n, device=self.env.device)
         probs = self._warm(fresh, cfg.warm_start)
-        if self.first_step_exclude:
-            first = probs[..., 0, :].clone()
-            first[..., list(self.first_step_exclude)] = 0.0
-            if bool((first.sum(-1) > 0).all()):  # else nothing would be left: exclude nothing
-                probs[..., 0, :] = first / first.sum(-1, keepdim=True)
         self.init_plan = probs.clone()
         for _ in range(cfg.iterations):
             flat = probs.reshape(-1, n)  # [B*H, A] -> draws [B*H, S]
             idx = torch.multinomial(flat, cfg.samples, replacement=True, generator=gen)
             idx = idx.reshape(*batch, cfg.horizon, cfg.samples).movedim(-1, nb)  # [*batch, S, H]
-            cost = self.rollout_cost(tensordict, self._encode(self._imagined(idx)))
+            cost = self.rollout_cost(tensordict, self._encode(idx))
             top = cost.topk(cfg.elites, dim=nb, largest=False).indices
             elites = _gather(idx, top, nb)  # [*batch, elites, H]
             freq = torch.nn.functional.one_hot(elites, n).to(probs.dtype).mean(dim=nb)
@@ -589,12 +558,8 @@ class ExhaustivePlanner(_DiscretePlanner):
         costs = []
         for part in seqs.split(chunk):
             idx = part.expand(*batch, *part.shape)
-            costs.append(self.rollout_cost(tensordict, self._encode(self._imagined(idx))))
+            costs.append(self.rollout_cost(tensordict, self._encode(idx)))
         costs = torch.cat(costs, dim=nb)
-        if self.first_step_exclude:
-            barred = torch.isin(seqs[:, 0], torch.tensor(self.first_step_exclude, device=seqs.device))
-            if not bool(barred.all()):  # else nothing would be left: exclude nothing
-                costs = costs.masked_fill(barred, float("inf"))
         best = costs.argmin(dim=nb)  # first minimum: lexicographic tie-break
         self.sequences, self.costs = seqs, costs
         self.plan = seqs[best]
