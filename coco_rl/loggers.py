@@ -28,7 +28,7 @@ import os
 
 from torchrl.record.loggers import Logger, get_logger
 
-__all__ = ["LOGGERS", "make_logger", "log_scalars"]
+__all__ = ["LOGGERS", "check_logger", "make_logger", "log_scalars"]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
 """The ``logger=`` values: TorchRL's loggers (``csv`` needs no package)."""
@@ -36,10 +36,16 @@ LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
 _PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 
 
-def make_logger(kind: str, out: str | os.PathLike, name: str = "logs") -> Logger:
-    """The ``kind`` logger of a run writing under ``out`` (its experiment ``name``)."""
+def check_logger(kind: str) -> str:
+    """``kind`` if it is one of :data:`LOGGERS`, else a ``ValueError`` naming it (a config's check)."""
     if kind not in LOGGERS:
         raise ValueError(f"logger={kind!r}: choose one of {', '.join(LOGGERS)}")
+    return kind
+
+
+def make_logger(kind: str, out: str | os.PathLike, name: str = "logs") -> Logger:
+    """The ``kind`` logger of a run writing under ``out`` (its experiment ``name``)."""
+    check_logger(kind)
     package = _PACKAGES.get(kind)
     if package and importlib.util.find_spec(package) is None:
         raise ImportError(f"logger={kind} needs the {package!r} package: pip install 'coco_rl[{kind}]' "

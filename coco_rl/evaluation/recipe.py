@@ -30,7 +30,7 @@ from typing import Sequence
 from ..data import MiniSSMB, open_dataset
 from ..data.storage import DatasetError
 from ..io import write_json
-from ..loggers import LOGGERS, log_scalars, make_logger
+from ..loggers import check_logger, log_scalars, make_logger
 from ..models import load_checkpoint
 from ..models.transformer import READOUTS
 from ..cli import apply_overrides, split_pairs
@@ -94,8 +94,7 @@ def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
         raise ValueError("checkpoint= is required")
     if not cfg.data:
         raise ValueError("data= is required (a dataset folder, or raw files with format=)")
-    if cfg.logger not in LOGGERS:
-        raise ValueError(f"logger={cfg.logger!r}: choose one of {', '.join(LOGGERS)}")
+    check_logger(cfg.logger)
     if cfg.aggregate not in ("best", "mean"):
         raise ValueError(f"aggregate={cfg.aggregate!r}: choose best or mean")
     if cfg.lpips not in ("auto", "alex", "vgg", "none"):

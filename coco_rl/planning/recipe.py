@@ -32,7 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..io import atomic_file, write_json
-from ..loggers import LOGGERS, log_scalars, make_logger
+from ..loggers import check_logger, log_scalars, make_logger
 from ..models.transformer import READOUTS
 from ..cli import parse
 from .cost import GoalImageCost
@@ -151,8 +151,7 @@ def check_config(cfg: PlanConfig) -> None:
     """Raise ``ValueError`` naming the first bad option (``FileNotFoundError`` for a missing checkpoint)."""
     if cfg.horizon < 1:
         raise ValueError(f"horizon={cfg.horizon}: the planning horizon must be >= 1")
-    if cfg.logger not in LOGGERS:
-        raise ValueError(f"logger={cfg.logger!r}: choose one of {', '.join(LOGGERS)}")
+    check_logger(cfg.logger)
     for name in ("samples", "iterations", "elites", "action_repeat", "episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)}: must be >= 1")

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 from ..cli import parse
-from ..loggers import LOGGERS
+from ..loggers import check_logger
 from .drqv2 import DrQV2Config
 from .mbpo import DERIVED as MBPO_DERIVED
 from .mbpo import MBPOConfig
@@ -125,8 +125,7 @@ class RLConfig:
     def validate(self) -> "RLConfig":
         if self.algo not in ALGOS:
             raise ValueError(f"algo={self.algo!r}: choose {' or '.join(ALGOS)}")
-        if self.logger not in LOGGERS:
-            raise ValueError(f"logger={self.logger!r}: choose one of {', '.join(LOGGERS)}")
+        check_logger(self.logger)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend={self.backend!r}: choose {' or '.join(BACKENDS)}")
         for name in ("total_frames", "action_repeat", "episode_steps", "image_size", "eval_every", "workers",

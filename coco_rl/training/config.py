@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 from ..cli import flatten, flatten_dict, parse
-from ..loggers import LOGGERS
+from ..loggers import check_logger
 from ..models import WorldModelConfig
 from ..objectives import LossConfig
 
@@ -161,8 +161,7 @@ class TrainConfig:
             raise ValueError(f"horizon={self.horizon}: a training window of >= 1 future steps")
         if self.save_every < 0:
             raise ValueError(f"save_every={self.save_every}: a number of steps >= 0 (0: save at evaluations only)")
-        if self.logger not in LOGGERS:
-            raise ValueError(f"logger={self.logger!r}: choose one of {', '.join(LOGGERS)}")
+        check_logger(self.logger)
         self.sync()
 
     def sync(self) -> None:
