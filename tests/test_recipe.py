@@ -255,7 +255,7 @@ def test_the_model_algebra_comes_from_the_dataset_metadata(tmp_path):
     del meta["algebra"]
     meta_path.write_text(json.dumps(meta))
     cfg = ["preset=debug", f"data.name={root}", f"out={tmp_path / 'o'}", "progress=false", "steps=0", "eval.every=0"]
-    with pytest.raises(DatasetError, match=r"no 'algebra' field .*add \"algebra\": NAME .*or pass algebra=NAME"):
+    with pytest.raises(DatasetError, match=r"no 'algebra' field .*add \"algebra\": NAME .*or pass data.algebra=NAME"):
         run(parse_overrides(cfg))
     # recorded as null (no preset fits): the same advice
     meta["algebra"] = None
@@ -263,9 +263,9 @@ def test_the_model_algebra_comes_from_the_dataset_metadata(tmp_path):
     with pytest.raises(DatasetError, match="records no action algebra"):
         run(parse_overrides(cfg))
     # an unknown name is refused when written, and a preset of the wrong size too
-    with pytest.raises(ValueError, match="data.algebra='dreamer'"):
+    with pytest.raises(ValueError, match="algebra='dreamer'"):
         write_trajectories(tmp_path / "bad", {"train": _square_trajectories(1, 4, 3)}, source="x", algebra="dreamer")
-    with pytest.raises(ValueError, match="data.algebra='robonet' takes 5-D actions, the trajectories have 4-D"):
+    with pytest.raises(ValueError, match="algebra='robonet' takes 5-D actions, the trajectories have 4-D"):
         write_trajectories(tmp_path / "bad", {"train": _square_trajectories(1, 4, 3)}, source="x", algebra="robonet")
 
 

@@ -279,11 +279,11 @@ class TrajectoryDataset:
             raise DatasetError(
                 f"{path} has no 'algebra' field (written before datasets recorded their action algebra; "
                 f"source {self.source!r}): add \"algebra\": NAME to it, NAME one of {sorted(ALGEBRAS)}, "
-                "or pass algebra=NAME to the trainer")
+                "or pass data.algebra=NAME to the trainer")
         name = self.metadata["algebra"]
         if name is None:
             raise DatasetError(f"{path} records no action algebra (\"algebra\": null, source {self.source!r}): "
-                               f"pass algebra=NAME to the trainer, NAME one of {sorted(ALGEBRAS)}")
+                               f"pass data.algebra=NAME to the trainer, NAME one of {sorted(ALGEBRAS)}")
         if name not in ALGEBRAS:
             raise DatasetError(f"{path}: algebra {name!r} is not one of {sorted(ALGEBRAS)}")
         return name
