@@ -140,6 +140,8 @@ def test_dotted_overrides_and_their_errors():
         parse_overrides(["model.transformer.decoding=pixel"])
     with pytest.raises(ValueError, match="logger='paper'"):
         parse_overrides(["logger=paper"])
+    with pytest.raises(ValueError, match=r"transformer.factored_head=True is a retired option; the FSQ digit head"):
+        parse_overrides(["model.transformer.factored_head=true"])
 
 
 def test_set_options_copies():
