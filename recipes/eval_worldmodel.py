@@ -15,7 +15,8 @@ replayed and branched in the simulator under the factual, the inverse and the ze
 and the table also gives the true simulator's own scores; ``tasks=a,b`` keeps those tasks'
 clips (a model trained on one task, e.g. an MBPO run's ``world_model/``). Options are
 ``key=value`` (see ``coco_rl.evaluation.recipe.EvalConfig``). Writes
-``<out>/metrics.json`` and ``<out>/rollouts.png``.
+``<out>/metrics.json`` and ``<out>/rollouts.png``, and the metrics to ``logger=`` (csv, the
+default, under ``<out>/logs/``; tensorboard, wandb or mlflow).
 """
 
 import sys

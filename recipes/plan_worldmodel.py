@@ -13,9 +13,9 @@ Options are ``key=value`` (see ``coco_rl.planning.recipe.PlanConfig``): preset (
 vp2 | vp2_mppi: VP²'s CEM or MPPI settings, for a GPU), checkpoint, task,
 planner (cem | exhaustive | mppi | auto), samples, iterations, elites, horizon,
 action_repeat, episodes, seed, min_distance, max_distance, step_limit, data, max_steps,
-expert_steps, temperature, readout, blur, tile, tile_threshold, tie_tolerance, on_done,
-moves_only, remember_stays, avoid_stays, data_seed, train_seeds, strips,
-threads, out, device. Writes ``<out>/results.json``, ``<out>/goals.npz`` and
+expert_steps, temperature, readout, tile, tile_threshold, tie_tolerance, on_done,
+data_seed, train_seeds, strips, threads, out, device, logger (csv | tensorboard | wandb |
+mlflow: the summary's scalars, under ``<out>/logs/`` for csv). Writes ``<out>/results.json``, ``<out>/goals.npz`` and
 ``<out>/strips/episode_NNN.png``; prints the success table.
 """
 
