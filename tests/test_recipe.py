@@ -224,7 +224,8 @@ def test_recipe_trains_on_a_trajectory_dataset(tmp_path):
     from coco_rl.data.trajectories import write_trajectories
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
-                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                                                     "test": _square_trajectories(2, 10, 1),
+                                                     "val": _square_trajectories(1, 10, 3)}, source="metaworld",
                              algebra="metaworld")
     res = run(parse_overrides(["preset=debug", f"data.name={root}", f"out={tmp_path / 'out'}", "progress=false",
                                "loss.kind=coco", "eval.horizon=3", "steps=4", "eval.every=2", "tokenizer.decoder_steps=3"]))
@@ -326,7 +327,8 @@ def test_recipe_options_of_the_metaworld_fix(tmp_path):
     from coco_rl.training.trainer import describe_objective
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
-                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                                                     "test": _square_trajectories(2, 10, 1),
+                                                     "val": _square_trajectories(1, 10, 3)}, source="metaworld",
                              algebra="metaworld")
     opts = ["preset=debug", f"data.name={root}", f"out={tmp_path / 'out'}", "progress=false", "loss.kind=baseline",
             "eval.horizon=3", "steps=3", "eval.every=3", "model.transformer.detach_heads=true", "model.transformer.reward_head=slots", "model.transformer.readout=mean",
@@ -379,7 +381,8 @@ def test_readout_is_decoding_only_the_weights_do_not_depend_on_it(tmp_path):
     from coco_rl.models.checkpoint import load_checkpoint
 
     root = write_trajectories(tmp_path / "squares", {"train": _square_trajectories(6, 10, 0),
-                                                     "test": _square_trajectories(2, 10, 1)}, source="metaworld",
+                                                     "test": _square_trajectories(2, 10, 1),
+                                                     "val": _square_trajectories(1, 10, 3)}, source="metaworld",
                              algebra="metaworld")
     states = {}
     for readout in ("argmax", "mean"):

@@ -43,7 +43,7 @@ __all__ = ["TrainConfig", "DataConfig", "OptimConfig", "TokenizerPhase", "EvalCo
 METAWORLD_COLLECTION = {"episodes_per_task": 50, "test_episodes_per_task": 2, "noise": 0.1, "action_repeat": 4,
                         "explore": 0.5, "seed": 0}
 """``data.name=metaworld``: the ``collect_metaworld`` options of ``<data.dir>/metaworld_explore50`` (the 6 paper
-tasks, 50 train and 2 test episodes each, the noisy expert with half its steps uniform random, 4 simulator
+tasks, 50 train, 2 test and 2 val episodes each, the noisy expert with half its steps uniform random, 4 simulator
 steps per recorded step), the collection of issue 11's MetaWorld studies:
 ``python -m coco_rl.data.metaworld --root data/metaworld_explore50 --episodes 50 --action-repeat 4 --explore 0.5``."""
 
@@ -112,9 +112,9 @@ class EvalConfig:
     """The controllability evaluations: the curves and the final table."""
 
     every: int = 300
-    """Steps between evaluations on ``states`` test states (the curves; 0: none)."""
+    """Steps between evaluations on ``states`` val states (the curves; 0: none; the final evaluation alone scores test)."""
     states: int = 300
-    """Test states of each curve evaluation."""
+    """Val states of each curve evaluation."""
     horizon: int = 0
     """Rollout steps of the delta-form evaluation on trajectory datasets (0: ``horizon``)."""
     final_states: int = 0
