@@ -17,7 +17,7 @@ def _trajectories(n, seed):
 
 
 def _args(tmp_path, data, *extra):
-    return ["preset=debug", f"data={data}", f"out={tmp_path / 'out'}", "progress=false", "tokenizer_steps=2",
+    return ["preset=debug", f"data.name={data}", f"out={tmp_path / 'out'}", "progress=false", "tokenizer.steps=2",
             "steps=4", *extra]
 
 
@@ -30,7 +30,7 @@ def test_curves_score_val_and_the_final_evaluation_scores_test(ssmb_root, tmp_pa
         return real(model, dataset, indices, **kw)
 
     monkeypatch.setattr(branch, "evaluate", spy)
-    res = run(parse_overrides(_args(tmp_path, ssmb_root, "eval_every=2", "eval_states=10", "final_eval_states=12")))
+    res = run(parse_overrides(_args(tmp_path, ssmb_root, "eval.every=2", "eval.states=10", "eval.final_states=12")))
     # steps 0 and 2 on val, the final evaluation on test, then the curve's last point (step 4) on val
     assert calls == [("val", 10), ("val", 10), ("test", 12), ("val", 10)]
     assert [h["step"] for h in res["history"]] == [0, 2, 4]
@@ -40,14 +40,14 @@ def test_curves_score_val_and_the_final_evaluation_scores_test(ssmb_root, tmp_pa
 def test_a_dataset_without_the_held_out_split_is_an_error(tmp_path):
     no_val = write_trajectories(tmp_path / "no_val", {"train": _trajectories(2, 0), "test": _trajectories(1, 1)},
                                 source="toy", algebra="metaworld")
-    with pytest.raises(DatasetError, match=r"no 'val' split .*needed by the curves \(eval_every=2; 0 turns them off\)"):
-        run(parse_overrides(_args(tmp_path, no_val, "eval_every=2")))
-    res = run(parse_overrides(_args(tmp_path, no_val, "eval_every=0", "steps=1")))  # no curves: test alone suffices
+    with pytest.raises(DatasetError, match=r"no 'val' split .*needed by the curves \(eval.every=2; 0 turns them off\)"):
+        run(parse_overrides(_args(tmp_path, no_val, "eval.every=2")))
+    res = run(parse_overrides(_args(tmp_path, no_val, "eval.every=0", "steps=1")))  # no curves: test alone suffices
     assert res["history"] == [] and res["final"]["n_clips"] == 6  # the test episode's 6 one-step windows, not train's 12
     train_only = write_trajectories(tmp_path / "train_only", {"train": _trajectories(2, 0)}, source="toy",
                                     algebra="metaworld")
     with pytest.raises(DatasetError, match=r"no 'test' split \(it has \['train'\]\)"):  # not evaluated on train
-        run(parse_overrides(_args(tmp_path, train_only, "eval_every=0")))
+        run(parse_overrides(_args(tmp_path, train_only, "eval.every=0")))
 
 
 def test_planning_episodes_come_from_the_split_asked_for():
