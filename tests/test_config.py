@@ -67,7 +67,7 @@ def test_cpu_preset_keeps_the_main_jobs_values():
     assert cfg.model.transformer.max_frames == 2 and cfg.loss.lambda_termination == 0.1
     # and the options the flat config did not have: the logger, the termination weight (the losses'
     # 0.1), the model's architecture (the tiny preset's, above) and the fields the run derives
-    new = set(flatten(cfg)) - set(RENAMED.values()) - set(before) - {"model.transformer.factored_head"}
+    new = set(flatten(cfg)) - set(RENAMED.values()) - set(before)
     assert new == {"logger", "loss.lambda_termination", "model.algebra",
                    *(f"model.tokenizer.{k}" for k in ("image_size", "grid", "channels", "res_blocks", "pixel_channels",
                                                       "levels")),
@@ -140,8 +140,8 @@ def test_dotted_overrides_and_their_errors():
         parse_overrides(["model.transformer.decoding=pixel"])
     with pytest.raises(ValueError, match="logger='paper'"):
         parse_overrides(["logger=paper"])
-    with pytest.raises(ValueError, match=r"transformer.factored_head=True is a retired option; the FSQ digit head"):
-        parse_overrides(["model.transformer.factored_head=true"])
+    with pytest.raises(ValueError, match=r"unknown option 'model.transformer.factored_head'"):
+        parse_overrides(["model.transformer.factored_head=true"])  # retired
 
 
 def test_set_options_copies():

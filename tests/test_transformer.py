@@ -86,29 +86,6 @@ def test_copy_logit_adds_its_gain_to_the_current_token_and_generation_agrees():
 
 
 @pytest.mark.parametrize("decoding", DECODINGS)
-def test_factored_head_sums_digit_logits(decoding):
-    # vocab 40 = levels (2, 4, 5): code c has digits c % 2, (c // 2) % 4, (c // 8) % 5
-    net = make(False, decoding=decoding, factored_head=True, code_levels=(2, 4, 5))
-    torch.nn.init.normal_(net.action_emb.weight, std=0.5)
-    assert net.lm_head.out_features == 11
-    ctx = torch.randint(0, 40, (2, 1, 9))
-    act = actions(2, 2, False)
-    out = net(ctx, act, torch.randint(0, 40, (2, 2, 9)))
-    digits = net.lm_head(out["hidden"])  # (B, K, N, 11)
-    c = 27  # digits 1, 1, 3
-    want = digits[..., 1] + digits[..., 2 + 1] + digits[..., 6 + 3]
-    torch.testing.assert_close(out["logits"][..., c], want)
-    # the code distribution is the product of the digits' distributions
-    p = out["logits"].softmax(-1)[..., c]
-    q = digits[..., :2].softmax(-1)[..., 1] * digits[..., 2:6].softmax(-1)[..., 1] * digits[..., 6:].softmax(-1)[..., 3]
-    torch.testing.assert_close(p, q)
-    gen = {m: net.generate(ctx, act, cache=m)["tokens"] for m in ("full", "none")}
-    assert torch.equal(gen["full"], gen["none"])
-    with pytest.raises(ValueError, match="code_levels"):
-        make(decoding=decoding, factored_head=True, code_levels=(2, 4))
-
-
-@pytest.mark.parametrize("decoding", DECODINGS)
 def test_top_k_one_is_greedy(decoding):
     net = make(decoding=decoding)
     ctx = torch.randint(0, 40, (2, 1, 9))

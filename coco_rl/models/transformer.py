@@ -83,12 +83,8 @@ class TransformerConfig:
     """``"frame"``: a whole future frame per forward pass (block-causal); ``"token"``: one token per pass."""
     grid_conv: bool = True
     """Frame decoding: a depthwise 3x3 convolution over each frame's token grid inside every MLP."""
-    factored_head: bool = False
-    """Predict each FSQ digit of a code (``sum(code_levels)`` logits, summed into the joint
-    code's logit) instead of ``vocab_size`` independent codes: codes that share a digit share
-    evidence, and the code distribution is the product of the digits'."""
     code_levels: tuple[int, ...] = ()
-    """The tokenizer's FSQ levels (synced by ``WorldModelConfig``); needed by ``factored_head``."""
+    """The tokenizer's FSQ levels (synced by ``WorldModelConfig``); needed by ``readout="mean"``."""
     detach_heads: bool = False
     """The reward and termination heads read the trunk's features under stop-gradient, so their
     losses never reach the trunk. On raw MetaWorld rewards (up to 40 a step) the reward MSE's

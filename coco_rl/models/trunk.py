@@ -61,19 +61,7 @@ class TransformerTrunk(nn.Module, ABC):
         self.drop = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(d, bias=config.bias)
-        if config.factored_head:
-            # checked here, not in the config: WorldModelConfig syncs code_levels after building it
-            if math.prod(config.code_levels) != config.vocab_size:
-                raise ValueError(f"factored_head needs code_levels whose product is vocab_size={config.vocab_size}, "
-                                 f"got {config.code_levels}")
-            self.lm_head = nn.Linear(d, sum(config.code_levels), bias=False)
-            # digit_map[i-th digit's value row, code] = 1: the joint logit is the sum of its digits'
-            digits = FSQ(config.code_levels).indices_to_digits(torch.arange(config.vocab_size))  # (V, d)
-            rows = [F.one_hot(digits[:, i], lv).T for i, lv in enumerate(config.code_levels)]
-            self.register_buffer("digit_map", torch.cat(rows, 0).float(), persistent=False)
-        else:
-            self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
-            self.digit_map = None
+        self.lm_head = nn.Linear(d, config.vocab_size, bias=False)
         # the mean readout's code of every index; empty (None) until that readout is asked for
         self.register_buffer("code_table", None, persistent=False)
         if config.readout == "mean":
@@ -120,12 +108,9 @@ class TransformerTrunk(nn.Module, ABC):
         return self.reward_head(x.detach() if self.config.detach_heads else x)
 
     def logits(self, hidden: torch.Tensor, current: torch.Tensor | None = None) -> torch.Tensor:
-        """``hidden [..., N, D]`` -> ``[..., N, V]`` (under ``factored_head`` each code's logit is
-        the sum of its digits'); with ``copy_logit``, slot ``j``'s logit of
+        """``hidden [..., N, D]`` -> ``[..., N, V]``; with ``copy_logit``, slot ``j``'s logit of
         ``current[..., j]`` (the token it holds now) gains the learned ``copy_gain``."""
         out = self.lm_head(hidden)
-        if self.digit_map is not None:
-            out = out @ self.digit_map.to(out.dtype)  # (..., sum(levels)) -> (..., V)
         if self.copy_gain is None or current is None:
             return out
         bonus = self.copy_gain.to(out.dtype).expand(current.shape).unsqueeze(-1)

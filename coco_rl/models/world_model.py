@@ -78,9 +78,6 @@ class WorldModelConfig:
             self.transformer = TransformerConfig(**self.transformer)
         alg = get_algebra(self.algebra)
         t = self.transformer
-        for name, default in RETIRED_FIELDS.items():
-            if getattr(t, name, default) != default:
-                raise ValueError(f"transformer.{name}={getattr(t, name)!r} is a retired option; {RETIRED_HOW[name]}")
         t.vocab_size = self.tokenizer.vocab_size
         t.code_levels = tuple(self.tokenizer.levels)
         t.tokens_per_frame = self.tokenizer.tokens_per_frame
