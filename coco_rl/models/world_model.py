@@ -54,8 +54,8 @@ PRESETS = ("tiny", "small", "medium", "ivideogpt")
 RETIRED_FIELDS = {"factored_head": False}
 """Transformer options retired after their studies, with the value that made them a no-op:
 a checkpoint holding that value loads (the field is dropped), any other is an error."""
-RETIRED_HOW = {"factored_head": "the FSQ digit head did not help (docs/studies/metaworld_context_frames.md); retrain with the "
-                                "joint head, or load it with a coco_rl release from before the option was retired"}
+RETIRED_HOW = {"factored_head": "the FSQ digit head did not help (docs/studies/metaworld_context_frames.md): retrain "
+                                "the model with the joint head, or load it with coco_rl at commit 1309ec9 or earlier"}
 
 
 @dataclass
