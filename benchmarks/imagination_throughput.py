@@ -66,6 +66,7 @@ def build(args):
     """The model the child times, its inputs, and one call of the timed work."""
     import torch
 
+    from coco_rl.cli import set_options
     from coco_rl.models import CoCoWorldModel, WorldModelConfig
     from coco_rl.models.transformer import make_transformer
 
