@@ -66,11 +66,12 @@ def build(args):
     """The model the child times, its inputs, and one call of the timed work."""
     import torch
 
+    from coco_rl.cli import set_options
     from coco_rl.models import CoCoWorldModel, WorldModelConfig
     from coco_rl.models.transformer import make_transformer
 
     device = torch.device(args.device)
-    config = WorldModelConfig.preset(args.size, horizon=args.horizon, decoding=args.decoding)
+    config = set_options(WorldModelConfig.preset(args.size, horizon=args.horizon), {"transformer.decoding": args.decoding})
     tf = config.transformer
     if args.tokens_per_frame:  # smoke tests only: token rows at a smaller frame
         if args.what not in ("tokens", "peer"):

@@ -7,16 +7,19 @@ is the run asked for), where a finished run's ``metrics.json`` and an interrupte
 saved state lie, the options that resume one, and the values a report reads from a
 finished run.
 
-Option names are data: a recorded run's config is flattened to dotted names
-(``{"model": {"size": "tiny"}}`` reads ``model.size``) and its old names are mapped by the
-recipe's :attr:`Recipe.aliases` (old name -> current name) before it is compared, so a run
-recorded under an option's former name still counts as done.
+Option names are data: dotted (``model.transformer.copy_logit``), as the recipes' parser
+(:mod:`coco_rl.cli`) takes them. A run recorded before the configs were composed holds the
+old flat names; each recipe compares it through its config's own translation (the alias
+tables ``coco_rl.training.config.FLAT_NAMES`` and ``coco_rl.rl.mbpo.FLAT_NAMES``), so such a
+run still counts as done.
 
 Examples:
-    >>> flat_config({"model": {"size": "tiny", "transformer": {"copy_logit": 6.0}}, "steps": 10})
-    {'model.size': 'tiny', 'model.transformer.copy_logit': 6.0, 'steps': 10}
-    >>> translate({"copy_logit": 6.0, "steps": 10}, {"copy_logit": "model.transformer.copy_logit"})
-    {'model.transformer.copy_logit': 6.0, 'steps': 10}
+    >>> TRAIN = RECIPES["train_worldmodel"]
+    >>> want = TRAIN.want(["loss.kind=baseline"])
+    >>> TRAIN.differences(want, want)
+    ''
+    >>> TRAIN.differences({**want, "model.transformer.copy_logit": 6.0, "out": "elsewhere"}, want)
+    'model.transformer.copy_logit=6.0 (now 0.0)'
 """
 
 from __future__ import annotations
@@ -25,32 +28,10 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Mapping
 
+from coco_rl.cli import flatten, flatten_dict
 from coco_rl.io import differing_options, read_json
 
-__all__ = ["Recipe", "TrainWorldModel", "MBPOMetaWorld", "PlanWorldModel", "RECIPES", "flat_config", "translate"]
-
-
-def flat_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """A nested config as one level of dotted names."""
-    out: dict[str, Any] = {}
-    for key, value in config.items():
-        if isinstance(value, Mapping):
-            out.update(flat_config(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
-def translate(config: Mapping[str, Any], aliases: Mapping[str, str]) -> dict[str, Any]:
-    """``config`` (flat) with each old option name of ``aliases`` renamed to its current name;
-    a config holding both names of one option is an error naming them."""
-    out = {}
-    for key, value in config.items():
-        name = aliases.get(key, key)
-        if name in out:
-            raise ValueError(f"the recorded config sets {name!r} twice (as {key!r} and under its current name)")
-        out[name] = value
-    return out
+__all__ = ["Recipe", "TrainWorldModel", "MBPOMetaWorld", "PlanWorldModel", "RECIPES", "option_pairs"]
 
 
 def _text(value: Any) -> str:
@@ -74,8 +55,6 @@ class Recipe:
     script = ""
     metrics_file = "metrics.json"
     """What the recipe writes into ``out=`` when it finishes."""
-    aliases: Mapping[str, str] = {}
-    """Old option name -> current name, for configs recorded before a rename."""
     bounds: tuple[float, float] | None = None
     """The range of the report's values (a rate's interval is printed clipped to it)."""
 
@@ -132,24 +111,27 @@ class TrainWorldModel(Recipe):
     """``recipes/train_worldmodel.py``: the main job's defaults (the ``cpu`` preset) plus a cell's options."""
 
     name, script = "train_worldmodel", "recipes/train_worldmodel.py"
-    aliases: Mapping[str, str] = {}
-    LOCATIONS = {"out": "out", "data_dir": "data_dir", "tokenizer": "tokenizer", "init": "init"}
-    # options that say where files live or how a run is shown, not what is trained
-    IGNORED = (*LOCATIONS.values(), "progress", "resume", "save_every")
+    LOCATIONS = {"out": "out", "data_dir": "data.dir", "tokenizer": "tokenizer.init", "init": "init"}
+    # options that say where files live or how a run is shown, not what is trained (a preset's
+    # name neither: the values it sets are compared one by one)
+    IGNORED = (*LOCATIONS.values(), "progress", "resume", "save_every", "logger", "preset")
     METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
     SAVE_EVERY = 250
     """Training steps between a run's saved train states: an interrupted cell loses at most these."""
 
     def want(self, pairs: list[str]) -> dict:
+        """The dotted options of the config the recipe builds."""
         from coco_rl.training import parse_overrides
 
-        return _as_dict(parse_overrides(pairs))
+        return flatten(parse_overrides(pairs))
 
     def differences(self, recorded, want) -> str:
         from coco_rl.training import TrainConfig
+        from coco_rl.training.config import recorded_options
 
-        old, new = (_located(translate(flat_config(c), self.aliases)) for c in (recorded, want))
-        diff = differing_options(old, new, ignore=self.IGNORED, defaults=flat_config(_as_dict(TrainConfig())))
+        # a run recorded under the old flat names is read under the dotted ones
+        old, new = _located(recorded_options(dict(recorded))), _located(flatten_dict(want))
+        diff = differing_options(old, new, ignore=self.IGNORED, defaults=flatten(TrainConfig()))
         return ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
 
     def config_of(self, metrics):
@@ -194,7 +176,6 @@ class MBPOMetaWorld(Recipe):
     success rate at frame counts (``at``) and, with ``mean_from``, its mean over the later evaluations."""
 
     name, script = "mbpo_metaworld", "recipes/mbpo_metaworld.py"
-    aliases: Mapping[str, str] = {}
     bounds = (0.0, 1.0)  # success rates
 
     def want(self, pairs: list[str]):
@@ -205,7 +186,7 @@ class MBPOMetaWorld(Recipe):
     def differences(self, recorded, want) -> str:
         from coco_rl.rl.runner import config_differences
 
-        return config_differences(_nest(translate(flat_config(recorded), self.aliases)), want)
+        return config_differences(dict(recorded), want)  # a state of the old flat names is read under the new
 
     def config_of(self, metrics):
         if "config" not in metrics or "frames" not in metrics:
@@ -246,7 +227,7 @@ def train_shared_tokenizer(runner, pairs: list[str], tokenizer: Path) -> None:
 
     job = Path(runner.out) / ".tokenizer_job"
     shutil.rmtree(job, ignore_errors=True)
-    cfg = parse_overrides([*pairs, f"out={job}", f"data_dir={runner.data_dir}", "progress=true"])
+    cfg = parse_overrides([*pairs, f"out={job}", f"data.dir={runner.data_dir}", "progress=true"])
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, runner.threads * runner.jobs))
     try:
@@ -280,7 +261,6 @@ class PlanWorldModel(Recipe):
     (``checkpoint=simulator``, MiniGrid) or a random policy (``checkpoint=random``)."""
 
     name, script, metrics_file = "plan_worldmodel", "recipes/plan_worldmodel.py", "results.json"
-    aliases: Mapping[str, str] = {}
     bounds = (0.0, 1.0)  # success rates
     # options that place or show a cell, not what it plans
     IGNORED = ("out", "progress", "strips", "threads", "device")
@@ -294,11 +274,12 @@ class PlanWorldModel(Recipe):
         return _as_dict(parse_plan_args(pairs))
 
     def differences(self, recorded, want) -> str:
-        from coco_rl.planning.recipe import PlanConfig
+        from coco_rl.planning.recipe import RETIRED, PlanConfig
 
         unread = self.UNREAD["minigrid" if want["task"] == "minigrid" else "metaworld"]
-        old, new = (translate(flat_config(c), self.aliases) for c in (recorded, want))
-        diff = differing_options(old, new, ignore=self.IGNORED + unread, defaults=_as_dict(PlanConfig()))
+        # a cell recorded while a retired option existed is the same cell where it was off
+        recorded = {k: v for k, v in recorded.items() if not (k in RETIRED and v == RETIRED[k])}
+        diff = differing_options(recorded, want, ignore=self.IGNORED + unread, defaults=_as_dict(PlanConfig()))
         return ", ".join(f"{k}={a!r} (now {b!r})" for k, (a, b) in diff.items())
 
     def config_of(self, metrics):
@@ -317,24 +298,12 @@ def _as_dict(cfg) -> dict:
     return cfg.to_dict() if hasattr(cfg, "to_dict") else dataclasses.asdict(cfg)
 
 
-def _nest(flat: Mapping[str, Any]) -> dict:
-    """Dotted names back to a nested dict (``config_differences`` reads the recorded layout)."""
-    out: dict = {}
-    for key, value in flat.items():
-        *parents, leaf = key.split(".")
-        node = out
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    return out
-
-
 def _located(options: dict) -> dict:
     """``options`` with a dataset path read as its folder name: a study's ``data`` is
     ``{data_dir}/<name>``, and the data folder is a location (one run may be recorded from
     ``data``, another from ``/abs/data``), not an option."""
-    data = options.get("data")
-    return {**options, "data": Path(data).name} if isinstance(data, str) and "/" in data else options
+    data = options.get("data.name")
+    return {**options, "data.name": Path(data).name} if isinstance(data, str) and "/" in data else options
 
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (TrainWorldModel(), MBPOMetaWorld(), PlanWorldModel())}

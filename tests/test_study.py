@@ -60,7 +60,7 @@ def test_every_definition_loads_and_every_compared_run_differs_from_its_referenc
             assert TRAIN.differences(wa, wb) or ca.start_from != cb.start_from, (name, a, b)
     cycle = study.load_study("cycle")
     for c in study.cells(cycle, seeds=[0]):
-        assert (TRAIN.want(study_recipes.option_pairs(c.options))["lambda_cyc"] > 0) == (c.label != cycle.control)
+        assert (TRAIN.want(study_recipes.option_pairs(c.options))["loss.lambda_cyc"] > 0) == (c.label != cycle.control)
 
 
 def test_a_bad_definition_names_its_problem(tmp_path):
@@ -95,23 +95,24 @@ def test_equal_compute_control_gets_ratio_times_the_steps():
 
     default = study.cells(s, seeds=[0], ratio=2.0)
     assert cell_of(default, "baseline").options["steps"] == 2 * TrainConfig.cpu().steps
-    assert TRAIN.want(study_recipes.option_pairs(cell_of(default, "coco").options))["loss"] == "coco"  # the main job's
+    assert TRAIN.want(study_recipes.option_pairs(cell_of(default, "coco").options))["loss.kind"] == "coco"  # the main job's
     with pytest.raises(SystemExit, match="--ratio"):
         study.cells(s, seeds=[0])
 
 
 def test_options_are_the_studys_then_set_then_the_runs_own(tmp_path):
-    import dataclasses
-
+    from coco_rl.cli import flatten
     from coco_rl.training import TrainConfig
 
     s = study.load_study("warmstart_weights")
-    c = cell_of(study.cells(s, seeds=[3], sets={"lambda_zero": "2", "cf_fraction": "0.5"}), "coco, cf_fraction=0.25", 3)
+    sets = {"loss.lambda_zero": "2", "loss.cf_fraction": "0.5"}
+    c = cell_of(study.cells(s, seeds=[3], sets=sets), "coco, cf_fraction=0.25", 3)
     want = TRAIN.want(study_recipes.option_pairs(c.options))
     # by hand: the cpu preset, the study's options, the command line, then the run's own
-    expected = dataclasses.replace(TrainConfig.cpu(), data="small", steps=800, final_eval_states=600, eval_every=0,
-                                   tokenizer_steps=1000, lambda_zero=2.0, cf_fraction=0.25, loss="coco", seed=3)
-    assert want == dataclasses.asdict(expected)
+    expected = {**flatten(TrainConfig.cpu()), "data.name": "small", "steps": 800, "eval.final_states": 600,
+                "eval.every": 0, "tokenizer.steps": 1000, "loss.lambda_zero": 2.0, "loss.cf_fraction": 0.25,
+                "loss.kind": "coco", "seed": 3}
+    assert want == expected
     planning = study.load_study("planning")
     todo = study.cells(planning, seeds=[1], sets={"readout": "mean"}, variables={"models": "/m"})
     assert cell_of(todo, "coco", 1, "minigrid").options["checkpoint"] == "/m/seed1/coco/checkpoint"
@@ -123,12 +124,17 @@ def test_options_are_the_studys_then_set_then_the_runs_own(tmp_path):
 
 
 def test_old_option_names_are_mapped_before_comparing():
-    flat = study_recipes.flat_config({"model": {"transformer": {"copy_logit": 6.0}}, "steps": 10})
-    assert flat == {"model.transformer.copy_logit": 6.0, "steps": 10}
-    old = {"copy_logit": 6.0, "steps": 10}
-    assert study_recipes.translate(old, {"copy_logit": "model.transformer.copy_logit"}) == flat
-    with pytest.raises(ValueError, match="sets 'model.transformer.copy_logit' twice"):
-        study_recipes.translate({**old, **flat}, {"copy_logit": "model.transformer.copy_logit"})
+    """A run recorded under the flat names (here a committed one) is the run of the dotted
+    definition, and a difference is named by the dotted name."""
+    record = ROOT / "benchmarks/results/paired/metaworld_local50_ctx2k2_zero/seed0/baseline/metrics.json"
+    old = json.loads(record.read_text())["meta"]["config"]
+    assert "copy_logit" in old and "loss" in old and not any("." in k for k in old)  # the flat names
+    cell = _train_cell("metaworld_local50_ctx2k2_zero", "baseline", 0)
+    assert cell.options["model.transformer.copy_logit"] == 6.0 and cell.options["loss.kind"] == "baseline"
+    want = TRAIN.want(study_recipes.option_pairs(cell.options))
+    assert TRAIN.differences(old, want) == ""
+    assert TRAIN.differences({**old, "copy_logit": 0.0}, want) == "model.transformer.copy_logit=0.0 (now 6.0)"
+    assert TRAIN.differences({**old, "tokenizer_steps": 5}, want) == "tokenizer.steps=5 (now 2000)"
 
 
 # ------------------------------------------------------------------ finding and refusing runs
@@ -143,13 +149,13 @@ def test_a_finished_run_with_other_options_is_refused(tmp_path):
     opts = r.want(cell)
     write_metrics(r.out_folder(cell), opts)
     assert r.done(cell)["metrics"]["meta"]["config"]["seed"] == 0  # equal options: reused
-    with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\)"):
-        r.done(_train_cell(lr="0.5"))
+    with pytest.raises(SystemExit, match=r"other options: optim\.lr=0\.001 \(now 0\.5\)"):
+        r.done(_train_cell(**{"optim.lr": "0.5"}))
     # recorded before tokenizer_grid existed: it ran as the default (0) does, not as 16
-    write_metrics(r.out_folder(cell), {k: v for k, v in opts.items() if k != "tokenizer_grid"})
+    write_metrics(r.out_folder(cell), {k: v for k, v in opts.items() if k != "model.tokenizer.grid"})
     assert r.done(cell) is not None
-    with pytest.raises(SystemExit, match=r"tokenizer_grid=0 \(now 16\)"):
-        r.done(_train_cell(tokenizer_grid="16"))
+    with pytest.raises(SystemExit, match=r"model\.tokenizer\.grid=8 \(now 16\)"):
+        r.done(_train_cell(**{"model.tokenizer.grid": "16"}))
 
 
 def test_a_run_recorded_from_another_data_dir_is_the_same_run(tmp_path):
@@ -157,12 +163,12 @@ def test_a_run_recorded_from_another_data_dir_is_the_same_run(tmp_path):
     data/<name>; another dataset name does not."""
     r = runner("metaworld_local50_ctx2k2_zero_dec", tmp_path)
     cell = _train_cell("metaworld_local50_ctx2k2_zero_dec", "baseline", 1)
-    assert cell.options["data"] == "data/metaworld_explore50"
-    elsewhere = {**r.want(cell), "data": "/work/main/data/metaworld_explore50", "data_dir": "/work/main/data"}
+    assert cell.options["data.name"] == "data/metaworld_explore50"
+    elsewhere = {**r.want(cell), "data.name": "/work/main/data/metaworld_explore50", "data.dir": "/work/main/data"}
     write_metrics(r.out_folder(cell), elsewhere, {"x": 4})
     assert r.done(cell)["metrics"]["final"] == {"x": 4}
-    write_metrics(r.out_folder(cell), {**elsewhere, "data": "/d/metaworld_r2n01"})
-    with pytest.raises(SystemExit, match="data='metaworld_r2n01' \\(now 'metaworld_explore50'\\)"):
+    write_metrics(r.out_folder(cell), {**elsewhere, "data.name": "/d/metaworld_r2n01"})
+    with pytest.raises(SystemExit, match="data.name='metaworld_r2n01' \\(now 'metaworld_explore50'\\)"):
         r.done(cell)
 
 
@@ -184,7 +190,7 @@ def test_a_run_of_another_study_under_the_same_out_is_linked_in(tmp_path, monkey
     twin = r.out / "metaworld_local50_ctx2k2" / "seed1" / "coco"
     write_metrics(twin, r.want(cell), {"x": 3})
     # other options, or another seed: nothing to reuse
-    assert r.twin(_train_cell("metaworld_local50_ctx2k2_nozero", "coco", 1, lr="0.003")) is None
+    assert r.twin(_train_cell("metaworld_local50_ctx2k2_nozero", "coco", 1, **{"optim.lr": "0.003"})) is None
     assert r.twin(_train_cell("metaworld_local50_ctx2k2_nozero", "coco", 0)) is None
     assert r.run(cell)["metrics"]["final"] == {"x": 3}
     linked = r.out / "metaworld_local50_ctx2k2_nozero" / "seed1" / "coco"
@@ -200,8 +206,8 @@ def test_results_record_is_a_finished_run_and_gets_each_finished_run(tmp_path, m
     cell2 = _train_cell(seed=2)
     write_metrics(tmp_path / "results" / cell2.folder, r.want(cell2), {"x": 1})
     assert r.run(cell2)["metrics"]["final"] == {"x": 1}
-    with pytest.raises(SystemExit, match=r"other options: lr=0\.001 \(now 0\.5\); delete it or pick another --results"):
-        r.run(_train_cell(seed=2, lr="0.5"))
+    with pytest.raises(SystemExit, match=r"other options: optim\.lr=0\.001 \(now 0\.5\); delete it or pick another --results"):
+        r.run(_train_cell(seed=2, **{"optim.lr": "0.5"}))
     cell0 = _train_cell()
     write_metrics(r.out_folder(cell0), r.want(cell0), {"x": 5})
     r.run(cell0)
@@ -238,8 +244,8 @@ def test_a_cell_runs_resumes_and_is_recorded_with_its_provenance(tmp_path, monke
     (cut / "metrics.json").unlink()
     (cut / "record.json").unlink()
     (tmp_path / "results" / cell.folder / "record.json").unlink()
-    with pytest.raises(SystemExit, match=r"unfinished run 'coco' seed 0 was started with other options: lr=0\.001 \(now 0\.5\)"):
-        r.run(_train_cell(lr="0.5"))
+    with pytest.raises(SystemExit, match=r"unfinished run 'coco' seed 0 was started with other options: optim\.lr=0\.001 \(now 0\.5\)"):
+        r.run(_train_cell(**{"optim.lr": "0.5"}))
     assert len(started) == 1
 
 
@@ -264,16 +270,15 @@ def test_the_shared_tokenizer_is_trained_alone_and_checked(tmp_path, ssmb_root):
     r = runner("equal_compute", tmp_path, data_dir=str(tmp_path))
     target = tmp_path / "out" / "tokenizer"
     threads = torch.get_num_threads()
-    study_recipes.train_shared_tokenizer(r, ["preset=debug", f"data={ssmb_root}", "tokenizer_steps=3", "seed=7"], target)
+    study_recipes.train_shared_tokenizer(r, ["preset=debug", f"data.name={ssmb_root}", "tokenizer.steps=3", "seed=7"], target)
     assert torch.get_num_threads() == threads  # restored for the caller
     assert not (tmp_path / "out" / ".tokenizer_job").exists()
     assert json.loads((target / "config.json").read_text())["training"]["tokenizer_steps"] == 3
     load_checkpoint(target)
     tok = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", algebra="metaworld", horizon=1)), tmp_path / "tok")
-    grid8 = ["size=tiny"]
-    study_recipes.check_shared_tokenizer(tok, grid8)  # the same architecture: fine
+    study_recipes.check_shared_tokenizer(tok, [])  # the cpu preset's tiny model: the same architecture
     with pytest.raises(SystemExit, match=r"'grid': 8.*'grid': 16.*its own --out"):
-        study_recipes.check_shared_tokenizer(tok, ["size=tiny", "tokenizer_grid=16"])
+        study_recipes.check_shared_tokenizer(tok, ["model.tokenizer.grid=16"])
 
 
 # ------------------------------------------------------------------ the report
@@ -435,6 +440,13 @@ def test_planning_cells_refuse_other_options_and_ignore_unread_ones(tmp_path):
     # an option MiniGrid never reads (MetaWorld's step limit) is not a difference
     (folder / "results.json").write_text(json.dumps({"config": {**old, "max_steps": 50}, "summary": {"x": 1}}))
     assert r.done(sim)["metrics"]["summary"] == {"x": 1}
+    # a cell recorded while the retired planner options existed: the same cell where they were off
+    retired_off = {"blur": 0.0, "moves_only": False, "remember_stays": False, "avoid_stays": False}
+    (folder / "results.json").write_text(json.dumps({"config": {**old, **retired_off}, "summary": {"x": 3}}))
+    assert r.done(sim)["metrics"]["summary"] == {"x": 3}
+    (folder / "results.json").write_text(json.dumps({"config": {**old, **retired_off, "avoid_stays": True}}))
+    with pytest.raises(SystemExit, match=r"avoid_stays=True \(now None\)"):
+        r.done(sim)
     coco = cell_of(study.cells(s, seeds=[0], variables={"models": str(tmp_path / "none")}), "coco", 0, "minigrid")
     with pytest.raises(SystemExit, match="run 'coco' seed 0: checkpoint=.*none/seed0/coco/checkpoint: no such checkpoint"):
         r.want(coco)
