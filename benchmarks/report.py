@@ -170,32 +170,32 @@ def imagination_rows(root: Path) -> list[Row]:
     return out
 
 
-RECIPE_CMD = ("`python benchmarks/paired_study.py --study metaworld_local50_ctx2k2_zero_dec --steps 7000 --seeds 0 1 2 "
-              "--results benchmarks/results/paired`, then `recipes/eval_worldmodel.py checkpoint=RUN readout=mean`")
-MBPO_CMD = "`python benchmarks/mbpo.py --results benchmarks/results/mbpo`"
+RECIPE_CMD = ("`python benchmarks/study.py run metaworld_local50_ctx2k2_zero_dec`, "
+              "then `recipes/eval_worldmodel.py checkpoint=RUN readout=mean`")
+MBPO_CMD = "`python benchmarks/study.py run mbpo`"
+BRANCH_CMD = ("`MUJOCO_GL=egl python recipes/eval_worldmodel.py checkpoint=CKPT data=data/metaworld_explore50 "
+              "simulator_branches=true max_clips=96 readout=mean`")
 RL_METHODS = {"DrQ-v2": "drqv2", "MBPO-baseline": "mbpo-baseline", "MBPO-CoCo": "mbpo-coco"}
 
 ROWS = [
     Row("MetaWorld recipe (`preset=metaworld`), delta ARC_ref, mean readout, 3 seeds", RECIPE_CMD, recipe_arc),
     Row("same, drift energy DE under the zero action (lower is stiller)", RECIPE_CMD, recipe_de),
     Row("same, branch ARC against the simulator's own futures (chance 1/3), mean readout",
-        "`MUJOCO_GL=egl python benchmarks/metaworld_branches.py --data data/metaworld_explore50 --max-clips 96 "
-        "--readout mean --checkpoints ...`", recipe_branch),
+        BRANCH_CMD, recipe_branch),
     Row("the true MetaWorld simulator in delta form (why ARC_inv < 0 is no flaw)",
-        "`MUJOCO_GL=egl python benchmarks/simulator_inverse.py`", simulator_inverse),
+        "`MUJOCO_GL=egl python experiments/simulator_inverse.py`", simulator_inverse),
     Row("RL success at 30,000 frames, button press, 3 seeds", MBPO_CMD, rl_success("mbpo", "button press", RL_METHODS)),
     Row("RL success at 30,000 frames, plate-slide, 3 seeds", MBPO_CMD, rl_success("mbpo", "plate-slide", RL_METHODS)),
-    Row("DrQ-v2 with `std_frames=5000`, success at 30,000 frames, 3 seeds",
-        "`python benchmarks/mbpo.py --set demos=5 std_frames=5000 --methods drqv2 "
-        "--results benchmarks/results/mbpo_drq_std5k`",
+    Row("DrQ-v2 with `agent.std_frames=5000`, success at 30,000 frames, 3 seeds",
+        "`python benchmarks/study.py run mbpo_drq_std5k`",
         lambda root: ", ".join(f"{task} {interval_text(_success(root, 'mbpo_drq_std5k', task, 'drqv2'), 2, clip=(0.0, 1.0))}"
                                for task in TASKS)),
     Row("MBPO with the MetaWorld recipe's world model, button press, success at 30,000 frames, 3 seeds",
-        "`python benchmarks/mbpo.py --set demos=5 context_frames=2 clip_horizon=2 tokenizer_norm=channel "
-        "tokenizer_kernel=1 copy_logit=6 --results benchmarks/results/mbpo_recipe`",
+        "`python benchmarks/study.py run mbpo_recipe`",
         rl_success("mbpo_recipe", "button press", {"MBPO-baseline": "mbpo-baseline", "MBPO-CoCo": "mbpo-coco"})),
     Row("the MBPO runs' world models, branch ARC against the simulator (chance 1/3)",
-        "`MUJOCO_GL=egl python benchmarks/metaworld_branches.py --checkpoints ...`", mbpo_world_models),
+        "`MUJOCO_GL=egl python recipes/eval_worldmodel.py checkpoint=CKPT data=D simulator_branches=true`",
+        mbpo_world_models),
 ]
 
 

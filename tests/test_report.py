@@ -54,8 +54,7 @@ def test_a_row_from_hand_made_records_and_the_others_absent(tmp_path):
     assert f"DrQ-v2 {0.6:.2f} [{0.6 - half:.2f}, {0.6 + half:.2f}]" in lines[2]
     # MBPO-CoCo: mean 0.2, sd 0.3464, half-width 0.861: [-0.66, 1.06] clipped to [0, 1]
     assert lines[2] == (
-        "| RL success at 30,000 frames, button press, 3 seeds | `python benchmarks/mbpo.py --results "
-        "benchmarks/results/mbpo` | DrQ-v2 0.60 [0.35, 0.85], MBPO-baseline 0.20 [0.20, 0.20], "
+        "| RL success at 30,000 frames, button press, 3 seeds | `python benchmarks/study.py run mbpo` | DrQ-v2 0.60 [0.35, 0.85], MBPO-baseline 0.20 [0.20, 0.20], "
         "MBPO-CoCo 0.20 [0.00, 1.00] |")
 
 
