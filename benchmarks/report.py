@@ -91,7 +91,7 @@ def recipe_de(root: Path) -> str:
 
 
 def _branch_scores(path: Path, labels: dict[str, str]) -> dict[str, float]:
-    """``ARC_branch`` of each labelled model in a ``metaworld_branches.py`` ``scores.json``."""
+    """``ARC_branch`` of each labelled model in a simulator-branch ``scores.json`` (the records under ``metaworld_branches/``)."""
     scores = load(path)
     by_label = {v["label"]: v["branch"]["ARC_branch"] for v in scores.values() if isinstance(v, dict) and "label" in v}
     missing = [lab for lab in labels.values() if lab not in by_label]

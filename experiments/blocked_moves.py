@@ -16,8 +16,8 @@ planner exploits such predictions (an agent gone differs from the goal in one ti
 It also counts the training split's transitions by action and blockage.
 
     python experiments/blocked_moves.py --data data/mini_ssmb_small \\
-        --checkpoints outputs/paired_study/equal_compute/seed0/baseline/checkpoint \\
-                      outputs/paired_study/equal_compute/seed0/coco/checkpoint
+        --checkpoints outputs/study/equal_compute/seed0/baseline/checkpoint \\
+                      outputs/study/equal_compute/seed0/coco/checkpoint
 
 ``--failures DIR`` also draws, per checkpoint, the first forward predictions that lose the
 agent (columns: the state, the true next frame, the prediction) as ``DIR/<n>_forward_failures.png``.

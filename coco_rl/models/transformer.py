@@ -98,7 +98,7 @@ class TransformerConfig:
     readout: str = "argmax"
     """Greedy decoding's pick of a slot's code: ``"argmax"`` (the most likely code) or
     ``"mean"`` (each FSQ digit's expectation under the softmax, rounded to its level: the
-    readout that matches ``lambda_pix``'s regression, where the most likely code can stay the
+    readout that matches ``loss.lambda_pix``'s regression, where the most likely code can stay the
     current one while the mass moves to its neighbours). Sampling ignores it."""
     copy_logit: float = 0.0
     """Frame decoding: the starting value of a learned bonus on the logit of the token the slot

@@ -1,5 +1,5 @@
 """Closed-loop goal-image MPC: the episode loop of ``recipes/plan_worldmodel.py`` and
-``benchmarks/planning.py``.
+of the planning studies (``python benchmarks/study.py run planning``).
 
 At every step an agent picks an action from the real observation: a
 :class:`PlannerAgent` builds the planner's start state from it (a world model: its

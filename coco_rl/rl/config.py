@@ -108,7 +108,7 @@ class RLConfig:
 
     @classmethod
     def cpu(cls) -> "RLConfig":
-        """The CPU scale of ``benchmarks/mbpo.py``: 30k frames, smaller heads and batches."""
+        """The CPU scale of the MBPO studies (``python benchmarks/study.py run mbpo``): 30k frames, smaller heads and batches."""
         return cls()
 
     @classmethod

@@ -112,7 +112,7 @@ def _mbpo_model(size: str = "tiny") -> WorldModelConfig:
 def _mbpo_loss() -> LossConfig:
     """MBPO's CoCo: its zero term on a quarter of each clip batch, no cycle (as the main job:
     docs/training.md) and no mirror (the mirrored corner view is no scene MetaWorld renders, and
-    the term cost CoCo its branch score on the library's MetaWorld collection: docs/evaluation.md)."""
+    the term cost CoCo its branch score on the library's MetaWorld collection: docs/studies/metaworld_context_frames.md)."""
     return LossConfig(lambda_cyc=0.0, lambda_mir=0.0, cf_fraction=0.25)
 
 

@@ -185,7 +185,7 @@ class TrainConfig:
 
     @classmethod
     def metaworld(cls) -> "TrainConfig":
-        """Issue 11's MetaWorld recipe (docs/evaluation.md, "MetaWorld in brief"): the library's
+        """Issue 11's MetaWorld recipe (docs/studies/metaworld.md): the library's
         MetaWorld collection with half its steps random (``data.name=metaworld``, collected when
         missing), the per-patch tokenizer and a decoder refined on its codes, two context frames,
         two-step windows, the heads detached, the copy logit, the mean readout; 7,000 steps,
