@@ -3,10 +3,12 @@
     python benchmarks/loss_step_time.py                 # tiny preset, Mini-SSMB clips, CPU
     python benchmarks/loss_step_time.py --size small --device cuda --batch 16 --repeats 15
 
-Same model, same pre-tokenized batches, same process. One *step* is what the training
-recipe times per iteration: the loss forward (for MSC2/CoCo including the greedy reference
-rollout of the cycle term), backward and the AdamW update; tokenization is excluded (the
-recipe tokenizes the stream once). Each *repeat* runs one block of ``--steps`` steps per
+Same model, same pre-tokenized batches, same process. One *step* is the main job's
+transformer step (:func:`coco_rl.training.trainer.world_model_updater`, a
+:class:`~coco_rl.optim.WorldModelUpdater` with ``TrainConfig.cpu()``'s optimiser settings):
+the loss forward (for MSC2/CoCo including the greedy reference rollout of the cycle term),
+backward, the gradient clipping and the AdamW update; tokenization is excluded (the recipe
+tokenizes the stream once). Each *repeat* runs one block of ``--steps`` steps per
 loss, the blocks of all losses back to back in an order rotated from repeat to repeat, so
 that slow phases of a shared machine hit every loss alike; a block's figure is the median
 of its step times. The ratio of a loss is taken within each repeat (its block median over
@@ -34,6 +36,8 @@ import torch
 from coco_rl.data import MiniSSMB, make_mini_ssmb
 from coco_rl.models import CoCoWorldModel, WorldModelConfig
 from coco_rl.objectives import make_loss
+from coco_rl.training import TrainConfig
+from coco_rl.training.trainer import loss_options, world_model_updater
 
 LOSSES = ("baseline", "msc2", "asc2", "coco")
 
@@ -78,21 +82,14 @@ def main() -> None:
     for f in args.cf_fractions:
         losses[f"coco-nocyc@{f:g}"] = make_loss("coco", model, args.horizon, lambda_cyc=0.0, cf_fraction=f)
     # the main job's own objective (TrainConfig.cpu(): its loss, weights, cf_fraction, cycle options)
-    from coco_rl.training import TrainConfig
-    from coco_rl.training.trainer import loss_options
-
     main_job = TrainConfig.cpu()
     losses["main job"] = make_loss(main_job.loss, model, args.horizon, **loss_options(main_job))
     names = list(losses)
-    opt = torch.optim.AdamW(model.transformer.parameters(), lr=1e-4)
+    # one updater per loss, each the main job's step (its own AdamW state on the shared model)
+    updaters = {name: world_model_updater(main_job, model, loss_fn) for name, loss_fn in losses.items()}
 
-    def step(loss_fn, batch):
-        out = loss_fn(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        opt.step()
-        return out
+    def step(name, batch):
+        return updaters[name].update(batch)
 
     def sync():
         if device.type == "cuda":
@@ -100,7 +97,7 @@ def main() -> None:
 
     for name in names:  # warm-up: allocator, kernels, AdamW state
         for batch in batches[:2]:
-            step(losses[name], batch)
+            step(name, batch)
     block = {name: [] for name in names}  # block medians, one per repeat
     valid = []
     for r in range(args.repeats):
@@ -109,7 +106,7 @@ def main() -> None:
             for batch in batches:
                 sync()
                 start = time.perf_counter()
-                out = step(losses[name], batch)
+                out = step(name, batch)
                 sync()
                 per.append(time.perf_counter() - start)
                 if name == "msc2":
@@ -125,7 +122,7 @@ def report(args, names, block, valid) -> str:
         f"{args.repeats} interleaved repeats of {args.steps} steps per loss; "
         f"invertible share of sequences {statistics.mean(valid):.2f}",
         "step (ms): median over repeats of the block median of one training step (loss forward incl. the",
-        "  cycle's greedy rollout, backward, AdamW; batches pre-tokenized)",
+        "  cycle's greedy rollout, backward, gradient clipping, AdamW; batches pre-tokenized)",
         "ratio: median over repeats of (block median / baseline block median of the same repeat);",
         "  spread: min-max of those per-repeat ratios",
         f"{'loss':<18}{'step (ms)':>11}{'ratio':>9}{'spread':>16}",

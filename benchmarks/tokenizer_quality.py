@@ -10,25 +10,23 @@ delta-form ARC_ref (:func:`coco_rl.evaluation.delta.tokenizer_ceiling`): a world
 this tokenizer cannot score above ``ARC_ref ceiling``. ``--grid-side``, ``--channels``,
 ``--res-blocks``, ``--pixel-channels`` and ``--levels`` override the size preset.
 
-Trains like the recipe's tokenizer phase (AdamW, warm-up + cosine, MSE + 0.1 L1 + the
-worst-tile term; ``--tile-weight 0`` for the plain pixel loss) on the
-training frames (:func:`~coco_rl.training.trainer.tokenizer_frames`: every state and each
-episode's final frame, as the recipe) and reports, on held-out test frames (the same
-selection), PSNR and SSIM of the
-reconstruction, the codes used and their perplexity, and the wall time. Writes
-``--grid`` with test frames and their reconstructions.
+Trains with the recipe's tokenizer step (:class:`~coco_rl.optim.TokenizerUpdater`: AdamW,
+warm-up + cosine, MSE + 0.1 L1 + the worst-tile term; ``--tile-weight 0`` for the plain
+pixel loss) on the training frames (:func:`~coco_rl.training.trainer.tokenizer_frames`:
+every state and each episode's final frame, as the recipe) and reports, on held-out test
+frames (the same selection), PSNR and SSIM of the reconstruction, the codes used and their
+perplexity, and the wall time. Writes ``--grid`` with test frames and their reconstructions.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import tempfile
 import time
 
 import torch
-from tensordict import TensorDict
-
 from tqdm.auto import tqdm
 
 from coco_rl.data import MiniSSMB, make_mini_ssmb, open_dataset
@@ -38,7 +36,8 @@ from coco_rl.frames import to_uint8
 from coco_rl.metrics.video import psnr, ssim
 from coco_rl.models import TokenizerConfig, VideoTokenizer
 from coco_rl.objectives import TokenizerLoss
-from coco_rl.training.trainer import _lr, tokenizer_frames
+from coco_rl.optim import TokenizerUpdater, warmup_cosine
+from coco_rl.training.trainer import tokenizer_frames
 from coco_rl.viz import save_frame_grid
 
 
@@ -69,18 +68,12 @@ def main(argv=None) -> dict:
                  "pixel_channels": args.pixel_channels, "levels": tuple(args.levels or ())}
     config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v})
     tok = VideoTokenizer(config)
-    loss_fn = TokenizerLoss(tok, tile_weight=args.tile_weight)
-    opt = torch.optim.AdamW(tok.parameters(), lr=args.lr, weight_decay=0.0)
+    schedule = functools.partial(warmup_cosine, total=args.steps, peak=args.lr, warmup=args.warmup)
+    updater = TokenizerUpdater(TokenizerLoss(tok, tile_weight=args.tile_weight), lr=args.lr, schedule=schedule)
     frames = tokenizer_frames(train.data)
     start = time.perf_counter()
-    for step in tqdm(range(args.steps), desc="tokenizer"):
-        for g in opt.param_groups:
-            g["lr"] = _lr(step, args.steps, args.lr, args.warmup)
-        idx = torch.randint(0, len(frames), (args.batch,))
-        out = loss_fn(TensorDict(pixels=frames[idx], batch_size=[args.batch]))
-        opt.zero_grad(set_to_none=True)
-        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-        opt.step()
+    for _ in tqdm(range(args.steps), desc="tokenizer"):
+        updater.update_frames(frames, args.batch)  # the global generator, seeded above
     seconds = time.perf_counter() - start
     tok.eval()
     truth = tokenizer_frames(test.data)

@@ -45,6 +45,7 @@ __all__ = [
     "check_state_dict",
     "label_slug",
     "differing_options",
+    "flat_options",
 ]
 
 _CHUNK = 1 << 22
@@ -201,3 +202,19 @@ def differing_options(a: Mapping[str, Any], b: Mapping[str, Any], ignore=(),
     skip, base = set(ignore), dict(defaults or {})
     a, b = {**base, **a}, {**base, **b}
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}
+
+
+def flat_options(options: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested option mapping as one level with dotted keys (what :func:`differing_options` compares).
+
+    Examples:
+        >>> flat_options({"seed": 0, "agent": {"lr": 1e-4, "net": {"depth": 2}}})
+        {'seed': 0, 'agent.lr': 0.0001, 'agent.net.depth': 2}
+    """
+    out: dict[str, Any] = {}
+    for k, v in options.items():
+        if isinstance(v, Mapping):
+            out.update(flat_options(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out

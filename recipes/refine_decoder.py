@@ -49,7 +49,7 @@ def main(argv=None) -> Path:
             raise SystemExit("--data is needed to train the decoder (or pass --decoder-from)")
         train = TrajectoryDataset(args.data, "train")
         info.update(refine_decoder(model.tokenizer, tokenizer_frames(train.data), args.steps, lr=args.lr,
-                                   batch=args.batch, seed=args.seed, device=args.device, progress=not args.quiet))
+                                   batch=args.batch, seed=args.seed, progress=not args.quiet))
         info["data"] = args.data
         test = TrajectoryDataset(args.data, "test") if "test" in train.metadata.get("splits", {}) else None
         if test is not None and len(test.clips(4)):

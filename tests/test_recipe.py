@@ -56,6 +56,9 @@ def test_resume_continues_from_saved_state(smoke, tmp_path):
     second = run(parse_overrides(base + ["steps=12", "resume=true"]))
     assert second["meta"]["resumed_from"] == 6 and second["meta"]["tokenizer"] == "reused"
     assert [h["step"] for h in second["history"]] == [0, 6, 12]
+    # a resume under other options is another run: refused, naming them (where and how long it runs may change)
+    with pytest.raises(ValueError, match=r"another configuration \(lr=0.001 there, 0.002 here, seed=0 there, 1 here\)"):
+        run(parse_overrides(base + ["steps=14", "resume=true", "lr=0.002", "seed=1"]))
 
 
 def _load_state_probe(path):
@@ -70,8 +73,8 @@ class _Killed(Exception):
 def _state_tensors(path):
     from safetensors.torch import load_file
 
-    return {**{f"model.{k}": v for k, v in load_file(str(path / "model.safetensors")).items()},
-            **{f"opt.{k}": v for k, v in load_file(str(path / "optimizer.safetensors")).items()}}
+    return {**{f"model.{k}": v for k, v in load_file(str(path / "model" / "model.safetensors")).items()},
+            **{f"opt.{k}": v for k, v in load_file(str(path / "optim_transformer.safetensors")).items()}}
 
 
 @pytest.mark.parametrize("saves", [["eval_every=4"], ["eval_every=0", "save_every=4"]], ids=["at_evals", "save_every"])
@@ -93,10 +96,10 @@ def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(smoke, tmp_pat
 
     saved = []
 
-    def save_then_die(path, model, opt, step, history, meta, seconds=0.0):
-        real_save(path, model, opt, step, history, meta, seconds)
-        saved.append(step)
-        if step == 4:
+    def save_then_die(path, cfg, model, updater, history, meta, seconds):
+        real_save(path, cfg, model, updater, history, meta, seconds)
+        saved.append(updater.step)
+        if updater.step == 4:
             raise _Killed
 
     monkeypatch.setattr(trainer, "_save_state", save_then_die)
@@ -122,7 +125,7 @@ def test_weight_decay_groups_of_the_tiny_model():
     """Decayed: the matrices of the linear maps; not decayed: layer norms, biases, embeddings.
     Counts written out from the architecture (transformer.py), not from the grouping code."""
     from coco_rl.models import CoCoWorldModel, WorldModelConfig
-    from coco_rl.training.optim import decay_param_groups
+    from coco_rl.optim import decay_param_groups
 
     for algebra in ("minigrid", "metaworld"):  # discrete (nn.Embedding) and continuous (nn.Linear) action embedding
         model = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra=algebra))

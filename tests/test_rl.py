@@ -318,7 +318,7 @@ def test_one_seed_gives_one_run(tmp_path, algo):
         out = tmp_path / name
         run(parse_overrides(["preset=debug", f"algo={algo}", "task=reach", "total_frames=40", "progress=false",
                              f"out={out}"]))
-        weights = {f.name: load_file(f) for f in sorted((out / "state").glob("*.safetensors"))}
+        weights = {str(f.relative_to(out / "state")): load_file(f) for f in sorted((out / "state").rglob("*.safetensors"))}
         return TensorDict.load_memmap(out / "state" / "real" / "data"), weights
 
     (data_a, weights_a), (data_b, weights_b) = once("a"), once("b")
@@ -326,7 +326,7 @@ def test_one_seed_gives_one_run(tmp_path, algo):
     for key in (("state",), ("pixels",), ("action",), ("next", "reward")):
         assert torch.equal(data_a[key], data_b[key]), key
     # the agent's (and MBPO's world model's) weights
-    assert "agent.safetensors" in weights_a and (algo == "drqv2" or "world_model.safetensors" in weights_a)
+    assert "agent.safetensors" in weights_a and (algo == "drqv2" or "world_model/model.safetensors" in weights_a)
     assert weights_a.keys() == weights_b.keys()
     for name in weights_a:
         assert weights_a[name].keys() == weights_b[name].keys(), name
@@ -356,14 +356,14 @@ def _check_world_model_export(out, algo, tmp_path):
         with pytest.raises(ValueError, match="only MBPO runs have a world model"):
             export_world_model(out)
         return
-    saved = load_file(str(out / "state" / "world_model.safetensors"))
+    saved = load_file(str(out / "state" / "world_model" / "model.safetensors"))
     for folder in (out / "world_model", export_world_model(out, tmp_path / "exported")):
         model = load_checkpoint(folder)
         assert model.config.transformer.max_frames == 1 + MBPOConfig.debug().train_horizon
         state = model.state_dict()
-        assert set(state) == {k[len("model."):] for k in saved if k.startswith("model.")}
+        assert set(state) == set(saved)
         for key, value in state.items():
-            assert torch.equal(value, saved[f"model.{key}"]), key
+            assert torch.equal(value, saved[key]), key
         meta = json.loads((folder / "config.json").read_text())["training"]
         assert meta["source"] == "mbpo" and meta["frames"] == 60 and meta["task"] == "reach"
     # benchmarks/metaworld_branches.py takes the run directory itself, on the run's task only

@@ -1,7 +1,7 @@
 """World-model components: tokenizer, transformer, the world model and its checkpoints."""
 
 from .blocks import KVCache
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from .tokenizer import TokenizerConfig, VideoTokenizer
 from .transformer import TransformerConfig, WorldTransformer
 from .world_model import CoCoWorldModel, WorldModelConfig
@@ -16,5 +16,6 @@ __all__ = [
     "WorldModelConfig",
     "WorldTransformer",
     "load_checkpoint",
+    "load_weights",
     "save_checkpoint",
 ]

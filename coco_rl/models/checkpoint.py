@@ -31,10 +31,10 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from ..io import atomic_directory, check_state_dict, read_json, sha256_file, write_json
+from ..io import atomic_directory, check_state_dict, differing_options, flat_options, read_json, sha256_file, write_json
 from .world_model import CoCoWorldModel, WorldModelConfig
 
-__all__ = ["save_checkpoint", "load_checkpoint", "read_checkpoint_config", "CheckpointError", "FORMAT_VERSION"]
+__all__ = ["save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint_config", "CheckpointError", "FORMAT_VERSION"]
 
 FORMAT = "coco_rl-world-model"
 FORMAT_VERSION = 1
@@ -81,10 +81,8 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
     return meta
 
 
-def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str | None = None) -> CoCoWorldModel:
-    """Rebuild a :class:`CoCoWorldModel` from a checkpoint folder (eval mode)."""
-    path = Path(path)
-    meta = read_checkpoint_config(path)
+def _checked_weights(path: Path, meta: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The weights of the checkpoint ``path`` (CPU), after their SHA-256 check against ``meta``."""
     weights = path / WEIGHTS
     if not weights.is_file():
         raise CheckpointError(f"checkpoint weights missing: {weights}")
@@ -92,17 +90,60 @@ def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str | Non
     if digest != meta.get("weights_sha256"):
         raise CheckpointError(f"{weights} fails its SHA-256 check (truncated or altered); the config records {meta.get('weights_sha256')}")
     try:
-        config = WorldModelConfig.from_dict(meta["model"])
-    except (KeyError, ValueError, TypeError) as err:
-        raise CheckpointError(f"{path / CONFIG}: cannot build the model config: {err}") from None
-    try:
-        state = load_file(str(weights), device="cpu")
+        return load_file(str(weights), device="cpu")
     except (SafetensorError, OSError) as err:
         raise CheckpointError(f"{weights} is not a readable safetensors file: {err}") from None
+
+
+def _config(path: Path, meta: dict[str, Any]) -> WorldModelConfig:
+    try:
+        return WorldModelConfig.from_dict(meta["model"])
+    except (KeyError, ValueError, TypeError) as err:
+        raise CheckpointError(f"{path / CONFIG}: cannot build the model config: {err}") from None
+
+
+def load_checkpoint(path: str | os.PathLike, *, device: torch.device | str | None = None) -> CoCoWorldModel:
+    """Rebuild a :class:`CoCoWorldModel` from a checkpoint folder (eval mode)."""
+    path = Path(path)
+    meta = read_checkpoint_config(path)
+    config = _config(path, meta)
+    state = _checked_weights(path, meta)
     model = CoCoWorldModel(config)
-    check_state_dict(state, model.state_dict(), str(weights), target="its config", error=CheckpointError)
+    check_state_dict(state, model.state_dict(), str(path / WEIGHTS), target="its config", error=CheckpointError)
     model.load_state_dict(state)
     model.training_metadata = meta.get("training", {})
     if device is not None:
         model.to(device)
     return model.eval()
+
+
+def load_weights(model: CoCoWorldModel, path: str | os.PathLike) -> CoCoWorldModel:
+    """Load the checkpoint ``path`` into ``model`` in place (its device and mode stay), with
+    the checks of :func:`load_checkpoint`; ``model``'s config must be the checkpoint's (the
+    error names the fields that differ). Builds no model, so draws nothing from the global
+    random generator (a resumed run's stream stays the uninterrupted one's).
+
+    Examples:
+        >>> import tempfile
+        >>> from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
+        >>> a, b = CoCoWorldModel(WorldModelConfig.preset("tiny")), CoCoWorldModel(WorldModelConfig.preset("tiny"))
+        >>> path = save_checkpoint(a, tempfile.mkdtemp() + "/ckpt")
+        >>> all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), load_weights(b, path).state_dict().values()))
+        True
+        >>> load_weights(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2)), path)
+        Traceback (most recent call last):
+        ...
+        coco_rl.models.checkpoint.CheckpointError: .../ckpt holds another world model: transformer.max_frames=11 there, 3 here
+    """
+    path = Path(path)
+    meta = read_checkpoint_config(path)
+    saved, wanted = flat_options(_config(path, meta).to_dict()), flat_options(model.config.to_dict())
+    diff = differing_options(saved, wanted)
+    if diff:
+        raise CheckpointError(f"{path} holds another world model: "
+                              + ", ".join(f"{k}={a!r} there, {b!r} here" for k, (a, b) in diff.items()))
+    state = _checked_weights(path, meta)
+    check_state_dict(state, model.state_dict(), str(path / WEIGHTS), target="the model", error=CheckpointError)
+    model.load_state_dict(state)
+    return model
+

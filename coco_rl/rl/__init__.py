@@ -13,7 +13,8 @@
   imagination under the actor) and :class:`MBPOConfig`;
 * :mod:`~coco_rl.rl.config`, :mod:`~coco_rl.rl.runner`: :class:`RLConfig` and the resumable
   loop of ``recipes/mbpo_metaworld.py`` over TorchRL's ``Collector``;
-* optimiser and tensor state without pickles: :mod:`coco_rl.training.state` (shared with the main job).
+* shared with the main job: the world-model and tokenizer update steps (:mod:`coco_rl.optim`) and
+  the resumable train state (:mod:`coco_rl.train_state`).
 
 See ``docs/rl.md``.
 """

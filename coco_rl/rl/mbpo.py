@@ -60,7 +60,7 @@ from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint
 from ..models.tokenizer import ENCODER_KERNELS, ENCODER_NORMS
 from ..models.world_model import PRESETS as WM_SIZES
 from ..objectives import TokenizerLoss, make_loss
-from ..training.optim import decay_param_groups
+from ..optim import TokenizerUpdater, WorldModelUpdater
 from .env import PIXELS, STACK, HistoryStack
 from .replay import EpisodeWriter, frame_buffer, slice_buffer
 
@@ -242,6 +242,16 @@ def _scalars(td: TensorDictBase) -> dict[str, torch.Tensor]:
     return {k: v.detach() for k, v in td.items() if torch.is_tensor(v) and v.numel() == 1}
 
 
+@contextlib.contextmanager
+def _training(model: torch.nn.Module, part: torch.nn.Module):
+    """``part`` in train mode for the block, ``model`` back in eval mode after it (imagination's)."""
+    part.train()
+    try:
+        yield
+    finally:
+        model.eval()
+
+
 class WorldModelLearner:
     """The MBPO world model: training on the real storage, imagination under a policy.
 
@@ -273,11 +283,10 @@ class WorldModelLearner:
                 raise ValueError(f"wm_init={cfg.wm_init}: its world-model config {init.config} differs from this run's "
                                  f"{self.model.config} (wm_size, context_frames, horizon, detach_heads, reward_head, the tokenizer options, copy_logit and the metaworld actions must match)")
             self.model.load_state_dict(init.state_dict())
-        self.loss = make_loss(cfg.world_model, self.model, cfg.train_horizon, **cfg.loss_options())
-        self.tokenizer_loss = TokenizerLoss(self.model.tokenizer)
-        self.transformer_optim = torch.optim.AdamW(decay_param_groups(self.model.transformer, cfg.weight_decay),
-                                                   lr=cfg.wm_lr, betas=(0.9, 0.95))
-        self.tokenizer_optim = torch.optim.AdamW(self.model.tokenizer.parameters(), lr=cfg.tokenizer_lr, weight_decay=0.0)
+        self.transformer_updater = WorldModelUpdater(
+            self.model, make_loss(cfg.world_model, self.model, cfg.train_horizon, **cfg.loss_options()),
+            lr=cfg.wm_lr, weight_decay=cfg.weight_decay)
+        self.tokenizer_updater = TokenizerUpdater(TokenizerLoss(self.model.tokenizer), lr=cfg.tokenizer_lr)
         self.clips = slice_buffer(storage, cfg.wm_batch, cfg.context_frames - 1 + cfg.train_horizon)
         self.frame_samples = frame_buffer(storage, cfg.tokenizer_batch)
         self.start_len = max(self.frame_stack, cfg.context_frames)
@@ -288,46 +297,36 @@ class WorldModelLearner:
             self.model_env.set_seed(seed)
         self.env = TransformedEnv(self.model_env, HistoryStack(self.frame_stack))
         self.model.eval()
-        self.updates = {"transformer": 0, "tokenizer": 0}
         # the range of symlog rewards seen in training clips: imagined rewards are clamped to it,
         # so an untrained reward head cannot hand the critic symexp of a large prediction
         self.reward_range = torch.tensor([float("inf"), float("-inf")], device=self.device)
 
     # ------------------------------------------------------------------ training
+    @property
+    def updates(self) -> dict[str, int]:
+        """The transformer and tokenizer updates done (a resumed run sets them)."""
+        return {"transformer": self.transformer_updater.step, "tokenizer": self.tokenizer_updater.step}
+
+    @updates.setter
+    def updates(self, counts: dict[str, int]) -> None:
+        self.transformer_updater.step, self.tokenizer_updater.step = int(counts["transformer"]), int(counts["tokenizer"])
+
     def update_transformer(self) -> dict[str, torch.Tensor]:
-        """One transformer step on a clip batch; returns the loss entries (detached)."""
+        """One transformer step on a clip batch (its rewards as ``symlog``); returns the loss
+        entries and ``grad_norm`` (detached)."""
         clip = self.clips.sample().select(*_CLIP_KEYS).to(self.device)
         target = symlog(clip.get(("next", "reward")))
         clip.set(("next", "reward"), target)
         self.reward_range = torch.stack([torch.minimum(self.reward_range[0], target.min()),
                                          torch.maximum(self.reward_range[1], target.max())])
-        self.model.transformer.train()
-        try:
-            losses = self.loss(clip)
-            total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-            self.transformer_optim.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(self.model.transformer.parameters(), 1.0)
-            self.transformer_optim.step()
-        finally:
-            self.model.eval()
-        self.updates["transformer"] += 1
-        return _scalars(losses)
+        with _training(self.model, self.model.transformer):
+            return _scalars(self.transformer_updater.update(clip))
 
     def update_tokenizer(self) -> dict[str, torch.Tensor]:
         """One tokenizer step on uniformly drawn real frames; returns the loss entries (detached)."""
         pixels = self.frame_samples.sample().get(PIXELS).to(self.device)
-        self.model.tokenizer.train()
-        try:
-            out = self.tokenizer_loss(TensorDict({PIXELS: pixels}, batch_size=pixels.shape[:1]))
-            total = sum(v for k, v in out.items() if k.startswith("loss_"))
-            self.tokenizer_optim.zero_grad(set_to_none=True)
-            total.backward()
-            self.tokenizer_optim.step()
-        finally:
-            self.model.eval()
-        self.updates["tokenizer"] += 1
-        return _scalars(out)
+        with _training(self.model, self.model.tokenizer):
+            return _scalars(self.tokenizer_updater.update(TensorDict({PIXELS: pixels}, batch_size=pixels.shape[:1])))
 
     # ------------------------------------------------------------------ imagination
     @torch.no_grad()
@@ -362,15 +361,12 @@ class WorldModelLearner:
         return symexp(predicted)
 
     # ------------------------------------------------------------------ state
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        out = {f"model.{k}": v.detach().clone().contiguous() for k, v in self.model.state_dict().items()}
-        out["reward_range"] = self.reward_range.clone()
-        return out
+    def extra_state(self) -> dict[str, torch.Tensor]:
+        """The learner's tensors beside the model's weights and the optimisers' state."""
+        return {"reward_range": self.reward_range.clone()}
 
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        self.model.load_state_dict(model_weights(state))
-        if "reward_range" in state:
-            self.reward_range = state["reward_range"].to(self.device)
+    def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
+        self.reward_range = state["reward_range"].to(self.device)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"transformer": self.transformer_optim, "tokenizer": self.tokenizer_optim}
+        return {"transformer": self.transformer_updater.optimizer, "tokenizer": self.tokenizer_updater.optimizer}

@@ -38,6 +38,7 @@ generators the collector does not seed).
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import time
 from collections import defaultdict
@@ -51,9 +52,10 @@ from torchrl.record.loggers.csv import CSVLogger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm.auto import tqdm
 
-from ..io import atomic_directory, read_json, write_json
-from ..models import CoCoWorldModel, save_checkpoint
-from ..training.state import load_optimizer, load_tensors, rng_state, save_optimizer, save_tensors, set_rng_state
+from ..io import flat_options, read_json, write_json
+from ..models import CoCoWorldModel, load_checkpoint, save_checkpoint
+from ..train_state import config_differences as _differences
+from ..train_state import load_tensors, read_train_state, rng_state, save_train_state, set_rng_state
 from .config import RLConfig
 from .drqv2 import DrQV2Agent
 from .env import STACK, make_metaworld_env, metaworld_env_fn
@@ -183,16 +185,6 @@ def ray_options(cfg: RLConfig) -> dict:
     return {"ray_init_config": {"address": cfg.ray_address}} if cfg.ray_address else {}
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_differences(saved: dict, cfg: RLConfig) -> str:
     """The options that make a run recorded with config ``saved`` (its ``metrics.json`` or
     state's ``"config"``) another run than ``cfg``'s, as ``"key=old there, new here"`` pairs
@@ -208,12 +200,12 @@ def config_differences(saved: dict, cfg: RLConfig) -> str:
         >>> config_differences(a.to_dict(), parse_overrides(["preset=debug", "algo=drqv2", "seed=3"]))
         'seed=0 there, 3 here'
     """
-    saved, now = _flat(saved), _flat(cfg.to_dict())
-    saved = {**{k: v for k, v in _flat(type(cfg)().to_dict()).items() if k not in saved}, **saved}
-    unused = _unused_options(now)
-    diff = sorted(k for k in set(saved) | set(now)
-                  if k not in _RESUMABLE and k not in unused and saved.get(k) != now.get(k))
-    return ", ".join(f"{k}={saved.get(k)!r} there, {now.get(k)!r} here" for k in diff)
+    return _differences(saved, cfg.to_dict(), ignore=_resumable(cfg), defaults=type(cfg)().to_dict())
+
+
+def _resumable(cfg: RLConfig) -> set[str]:
+    """The flat config keys a resumed run of ``cfg`` may change."""
+    return _RESUMABLE | _unused_options(flat_options(cfg.to_dict()))
 
 
 def export_world_model(run_dir: str | Path, path: str | Path | None = None, *, device=None) -> Path:
@@ -237,13 +229,23 @@ def export_world_model(run_dir: str | Path, path: str | Path | None = None, *, d
     config = state.get("config", {})
     if config.get("algo") != "mbpo":
         raise ValueError(f"{run_dir} is a {config.get('algo')!r} run; only MBPO runs have a world model")
+    if (run_dir / "state" / WORLD_MODEL_DIR).is_dir():
+        model = load_checkpoint(run_dir / "state" / WORLD_MODEL_DIR, device=device)
+    else:
+        model = _legacy_world_model(run_dir / "state", config, device)
+    return save_checkpoint(model, Path(path) if path is not None else run_dir / WORLD_MODEL_DIR,
+                           training=_world_model_meta(config, state["frames"]))
+
+
+def _legacy_world_model(state_dir: Path, config: dict, device) -> CoCoWorldModel:
+    """The world model of a state written before the train-state format (its weights as
+    ``model.``-prefixed tensors in ``world_model.safetensors``)."""
     # options added since the state was written take their defaults (as they ran there);
     # options since removed are dropped
     mbpo = MBPOConfig(**{k: v for k, v in config["mbpo"].items() if k in MBPOConfig.__dataclass_fields__})
     model = CoCoWorldModel(world_model_config(mbpo), device=device)
-    model.load_state_dict(model_weights(load_tensors(run_dir / "state" / "world_model.safetensors", device or "cpu")))
-    return save_checkpoint(model, Path(path) if path is not None else run_dir / WORLD_MODEL_DIR,
-                           training=_world_model_meta(config, state["frames"]))
+    model.load_state_dict(model_weights(load_tensors(state_dir / "world_model.safetensors", device or "cpu")))
+    return model
 
 
 def _world_model_meta(config: dict, frames: int) -> dict:
@@ -309,54 +311,52 @@ class _Run:
         return self.out / "state"
 
     def save(self) -> None:
-        with atomic_directory(self.state_path, overwrite=True) as tmp:
-            tensors = {**self.agent.state_dict(), **rng_state(),
-                       "augment.rng": self.agent.augment.generator.get_state()}
-            save_tensors(tensors, tmp / "agent.safetensors")
-            for name, opt in self.agent.optimizers().items():
-                save_optimizer(opt, tmp, f"agent_{name}")
-            save_storage(self.real, tmp / "real")
-            if self.learner is not None:
-                save_tensors(self.learner.state_dict(), tmp / "world_model.safetensors")
-                for name, opt in self.learner.optimizers().items():
-                    save_optimizer(opt, tmp, f"wm_{name}")
-                save_storage(self.imagined, tmp / "imagined")
-            write_json(tmp / "state.json", {
-                "frames": self.frames, "agent_frames": self.agent.frames, "agent_updates": self.agent.updates,
-                "history": self.history, "pretrained": self.pretrained, "resumes": self.resumes,
-                "elapsed": self.elapsed + time.perf_counter() - self.session_start, "demo_success": self.demo_success,
-                "wm_updates": self.learner.updates if self.learner is not None else None,
-                "config": self.cfg.to_dict(),
-            })
+        """The run's state (:mod:`coco_rl.train_state`): the agent's weights and generators, every
+        optimiser, both replay storages, for MBPO the world model (a checkpoint folder) and its
+        learner's reward range, the counters and the config."""
+        models, tensors, folders = {}, {"agent": {**self.agent.state_dict(), **rng_state(),
+                                                  "augment.rng": self.agent.augment.generator.get_state()}}, {}
+        optimizers = {f"agent_{name}": opt for name, opt in self.agent.optimizers().items()}
+        folders["real"] = functools.partial(save_storage, self.real)
+        if self.learner is not None:
+            models[WORLD_MODEL_DIR] = self.learner.model
+            tensors["learner"] = self.learner.extra_state()
+            optimizers.update({f"wm_{name}": opt for name, opt in self.learner.optimizers().items()})
+            folders["imagined"] = functools.partial(save_storage, self.imagined)
+        save_train_state(self.state_path, config=self.cfg.to_dict(), models=models, tensors=tensors,
+                         optimizers=optimizers, folders=folders, progress={
+            "frames": self.frames, "agent_frames": self.agent.frames, "agent_updates": self.agent.updates,
+            "history": self.history, "pretrained": self.pretrained, "resumes": self.resumes,
+            "elapsed": self.elapsed + time.perf_counter() - self.session_start, "demo_success": self.demo_success,
+            "wm_updates": self.learner.updates if self.learner is not None else None})
 
     def load(self) -> None:
-        path = self.state_path
-        state = read_json(path / "state.json", what="RL train state")
-        diff = config_differences(state["config"], self.cfg)
-        if diff:
-            raise ValueError(f"{path} was written by another configuration ({diff}); "
-                             "resume=false with another out=, or the same options")
-        tensors = load_tensors(path / "agent.safetensors", self.device)
+        """Continue from :meth:`save`'s state, refused (naming the options) if another configuration wrote it."""
+        state = read_train_state(self.state_path, config=self.cfg.to_dict(), ignore=_resumable(self.cfg),
+                                 defaults=type(self.cfg)().to_dict())
+        tensors = state.tensors("agent", self.device)
         self.agent.load_state_dict({k: v for k, v in tensors.items() if not k.startswith(("rng.", "augment."))})
         set_rng_state({k: v for k, v in tensors.items() if k.startswith("rng.")})
         self.agent.augment.generator.set_state(tensors["augment.rng"].cpu())
         for name, opt in self.agent.optimizers().items():
-            load_optimizer(opt, path, f"agent_{name}")
-        load_storage(self.real, path / "real")
+            state.load_optimizer(f"agent_{name}", opt)
+        load_storage(self.real, state.folder("real"))
+        progress = state.progress
         if self.learner is not None:
-            self.learner.load_state_dict(load_tensors(path / "world_model.safetensors", self.device))
+            state.load_model(WORLD_MODEL_DIR, self.learner.model)
+            self.learner.load_extra_state(state.tensors("learner", self.device))
             for name, opt in self.learner.optimizers().items():
-                load_optimizer(opt, path, f"wm_{name}")
-            load_storage(self.imagined, path / "imagined")
-            self.learner.updates = dict(state["wm_updates"])
-        self.frames = state["frames"]
-        self.agent.frames, self.agent.updates = state["agent_frames"], state["agent_updates"]
+                state.load_optimizer(f"wm_{name}", opt)
+            load_storage(self.imagined, state.folder("imagined"))
+            self.learner.updates = progress["wm_updates"]
+        self.frames = progress["frames"]
+        self.agent.frames, self.agent.updates = progress["agent_frames"], progress["agent_updates"]
         self.agent.loss.policy_noise = self.agent.stddev()
-        self.history = state["history"]
-        self.pretrained = state["pretrained"]
-        self.resumes = state["resumes"] + 1
-        self.elapsed = state["elapsed"]
-        self.demo_success = state["demo_success"]
+        self.history = progress["history"]
+        self.pretrained = progress["pretrained"]
+        self.resumes = progress["resumes"] + 1
+        self.elapsed = progress["elapsed"]
+        self.demo_success = progress["demo_success"]
 
     # ------------------------------------------------------------------ pieces
     def collector(self):

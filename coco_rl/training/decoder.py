@@ -13,37 +13,18 @@ that their models stay paired.
 
 from __future__ import annotations
 
-import math
+import functools
 import time
-from typing import Callable, Iterable
 
 import torch
-from tensordict import TensorDict
 from torch import nn
 from tqdm.auto import tqdm
 
 from ..models.tokenizer import VideoTokenizer
 from ..objectives import TokenizerLoss
+from ..optim import GradientAverage, TokenizerUpdater, ramped_cosine
 
-__all__ = ["decoder_parameters", "frames_step", "refine_decoder", "transplant_decoder", "same_encoder"]
-
-
-def frames_step(loss_fn: TokenizerLoss, opt: torch.optim.Optimizer, params: list[nn.Parameter], frames: torch.Tensor,
-                batch: int, gen: torch.Generator, device: torch.device | str,
-                average_gradients: Callable[[Iterable[nn.Parameter]], None] | None = None) -> TensorDict:
-    """One optimiser step of the tokenizer's loss on ``batch`` frames drawn from ``frames``
-    ``[N, 3, H, W]`` with ``gen``; ``params`` are what ``opt`` trains (their gradients are
-    averaged across ranks first when ``average_gradients`` is given). Returns the loss's
-    output (``loss_*`` and ``psnr``). Both the tokenizer phase and decoder refinement step so."""
-    idx = torch.randint(0, len(frames), (batch,), generator=gen)
-    out = loss_fn(TensorDict(pixels=frames[idx].to(device), batch_size=[batch]))
-    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    if average_gradients is not None:
-        average_gradients(params)
-    opt.step()
-    return out
+__all__ = ["decoder_parameters", "refine_decoder", "transplant_decoder", "same_encoder"]
 
 
 def decoder_parameters(tokenizer: VideoTokenizer) -> list[nn.Parameter]:
@@ -52,14 +33,15 @@ def decoder_parameters(tokenizer: VideoTokenizer) -> list[nn.Parameter]:
 
 
 def refine_decoder(tokenizer: VideoTokenizer, frames: torch.Tensor, steps: int, *, lr: float = 1e-3,
-                   batch: int = 64, warmup: int = 100, seed: int = 0, device: torch.device | str | None = None,
-                   average_gradients: Callable[[Iterable[nn.Parameter]], None] | None = None,
+                   batch: int = 64, warmup: int = 100, seed: int = 0, average_gradients: GradientAverage | None = None,
                    progress: bool = True) -> dict:
     """Train ``tokenizer``'s decoder for ``steps`` on ``frames`` ``[N, 3, H, W]`` (uint8 or float)
     with the tokenizer's own loss (:class:`~coco_rl.objectives.TokenizerLoss`), the encoder
-    frozen: AdamW, linear warm-up then cosine decay from ``lr``. ``average_gradients`` is called
-    on the decoder's parameters before each step (data-parallel training). The tokenizer is
-    left in eval mode with no parameter requiring grad. Returns the steps, the seconds and the
+    frozen: :class:`~coco_rl.optim.TokenizerUpdater` on the decoder's parameters, its rate
+    :func:`~coco_rl.optim.ramped_cosine` from ``lr``, batches drawn with a generator seeded
+    ``seed`` and moved to the tokenizer's device. ``average_gradients`` is called on the
+    decoder's parameters before each step (data-parallel training). The tokenizer is left in
+    eval mode with no parameter requiring grad. Returns the steps, the seconds and the
     training PSNR of the first and the last batch.
 
     Examples:
@@ -76,7 +58,6 @@ def refine_decoder(tokenizer: VideoTokenizer, frames: torch.Tensor, steps: int, 
         raise ValueError(f"steps must be >= 1, got {steps}")
     if frames.ndim != 4 or frames.shape[1] != 3 or len(frames) == 0:
         raise ValueError(f"frames must be [N, 3, H, W] with N >= 1, got shape {tuple(frames.shape)}")
-    device = torch.device(device) if device is not None else next(tokenizer.parameters()).device
     params = decoder_parameters(tokenizer)
     for p in tokenizer.parameters():
         p.requires_grad_(False)
@@ -84,16 +65,14 @@ def refine_decoder(tokenizer: VideoTokenizer, frames: torch.Tensor, steps: int, 
         p.requires_grad_(True)
     tokenizer.train()
     tokenizer.encoder.eval()  # frozen, norms and all: the codes must not move
-    loss_fn = TokenizerLoss(tokenizer)
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
+    schedule = functools.partial(ramped_cosine, total=steps, peak=lr, warmup=warmup)
+    updater = TokenizerUpdater(TokenizerLoss(tokenizer), params, lr=lr, schedule=schedule,
+                               average_gradients=average_gradients)
     gen = torch.Generator().manual_seed(seed)
     start = time.perf_counter()
     first = last = None
     for step in tqdm(range(steps), desc="decoder", disable=not progress):
-        scale = min(1.0, (step + 1) / max(warmup, 1)) * 0.5 * (1 + math.cos(math.pi * step / steps))
-        for g in opt.param_groups:
-            g["lr"] = lr * scale
-        out = frames_step(loss_fn, opt, params, frames, batch, gen, device, average_gradients)
+        out = updater.update_frames(frames, batch, gen)
         if step == 0:
             first = out["psnr"]
         last = out["psnr"]

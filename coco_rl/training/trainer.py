@@ -25,8 +25,8 @@ averaged with ``torch.distributed.all_reduce`` (gloo on CPU, nccl on GPU); rank 
 
 from __future__ import annotations
 
+import functools
 import hashlib
-import math
 import os
 import time
 from dataclasses import asdict
@@ -41,16 +41,23 @@ from tqdm.auto import tqdm
 from ..data import MiniSSMB, make_mini_ssmb, open_dataset
 from ..data.mini_ssmb import MiniSSMBConfig
 from ..data.storage import slice_replay_buffer
-from ..io import atomic_directory, read_json, write_json
+from ..io import write_json
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
+from ..optim import TokenizerUpdater, WorldModelUpdater, warmup_cosine
+from ..train_state import read_train_state, save_train_state
 from .config import METAWORLD_COLLECTION, TrainConfig
-from .decoder import frames_step, refine_decoder
+from .decoder import refine_decoder
 from ..evaluation import branch, delta, save_curves, spread_indices
-from .optim import decay_param_groups
-from .state import load_optimizer, load_tensors, save_optimizer, save_tensors
 
-__all__ = ["run", "train_tokenizer_only", "Distributed", "fit_tokenizer", "tokenize_stream", "fit_world_model", "finalise", "step_seed"]
+__all__ = ["run", "train_tokenizer_only", "Distributed", "fit_tokenizer", "tokenize_stream", "fit_world_model", "finalise",
+           "step_seed", "world_model_updater", "RESUMABLE"]
+
+RESUMABLE = ("out", "resume", "progress", "steps", "eval_every", "save_every", "eval_states", "final_eval_states",
+             "grid_states", "device", "data_dir")
+"""The options a resumed run may change: where it runs and writes, how long it goes, how often
+it evaluates and saves, and how many states an evaluation scores. Any other difference from
+the train state's config is another run, and ``resume=true`` refuses it."""
 
 
 class Distributed:
@@ -86,13 +93,6 @@ class Distributed:
     def close(self) -> None:
         if self.world > 1 and dist.is_initialized():
             dist.destroy_process_group()
-
-
-def _lr(step: int, total: int, peak: float, warmup: int) -> float:
-    if step < warmup:
-        return peak * (step + 1) / warmup
-    progress = (step - warmup) / max(1, total - warmup)
-    return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
 def _dataset_root(cfg: TrainConfig) -> Path:
@@ -196,17 +196,14 @@ def tokenizer_frames(data) -> torch.Tensor:
 def train_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, frames: torch.Tensor, ddp: Distributed, logger) -> dict:
     """``cfg.tokenizer_steps`` steps of the whole tokenizer on ``frames`` ``[N, 3, H, W]``."""
     tok = model.tokenizer.train()
-    loss_fn = TokenizerLoss(tok)
-    params = list(tok.parameters())
-    opt = torch.optim.AdamW(params, lr=cfg.tokenizer_lr, weight_decay=0.0)
+    schedule = functools.partial(warmup_cosine, total=cfg.tokenizer_steps, peak=cfg.tokenizer_lr, warmup=cfg.warmup)
+    updater = TokenizerUpdater(TokenizerLoss(tok), lr=cfg.tokenizer_lr, schedule=schedule,
+                               average_gradients=ddp.average_gradients)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + ddp.rank)
     start = time.perf_counter()
     bar = tqdm(range(cfg.tokenizer_steps), desc="tokenizer", disable=not (cfg.progress and ddp.main))
-    out = None
     for step in bar:
-        for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg.tokenizer_steps, cfg.tokenizer_lr, cfg.warmup)
-        out = frames_step(loss_fn, opt, params, frames, cfg.tokenizer_batch, gen, ddp.device, ddp.average_gradients)
+        out = updater.update_frames(frames, cfg.tokenizer_batch, gen)
         if step % 50 == 0 or step == cfg.tokenizer_steps - 1:
             psnr = float(out["psnr"])  # one host sync per 50 steps
             bar.set_postfix(psnr=f"{psnr:.1f}")
@@ -266,7 +263,7 @@ def fit_tokenizer(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, ddp: Dis
         if cfg.decoder_steps:
             meta.update(refine_decoder(model.tokenizer, frames, cfg.decoder_steps,
                                        lr=cfg.decoder_lr, batch=cfg.tokenizer_batch, warmup=cfg.warmup,
-                                       seed=cfg.seed * 1000 + 7 + ddp.rank, device=ddp.device,
+                                       seed=cfg.seed * 1000 + 7 + ddp.rank,
                                        average_gradients=ddp.average_gradients, progress=cfg.progress and ddp.main))
         if ddp.main:
             save_checkpoint(model, tok_path, training={"phase": "tokenizer", **meta})
@@ -299,21 +296,21 @@ def tokenize_stream(model: CoCoWorldModel, ds: MiniSSMB, device, progress: bool,
 
 
 # ------------------------------------------------------------------ phase 3: world model
-def _save_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer, step: int, history: list, meta: dict,
-                seconds: float = 0.0) -> None:
-    """``seconds``: the training time up to ``step``, summed over the run's resumes."""
-    with atomic_directory(path, overwrite=True) as tmp:
-        save_tensors(model.state_dict(), tmp / "model.safetensors")
-        save_optimizer(opt, tmp, "optimizer")
-        write_json(tmp / "state.json", {"step": step, "history": history, "meta": meta, "train_seconds": seconds,
-                                        "model_config": model.config.to_dict()})
+def world_model_updater(cfg: TrainConfig, model: CoCoWorldModel, loss_fn, ddp: Distributed | None = None) -> WorldModelUpdater:
+    """The main job's transformer step for ``cfg``: AdamW at ``cfg.lr`` with ``cfg.weight_decay``,
+    linear warm-up over ``cfg.warmup`` steps then cosine decay over ``cfg.steps``, the gradient
+    norm clipped at 1, gradients averaged across ``ddp``'s processes."""
+    schedule = functools.partial(warmup_cosine, total=cfg.steps, peak=cfg.lr, warmup=cfg.warmup)
+    return WorldModelUpdater(model, loss_fn, lr=cfg.lr, weight_decay=cfg.weight_decay, schedule=schedule,
+                             average_gradients=ddp.average_gradients if ddp is not None else None)
 
 
-def _load_state(path: Path, model: CoCoWorldModel, opt: torch.optim.Optimizer) -> tuple[int, list, dict, float]:
-    state = read_json(path / "state.json", what="train state")
-    model.load_state_dict(load_tensors(path / "model.safetensors", next(model.parameters()).device))
-    load_optimizer(opt, path, "optimizer")
-    return state["step"], state["history"], state.get("meta", {}), float(state.get("train_seconds", 0.0))
+def _save_state(path: Path, cfg: TrainConfig, model: CoCoWorldModel, updater: WorldModelUpdater, history: list,
+                meta: dict, seconds: float) -> None:
+    """``<out>/train_state`` after ``updater.step`` steps; ``seconds``: the training time up to
+    there, summed over the run's resumes."""
+    save_train_state(path, config=asdict(cfg), models={"model": model}, optimizers={"transformer": updater.optimizer},
+                     progress={"step": updater.step, "history": history, "meta": meta, "train_seconds": seconds})
 
 
 def _saves_at(cfg: TrainConfig, step: int) -> bool:
@@ -325,17 +322,19 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
                     logger, meta: dict) -> dict:
     """Phase 3: ``cfg.steps`` optimisation steps of ``model.transformer`` on clips of ``stream``,
     evaluating every ``eval_every`` steps and saving ``<out>/train_state`` (resumed from when
-    ``cfg.resume``). Returns ``{"history", "train_seconds"}`` and ``"resumed_from"`` on a resume."""
+    ``cfg.resume``, if its options are this run's up to :data:`RESUMABLE`). Returns
+    ``{"history", "train_seconds"}`` and ``"resumed_from"`` on a resume."""
     slice_len = cfg.context_frames - 1 + cfg.horizon
     rb = slice_replay_buffer(stream, cfg.batch, slice_len)
-    loss_fn = make_loss(cfg.loss, model, cfg.horizon, **loss_options(cfg))
-    params = [p for p in model.transformer.parameters()]
-    opt = torch.optim.AdamW(decay_param_groups(model.transformer, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
+    updater = world_model_updater(cfg, model, make_loss(cfg.loss, model, cfg.horizon, **loss_options(cfg)), ddp)
     state_path = Path(cfg.out) / "train_state"
     start, history, info, before = 0, [], {}, 0.0
     if cfg.resume and (state_path / "state.json").exists():
-        start, history, _, before = _load_state(state_path, model, opt)
-        info["resumed_from"] = start
+        state = read_train_state(state_path, config=asdict(cfg), ignore=RESUMABLE)
+        state.load_model("model", model)
+        state.load_optimizer("transformer", updater.optimizer)
+        start, history, before = state.progress["step"], state.progress["history"], state.progress["train_seconds"]
+        updater.step = info["resumed_from"] = start
 
     def evaluate(step):
         table = data.evaluate(model, cfg.eval_states, progress=False)
@@ -352,28 +351,19 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
             evaluate(step)
             model.train()
         torch.manual_seed(step_seed(cfg.seed, ddp.rank, step))  # per-rank batches, the same after a resume
-        for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg.steps, cfg.lr, cfg.warmup)
-        batch = rb.sample().to(ddp.device)
-        loss_fn.set_step(step)  # the loss ramps its counterfactual terms (cf_warmup)
-        losses = loss_fn(batch)
-        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        ddp.average_gradients(params)
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
+        losses = updater.update(rb.sample().to(ddp.device))
         if ddp.main and (step % 25 == 0 or step == cfg.steps - 1):
-            scalars = {k: float(v.detach()) for k, v in losses.items()}
-            bar.set_postfix(loss=f"{float(total.detach()):.3f}", acc=f"{scalars['token_acc_ref']:.3f}")
+            scalars = {k: float(v) for k, v in losses.items()}
+            total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+            bar.set_postfix(loss=f"{float(total):.3f}", acc=f"{scalars['token_acc_ref']:.3f}")
             for k, v in scalars.items():
                 logger.log_scalar(f"train/{k}", v, step=step)
         if ddp.main and step + 1 < cfg.steps and _saves_at(cfg, step + 1):
-            _save_state(state_path, model, opt, step + 1, history, meta, before + time.perf_counter() - t_train)
+            _save_state(state_path, cfg, model, updater, history, meta, before + time.perf_counter() - t_train)
     # the whole run's training time: a resumed run adds what it had trained before
     info["train_seconds"] = before + time.perf_counter() - t_train
     if ddp.main:
-        _save_state(state_path, model, opt, cfg.steps, history, meta, info["train_seconds"])
+        _save_state(state_path, cfg, model, updater, history, meta, info["train_seconds"])
     info["history"] = history
     return info
 
