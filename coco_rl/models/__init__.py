@@ -3,13 +3,15 @@
 from .blocks import KVCache
 from .checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from .tokenizer import TokenizerConfig, VideoTokenizer
-from .transformer import TransformerConfig, WorldTransformer
+from .token_transformer import TokenTransformer
+from .transformer import TransformerConfig, WorldTransformer, make_transformer
 from .world_model import CoCoWorldModel, WorldModelConfig
 
 __all__ = [
     "CheckpointError",
     "CoCoWorldModel",
     "KVCache",
+    "TokenTransformer",
     "TokenizerConfig",
     "TransformerConfig",
     "VideoTokenizer",
@@ -17,5 +19,6 @@ __all__ = [
     "WorldTransformer",
     "load_checkpoint",
     "load_weights",
+    "make_transformer",
     "save_checkpoint",
 ]
