@@ -175,9 +175,10 @@ class WorldModelUpdater(Updater):
     Examples:
         >>> import torch
         >>> from coco_rl.models import CoCoWorldModel, WorldModelConfig
-        >>> from coco_rl.objectives import make_loss
+        >>> from coco_rl.objectives import LossConfig, make_loss
         >>> model = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1))
-        >>> updater = WorldModelUpdater(model, make_loss("baseline", model, 1), lr=1e-3, weight_decay=0.01)
+        >>> loss = make_loss(LossConfig(kind="baseline"), model, 1)
+        >>> updater = WorldModelUpdater(model, loss, lr=1e-3, weight_decay=0.01)
         >>> [g["weight_decay"] for g in updater.optimizer.param_groups], updater.clip_norm
         ([0.01, 0.0], 1.0)
     """

@@ -50,7 +50,8 @@ from typing import Any, Callable, Mapping
 import torch
 from safetensors.torch import load_file, save_file
 
-from .io import atomic_directory, differing_options, flat_options, read_json, write_json
+from .cli import flatten_dict
+from .io import atomic_directory, differing_options, read_json, write_json
 from .models.checkpoint import load_weights, save_checkpoint
 
 __all__ = ["save_train_state", "read_train_state", "TrainState", "config_differences", "save_tensors", "load_tensors",
@@ -137,8 +138,8 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any], *, 
         >>> config_differences({"lr": 1e-3}, {"lr": 1e-3, "seed": 0}, defaults={"seed": 0})
         ''
     """
-    flat_defaults = flat_options(_as_json(defaults)) if defaults is not None else None
-    diff = differing_options(flat_options(_as_json(saved)), flat_options(_as_json(current)), ignore=ignore,
+    flat_defaults = flatten_dict(_as_json(defaults)) if defaults is not None else None
+    diff = differing_options(flatten_dict(_as_json(saved)), flatten_dict(_as_json(current)), ignore=ignore,
                              defaults=flat_defaults)
     return ", ".join(f"{k}={a!r} there, {b!r} here" for k, (a, b) in diff.items())
 

@@ -10,7 +10,7 @@ from torch import nn
 
 from coco_rl.models import CoCoWorldModel, WorldModelConfig
 from coco_rl.models.tokenizer import TokenizerConfig, VideoTokenizer
-from coco_rl.objectives import TokenizerLoss, make_loss
+from coco_rl.objectives import LossConfig, TokenizerLoss, make_loss
 from coco_rl.optim import TokenizerUpdater, Updater, WorldModelUpdater, warmup_cosine
 
 
@@ -74,7 +74,7 @@ def test_world_model_updater_clips_the_transformer_and_decays_only_its_matrices(
                        next=TensorDict(pixels=px[:, 1:], reward=torch.zeros(2, 1, 1),
                                        terminated=torch.zeros(2, 1, 1, dtype=torch.bool), batch_size=[2, 1]),
                        batch_size=[2, 1])
-    updater = WorldModelUpdater(model, make_loss("baseline", model, 1), lr=1e-3, weight_decay=0.1, clip_norm=1e-3)
+    updater = WorldModelUpdater(model, make_loss(LossConfig(kind="baseline"), model, 1), lr=1e-3, weight_decay=0.1, clip_norm=1e-3)
     out = updater.update(batch)
     grads = [p.grad for p in model.transformer.parameters() if p.grad is not None]
     clipped = math.sqrt(sum(float(g.pow(2).sum()) for g in grads))

@@ -30,9 +30,10 @@ from typing import Sequence
 from ..data import MiniSSMB, open_dataset
 from ..data.storage import DatasetError
 from ..io import write_json
+from ..loggers import check_logger, log_scalars, make_logger
 from ..models import load_checkpoint
 from ..models.transformer import READOUTS
-from ..training.config import apply_overrides, split_pairs
+from ..cli import apply_overrides, split_pairs
 from . import branch, delta, spread_indices
 from .simulator_reference import (branch_form, branch_scores, load_branches, save_branches, simulator_branches,
                                   simulator_reference)
@@ -83,14 +84,17 @@ class EvalConfig:
     out: str = "outputs/eval_worldmodel"
     device: str = "cpu"
     progress: bool = True
+    logger: str = "csv"
+    """Where the metrics also go: ``csv`` (``<out>/logs/``), ``tensorboard``, ``wandb`` or ``mlflow`` (TorchRL's loggers)."""
 
 
 def parse_eval_args(argv: Sequence[str]) -> EvalConfig:
-    cfg = apply_overrides(EvalConfig(), split_pairs(argv))
+    cfg = apply_overrides(EvalConfig(), split_pairs(argv), skip=())
     if not cfg.checkpoint:
         raise ValueError("checkpoint= is required")
     if not cfg.data:
         raise ValueError("data= is required (a dataset folder, or raw files with format=)")
+    check_logger(cfg.logger)
     if cfg.aggregate not in ("best", "mean"):
         raise ValueError(f"aggregate={cfg.aggregate!r}: choose best or mean")
     if cfg.lpips not in ("auto", "alex", "vgg", "none"):
@@ -241,6 +245,7 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
               "dataset": str(dataset.root), "split": dataset.split, "seconds": time.perf_counter() - start,
               "grid": str(grid)}
     write_json(out / "metrics.json", result, default=float)
+    log_scalars(make_logger(cfg.logger, out), "eval", table)
     return result
 
 

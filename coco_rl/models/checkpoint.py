@@ -31,7 +31,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from ..io import atomic_directory, check_state_dict, differing_options, flat_options, read_json, sha256_file, write_json
+from ..cli import flatten
+from ..io import atomic_directory, check_state_dict, differing_options, read_json, sha256_file, write_json
 from .world_model import CoCoWorldModel, WorldModelConfig
 
 __all__ = ["save_checkpoint", "load_checkpoint", "load_weights", "read_checkpoint_config", "CheckpointError", "FORMAT_VERSION"]
@@ -137,7 +138,7 @@ def load_weights(model: CoCoWorldModel, path: str | os.PathLike) -> CoCoWorldMod
     """
     path = Path(path)
     meta = read_checkpoint_config(path)
-    saved, wanted = flat_options(_config(path, meta).to_dict()), flat_options(model.config.to_dict())
+    saved, wanted = flatten(_config(path, meta)), flatten(model.config)
     diff = differing_options(saved, wanted)
     if diff:
         raise CheckpointError(f"{path} holds another world model: "
