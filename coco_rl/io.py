@@ -201,3 +201,4 @@ def differing_options(a: Mapping[str, Any], b: Mapping[str, Any], ignore=(),
     skip, base = set(ignore), dict(defaults or {})
     a, b = {**base, **a}, {**base, **b}
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)}
+

@@ -1,7 +1,7 @@
 """World-model components: tokenizer, transformer, the world model and its checkpoints."""
 
 from .blocks import KVCache
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from .tokenizer import TokenizerConfig, VideoTokenizer
 from .token_transformer import TokenTransformer
 from .transformer import TransformerConfig, WorldTransformer, make_transformer
@@ -18,6 +18,7 @@ __all__ = [
     "WorldModelConfig",
     "WorldTransformer",
     "load_checkpoint",
+    "load_weights",
     "make_transformer",
     "save_checkpoint",
 ]
