@@ -43,6 +43,28 @@ def test_smoke_writes_everything(smoke):
     assert env.rollout(2, tensordict=env.context(frames), auto_reset=False).batch_size == (2,)
 
 
+def test_short_run_learns_what_an_action_blind_model_cannot(smoke, tmp_path):
+    """600 steps of the main job's recipe (the cpu preset's objective and model on the tiny
+    biased Mini-SSMB) pick the true branch clearly above the action-blind reference.
+
+    The bound is a run of the action-blind predictor (the true factual future for every
+    action) on the same test split, plus 0.1: three standard errors of a chance-level
+    predictor over the 100 states x 3 actions (3 * sqrt(1/3 * 2/3 / 300) = 0.082).
+    """
+    from coco_rl.data import MiniSSMB
+    from coco_rl.evaluation.references import action_blind_predictor
+    from coco_rl.metrics import evaluate_controllability
+
+    tmp, _ = smoke
+    cfg = parse_overrides(["preset=debug", f"out={tmp_path / 'out'}", f"data.dir={tmp / 'data'}", "progress=false",
+                           "steps=600", "tokenizer.steps=300", "eval.every=0", "eval.final_states=0"])
+    final = run(cfg)["final"]
+    test = MiniSSMB(tmp / "data" / "mini_ssmb_tiny", "test")
+    blind = evaluate_controllability(action_blind_predictor, test, progress=False)
+    assert len(test) == 100 and blind["ARC_ref"] == pytest.approx(1 / 3, abs=1e-4)  # ties score 1/n
+    assert final["ARC_ref"] > blind["ARC_ref"] + 0.1, (final, blind)
+
+
 def test_resume_continues_from_saved_state(smoke, tmp_path):
     tmp, _ = smoke
     # reuse the generated dataset; a short run, then a resumed longer one
