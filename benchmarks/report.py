@@ -1,15 +1,18 @@
-"""The README's Results table, rendered from the records committed under ``benchmarks/results/``.
+"""The README's Results table and main-job table, rendered from the records committed under
+``benchmarks/results/``.
 
-    python benchmarks/report.py                    # print the table (Markdown)
-    python benchmarks/report.py --check README.md  # exit 1 naming the first row that differs
+    python benchmarks/report.py                    # print both tables (Markdown)
+    python benchmarks/report.py --check README.md  # exit 1 naming the rows that differ
 
 Each row is a headline figure: what it measures, the command that writes its record, and the
 figure as the record holds it. Seeds are summarised as the mean and its 95% t-interval
 (``coco_rl.evaluation.stats``); paired differences pair the runs of one seed; repeats of a
 timing as the median and the min/max. A row whose record is absent is left out, so the table
 holds no figure that a committed file does not. The README keeps the table between
-``<!-- results-table -->`` and ``<!-- /results-table -->``; ``tests/test_report.py`` checks that
-it is exactly what this script renders.
+``<!-- results-table -->`` and ``<!-- /results-table -->``, and the main job's table (the record
+of ``python benchmarks/study.py run main_job``, the recipe with no options) between
+``<!-- main-job-table -->`` and ``<!-- /main-job-table -->``; ``tests/test_report.py`` checks that
+both are exactly what this script renders.
 
 Examples:
     >>> interval_text([0.5, 0.7, 0.6], digits=3)
@@ -34,6 +37,8 @@ from coco_rl.evaluation.stats import format_difference, mean_interval, paired_di
 
 RESULTS = ROOT / "benchmarks" / "results"
 BEGIN, END = "<!-- results-table -->", "<!-- /results-table -->"
+MAIN_BEGIN, MAIN_END = "<!-- main-job-table -->", "<!-- /main-job-table -->"
+MAIN_JOB = Path("main_job") / "main_job" / "seed0" / "coco" / "record.json"
 HEADER = ("| what | command | figure |", "|---|---|---|")
 
 SEEDS = (0, 1, 2)
@@ -199,6 +204,22 @@ ROWS = [
 ]
 
 
+def render_main_job(root: Path = RESULTS) -> list[str]:
+    """The main job's final table as its record holds it (one deterministic run, seed 0); no
+    lines without the record."""
+    try:
+        record = load(root / MAIN_JOB)
+    except MissingRecord:
+        return []
+    final, meta = record["metrics"]["final"], record["metrics"]["meta"]
+    machine = record["machine"]
+    return ["| ARC_ref | ARC_inv | ARC of forward | DE | PSNR | training / total time |",
+            "|---|---|---|---|---|---|",
+            f"| {final['ARC_ref']:.4f} | {final['ARC_inv']:.4f} | {final['ARC_per_action']['forward']:.4f} "
+            f"| {final['DE']:.4f} | {final['PSNR']:.2f} dB | {meta['train_seconds']:.0f} s / {meta['total_seconds']:.0f} s "
+            f"({machine['cpu_count']} CPU cores, torch {machine['torch']}) |"]
+
+
 def render(root: Path = RESULTS) -> list[str]:
     """The table's lines: the header, then a row per figure whose records are all present."""
     lines = list(HEADER)
@@ -211,24 +232,28 @@ def render(root: Path = RESULTS) -> list[str]:
     return lines
 
 
-def readme_table(text: str, source: str = "README") -> list[str]:
-    """The lines between the README's markers."""
-    if text.count(BEGIN) != 1 or text.count(END) != 1:
-        raise ValueError(f"{source} must hold {BEGIN} and {END} once each")
-    body = text.split(BEGIN, 1)[1].split(END, 1)[0]
+def readme_table(text: str, source: str = "README", begin: str = BEGIN, end: str = END) -> list[str]:
+    """The lines between the README's markers ``begin`` and ``end``."""
+    if text.count(begin) != 1 or text.count(end) != 1:
+        raise ValueError(f"{source} must hold {begin} and {end} once each")
+    body = text.split(begin, 1)[1].split(end, 1)[0]
     return [line for line in body.strip("\n").splitlines()]
 
 
 def check(readme: Path, root: Path = RESULTS) -> list[str]:
-    """The differences between ``readme``'s table and the rendered one, one message per row."""
-    have, want = readme_table(readme.read_text(), str(readme)), render(root)
+    """The differences between ``readme``'s tables and the rendered ones, one message per row."""
+    text = readme.read_text()
     problems = []
-    for i in range(max(len(have), len(want))):
-        h = have[i] if i < len(have) else None
-        w = want[i] if i < len(want) else None
-        if h != w:
-            name = (w or h).split("|")[1].strip()
-            problems.append(f"row {i + 1} ({name!r}) differs:\n  README:   {h}\n  rendered: {w}")
+    for begin, end, want in ((BEGIN, END, render(root)), (MAIN_BEGIN, MAIN_END, render_main_job(root))):
+        if not want and begin not in text:
+            continue  # no record and no table: nothing to compare
+        have = readme_table(text, str(readme), begin, end)
+        for i in range(max(len(have), len(want))):
+            h = have[i] if i < len(have) else None
+            w = want[i] if i < len(want) else None
+            if h != w:
+                name = (w or h).split("|")[1].strip()
+                problems.append(f"{begin} row {i + 1} ({name!r}) differs:\n  README:   {h}\n  rendered: {w}")
     return problems
 
 
@@ -239,7 +264,8 @@ def main(argv=None) -> int:
                    help="compare this file's table with the rendered one; exit 1 naming the rows that differ")
     args = p.parse_args(argv)
     if args.check is None:
-        print("\n".join(render(args.results)))
+        print("\n".join([MAIN_BEGIN, *render_main_job(args.results), MAIN_END, "",
+                          BEGIN, *render(args.results), END]))
         return 0
     problems = check(args.check, args.results)
     for problem in problems:

@@ -75,6 +75,23 @@ def test_check_names_the_row_that_differs(tmp_path, capsys):
         report.check(readme, tmp_path / "rec")
 
 
+def test_the_main_job_table_from_a_hand_made_record(tmp_path):
+    final = {"ARC_ref": 0.99427, "ARC_inv": 1.0, "ARC_per_action": {"forward": 0.98283}, "DE": 0.025391, "PSNR": 45.3656}
+    record = {"metrics": {"final": final, "meta": {"train_seconds": 223.4, "total_seconds": 311.6}},
+              "machine": {"cpu_count": 2, "torch": "2.13.0+cpu"}}
+    _write(tmp_path / report.MAIN_JOB, record)
+    lines = report.render_main_job(tmp_path)
+    assert lines[2] == "| 0.9943 | 1.0000 | 0.9828 | 0.0254 | 45.37 dB | 223 s / 312 s (2 CPU cores, torch 2.13.0+cpu) |"
+    readme = tmp_path / "README.md"
+    table = "\n".join(lines)
+    readme.write_text(f"{report.MAIN_BEGIN}\n{table}\n{report.MAIN_END}\n{report.BEGIN}\n"
+                      + "\n".join(report.render(tmp_path)) + f"\n{report.END}\n")
+    assert report.check(readme, tmp_path) == []
+    readme.write_text(readme.read_text().replace("0.9943", "0.9710"))
+    (problem,) = report.check(readme, tmp_path)
+    assert "main-job-table" in problem and "0.9710" in problem
+
+
 def test_a_corrupt_record_is_named(tmp_path):
     path = tmp_path / "mbpo" / "plate-slide" / "drqv2" / "seed0" / "metrics.json"
     path.parent.mkdir(parents=True)
