@@ -103,15 +103,8 @@ def _fields(obj) -> dict[str, Any]:
 
 
 def option_names(cfg, prefix: str = "") -> list[str]:
-    """Every settable dotted key of the config tree ``cfg``, in field order."""
-    names = []
-    for name in _fields(cfg):
-        value = getattr(cfg, name)
-        if dataclasses.is_dataclass(value):
-            names += option_names(value, f"{prefix}{name}.")
-        else:
-            names.append(prefix + name)
-    return names
+    """Every settable dotted key of the config tree ``cfg``, in field order (the keys of :func:`flatten`)."""
+    return list(flatten(cfg, prefix))
 
 
 def _unknown(key: str, valid: list[str]) -> ValueError:

@@ -42,7 +42,7 @@ from ..data import MiniSSMB, make_mini_ssmb, open_dataset
 from ..data.mini_ssmb import MiniSSMBConfig, add_val
 from ..data.storage import load_metadata, slice_replay_buffer
 from ..io import write_json
-from ..loggers import make_logger
+from ..loggers import log_scalars, make_logger
 from ..cli import set_options
 from ..models import CoCoWorldModel, WorldModelConfig, load_checkpoint, save_checkpoint
 from ..objectives import TokenizerLoss, make_loss
@@ -346,8 +346,7 @@ def fit_world_model(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, stream
     def evaluate(step):
         table = data.evaluate(model, cfg.eval.states, progress=False, split="val")
         history.append({"step": step, **{k: table[k] for k in data.columns}})
-        for k in data.columns:
-            logger.log_scalar(f"eval/{k}", table[k], step=step)
+        log_scalars(logger, "eval", {k: table[k] for k in data.columns}, step=step)
 
     model.train()
     t_train = time.perf_counter()
@@ -384,8 +383,7 @@ def finalise(cfg: TrainConfig, model: CoCoWorldModel, data: _Data, history: list
     if data.val is not None and (not history or history[-1]["step"] != cfg.steps):  # the curve ends on val too
         point = data.evaluate(model, cfg.eval.states, progress=False, split="val")
         history.append({"step": cfg.steps, **{k: point[k] for k in data.columns}})
-    for k in data.columns:
-        logger.log_scalar(f"final/{k}", final[k], step=cfg.steps)
+    log_scalars(logger, "final", {k: final[k] for k in data.columns}, step=cfg.steps)
     ckpt = save_checkpoint(model, out / "checkpoint", training={k: v for k, v in meta.items() if k != "dataset_stats"})
     save_curves(history, out / "curves.png", title=f"{cfg.loss.kind}: ARC and DE on the {data.curve_name}")
     data.save_grid(model, cfg.eval.grid_states, out / "predictions.png")
