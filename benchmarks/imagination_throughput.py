@@ -182,32 +182,6 @@ def child(args, what: str, mode: str | None, batch: int, decoding: str = "frame"
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _machine(device: str) -> dict:
-    """What ran it: CPU cores, platform and, on CUDA, the GPU's name."""
-    cores = os.cpu_count()
-    info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpu_count": cores}
-    if device.startswith("cuda"):
-        import torch
-
-        info["gpu"] = torch.cuda.get_device_name(torch.device(device))
-        info["summary"] = f"{info['gpu']}"
-    else:
-        info["summary"] = f"{cores} CPU cores"
-    return info
-
-
-def _commit() -> str:
-    """``git rev-parse HEAD`` of this checkout, ``-dirty`` when tracked files differ from it."""
-    def git(*a):
-        return subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True)
-
-    head = git("rev-parse", "HEAD")
-    if head.returncode:
-        return "unknown (not a git checkout)"
-    dirty = git("status", "--porcelain", "--untracked-files=no").stdout.strip()
-    return head.stdout.strip() + ("-dirty" if dirty else "")
-
-
 def _fps(c: dict | None) -> str:
     return f"{c['frames_per_s']['median']:.1f}" if c else "-"
 
@@ -324,8 +298,10 @@ def _record(args, argv, rows, tokens_per_frame: int) -> dict:
         versions["transformers"] = transformers.__version__
     options = {k: v for k, v in vars(args).items() if k not in ("what", "mode", "batch", "decoding", "tokens_per_frame")}
     options["json"] = str(options["json"]) if options["json"] else None
-    return {"command": shlex.join(["python", "benchmarks/imagination_throughput.py", *argv]), "commit": _commit(),
-            "machine": _machine(args.device), "repeats": args.repeats, "args": options, "versions": versions,
+    from provenance import git_commit, machine  # a sibling script: sys.path[0] is this folder
+
+    return {"command": shlex.join(["python", "benchmarks/imagination_throughput.py", *argv]), "commit": git_commit(),
+            "machine": machine(args.device), "repeats": args.repeats, "args": options, "versions": versions,
             "peer_tokens_per_frame": tokens_per_frame, "ivideogpt_future_tokens": IVIDEOGPT_FUTURE_TOKENS,
             "rows": rows}
 

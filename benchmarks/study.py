@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tomllib
@@ -50,6 +49,7 @@ from tqdm import tqdm
 # this checkout's library and the runner's sibling modules, also when imported from elsewhere
 sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parent)]
 
+from provenance import git_commit, machine  # noqa: E402
 from study_recipes import RECIPES, Recipe, option_pairs, read_metrics  # noqa: E402
 
 from coco_rl.cli import flatten_dict  # noqa: E402
@@ -194,24 +194,6 @@ def resolve_options(study: Study, own: dict, sets: dict, ratio: float | None, fi
 
 
 # ------------------------------------------------------------------------------ records
-def machine() -> dict:
-    import torch
-
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "torch": torch.__version__}
-
-
-def git_commit() -> str:
-    """``HEAD``'s commit, ``+dirty`` when the tree has changes; ``unknown`` outside a checkout."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-
-
 def make_record(cell: Cell, command: list[str], metrics: dict) -> dict:
     return {"format": FORMAT, "study": cell.study, "label": cell.label, "seed": cell.seed, "task": cell.task,
             "from": cell.start_from, "options": cell.options, "command": command, "commit": git_commit(),

@@ -239,7 +239,7 @@ def test_a_cell_runs_resumes_and_is_recorded_with_its_provenance(tmp_path, monke
     record = json.loads((tmp_path / "results" / cell.folder / "record.json").read_text())
     assert record["command"][:2] == ["python", "recipes/train_worldmodel.py"] and "seed=0" in record["command"]
     assert record["seed"] == 0 and record["options"] == cell.options and record["label"] == "coco"
-    assert set(record["machine"]) == {"platform", "python", "cpu_count", "torch"} and len(record["commit"]) >= 40
+    assert set(record["machine"]) == {"platform", "python", "processor", "cpu_count", "torch", "summary"} and len(record["commit"]) >= 40
     assert record["metrics"]["final"] == {"x": 2}
     (cut / "metrics.json").unlink()
     (cut / "record.json").unlink()
