@@ -7,11 +7,13 @@ import torch.nn.functional as F
 from coco_rl.models import TransformerConfig, WorldTransformer, make_transformer
 
 
-DECODINGS = ["frame", "token"]
+DECODINGS = ["frame", "token", "refine"]  # "refine": frame decoding with a two-pass intra-frame refiner
 
 
 def make(discrete=True, **kw):
     torch.manual_seed(0)
+    if kw.get("decoding") == "refine":
+        kw = {"refine_layers": 1, "refine_passes": 2, **kw, "decoding": "frame"}
     cfg = TransformerConfig.tiny(vocab_size=40, tokens_per_frame=9, action_dim=4, discrete=discrete, max_frames=6, **kw)
     return make_transformer(cfg).double().eval()
 
@@ -43,7 +45,7 @@ def test_cache_modes_generate_identical_tokens(discrete, decoding):
     assert not torch.equal(s1["tokens"], full["tokens"])
 
 
-@pytest.mark.parametrize("decoding", DECODINGS)
+@pytest.mark.parametrize("decoding", ["frame", "token"])
 def test_teacher_forcing_matches_greedy_generation(decoding):
     net = make(decoding=decoding)
     ctx = torch.randint(0, 40, (2, 1, 9))
@@ -55,6 +57,46 @@ def test_teacher_forcing_matches_greedy_generation(decoding):
     assert out["hidden"].shape == (2, 3, 9, 128)
     # hidden states reshape to the 3x3 token grid for ASC2
     assert out["hidden"].reshape(2, 3, 3, 3, 128).shape[2:4] == (3, 3)
+
+
+@pytest.mark.parametrize("passes", [1, 3])
+def test_refined_generation_is_the_refiners_passes_over_the_trunks_draft(passes):
+    """Greedy generation with a refiner, rebuilt by hand from the teacher-forced pass over
+    the generated frames (frame f's states depend only on frames before it): the trunk's
+    argmax, then ``passes`` argmaxes of the refiner over the states and the last draft.
+    With one pass, the eval-mode ``refined_logits`` are that refinement."""
+    net = make(decoding="refine", refine_passes=passes)
+    with torch.no_grad():  # a refiner far from the identity, so that refining changes frames
+        torch.nn.init.normal_(net.refiner.draft_emb.weight, std=1.0)
+    ctx, act = torch.randint(0, 40, (3, 1, 9)), actions(3, 4)
+    gen = net.generate(ctx, act)["tokens"]
+    out = net(ctx, act, gen)
+    draft = out["logits"].argmax(-1)
+    for _ in range(passes):
+        draft = net.refiner(out["hidden"], draft).argmax(-1)
+    assert torch.equal(draft, gen)
+    assert not torch.equal(out["logits"].argmax(-1), gen)  # the refiner changed some tokens
+    if passes == 1:
+        assert torch.equal(out["refined_logits"].argmax(-1), gen)
+
+
+def test_refiner_training_draft_replaces_a_uniform_share_half_by_samples_half_by_the_previous_frame():
+    """``corrupt``: a share r ~ U(0, 1) of each frame's slots replaced, half by a sample of
+    the trunk's logits, half by the previous frame's token: E[share] = 1/2, so each source
+    holds 1/4 of the slots (closed form; 20000 frames of 9 slots)."""
+    net = make(decoding="refine")
+    target = torch.zeros(20000, 9, dtype=torch.long)
+    previous = torch.ones(20000, 9, dtype=torch.long)
+    logits = torch.full((20000, 9, 40), -1e4)
+    logits[..., 2] = 0.0  # the trunk samples token 2
+    torch.manual_seed(0)
+    draft = net.refiner.corrupt(target, logits, previous)
+    share = torch.stack([(draft == t).double().mean() for t in (0, 1, 2)])
+    assert torch.allclose(share, torch.tensor([0.5, 0.25, 0.25], dtype=torch.float64), atol=0.01)
+    # one share r ~ U(0, 1) per frame, not per slot: the replaced fraction of a frame's 9 slots
+    # has variance Var(r) + E[r (1 - r)] / 9 = 1/12 + 1/54 (a share per slot would give 1/36)
+    per_frame = (draft != 0).double().mean(1)
+    assert abs(float(per_frame.var()) - (1 / 12 + 1 / 54)) < 0.005
 
 
 def test_copy_logit_adds_its_gain_to_the_current_token_and_generation_agrees():
@@ -164,6 +206,10 @@ def test_errors(decoding):
         TransformerConfig(tokens_per_frame=10, decoding="frame")
     TransformerConfig(tokens_per_frame=10, decoding="frame", grid_conv=False)  # no grid, no convolution
     TransformerConfig(tokens_per_frame=10, decoding="token")  # token decoding never convolves
+    with pytest.raises(ValueError, match="the refiner needs frame decoding"):
+        TransformerConfig(decoding="token", refine_layers=1)
+    with pytest.raises(ValueError, match="refine_passes=0"):
+        TransformerConfig(refine_layers=1, refine_passes=0)
 
 
 def test_presets_sizes():

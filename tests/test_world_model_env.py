@@ -14,9 +14,11 @@ from coco_rl.models import CoCoWorldModel, WorldModelConfig, save_checkpoint
 from coco_rl.transforms import InverseAction, MirrorAction, ZeroAction
 
 
-def model(algebra="minigrid", horizon=4, context_frames=1, double=False):
+def model(algebra="minigrid", horizon=4, context_frames=1, double=False, refine=0):
     torch.manual_seed(0)
-    m = CoCoWorldModel(WorldModelConfig.preset("tiny", algebra=algebra, horizon=horizon, context_frames=context_frames))
+    cfg = WorldModelConfig.preset("tiny", algebra=algebra, horizon=horizon, context_frames=context_frames)
+    cfg.transformer.refine_layers = refine  # an intra-frame refiner of that many blocks (0: none)
+    m = CoCoWorldModel(cfg)
     if algebra != "minigrid":
         nn.init.normal_(m.transformer.action_emb.weight, std=0.3)  # let actions matter at init
     return (m.double() if double else m).eval()
@@ -26,9 +28,9 @@ def frames(*shape, seed=0):
     return torch.randint(0, 256, (*shape, 3, 64, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
 
 
-@pytest.mark.parametrize("algebra", ["minigrid", "bair", "metaworld"])
-def test_check_env_specs(algebra):
-    env = CoCoWorldModelEnv(model(algebra))
+@pytest.mark.parametrize("algebra,refine", [("minigrid", 0), ("bair", 0), ("metaworld", 0), ("minigrid", 1), ("metaworld", 1)])
+def test_check_env_specs(algebra, refine):
+    env = CoCoWorldModelEnv(model(algebra, refine=refine))
     check_env_specs(env, tensordict=env.context(frames(1)))
     assert env.batch_size == torch.Size([])
     if algebra == "minigrid":
@@ -61,9 +63,9 @@ def test_context_source_for_collectors():
     assert len(batches) == 2 and batches[0]["next", "pixels"].shape == (6, 3, 64, 64)
 
 
-@pytest.mark.parametrize("context_frames", [1, 2])
-def test_rollouts_identical_with_and_without_cache(context_frames):
-    m = model(horizon=3, context_frames=context_frames, double=True)
+@pytest.mark.parametrize("context_frames,refine", [(1, 0), (2, 0), (2, 1)])
+def test_rollouts_identical_with_and_without_cache(context_frames, refine):
+    m = model(horizon=3, context_frames=context_frames, double=True, refine=refine)
     ctx = frames(2, context_frames, seed=1)
     actions = torch.nn.functional.one_hot(torch.randint(0, 4, (2, 9), generator=torch.Generator().manual_seed(2)), 4)
     outs = []

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from .blocks import Block, KVCache, SlotRewardHead
+from .refine import FrameRefiner
 from .tokenizer import FSQ
 
 if TYPE_CHECKING:  # the config lives with the layouts it selects
@@ -78,6 +79,13 @@ class TransformerTrunk(nn.Module, ABC):
             nn.init.zeros_(self.action_emb.weight)  # the action pathway starts neutral
         # episodes rarely end: an untrained model should not terminate imagined rollouts
         nn.init.constant_(self.termination_head.bias, -4.0)
+        # built last, so that a model without it draws the same initial weights as before it existed
+        self.refiner = FrameRefiner(config) if config.refine_layers > 0 else None
+        if self.refiner is not None:
+            self.refiner.apply(self._init_weights)
+            for name, p in self.refiner.named_parameters():
+                if name.endswith("proj.weight") or name.endswith("mlp.2.weight"):
+                    nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * (config.n_layer + config.refine_layers)))
 
     @staticmethod
     def _init_weights(m):
@@ -115,6 +123,14 @@ class TransformerTrunk(nn.Module, ABC):
             return out
         bonus = self.copy_gain.to(out.dtype).expand(current.shape).unsqueeze(-1)
         return out.scatter_add(-1, current.unsqueeze(-1), bonus)
+
+    def refined(self, hidden: torch.Tensor, draft: torch.Tensor, pick: Pick) -> torch.Tensor:
+        """A generated frame's tokens after ``refine_passes`` passes of the refiner over the
+        trunk's states ``hidden [..., N, D]`` and the trunk's own pick ``draft [..., N]``
+        (``draft`` itself without a refiner)."""
+        for _ in range(self.config.refine_passes if self.refiner is not None else 0):
+            draft = self._choose(self.refiner(hidden, draft), *pick)
+        return draft
 
     # ------------------------------------------------------------ generation
     def _build_code_table(self) -> None:
@@ -264,17 +280,24 @@ class TransformerTrunk(nn.Module, ABC):
 
         Returns a TensorDict ``[B, K]``: ``logits`` ``[N, V]``, ``hidden`` ``[N, D]`` (the
         states that predict each future token, in grid order), ``reward`` and
-        ``termination_logit`` ``[1]``.
+        ``termination_logit`` ``[1]``; with a refiner also ``refined_logits`` ``[N, V]``, its
+        prediction from a draft of each future frame (:mod:`coco_rl.models.refine`).
         """
         self._check(context, actions, future)
         hidden, last, current = self._teacher_forced(context, actions, future)
-        return TensorDict(
-            logits=self.logits(hidden, current),
+        logits = self.logits(hidden, current)
+        out = TensorDict(
+            logits=logits,
             hidden=hidden,
             reward=self.reward(hidden, last),
             termination_logit=self.termination_head(last.detach() if self.config.detach_heads else last),
             batch_size=future.shape[:2],
         )
+        if self.refiner is not None:  # training: a corrupted true frame; eval: the trunk's greedy draft
+            draft = self.refiner.corrupt(future, logits.detach(), current) if self.training \
+                else self._choose(logits.detach(), 0.0, None, None)
+            out["refined_logits"] = self.refiner(hidden, draft)
+        return out
 
     def prefill_window(
         self, tokens: torch.Tensor, actions: torch.Tensor, frames: torch.Tensor, context: torch.Tensor, cache: KVCache

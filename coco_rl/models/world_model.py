@@ -115,6 +115,7 @@ class WorldModelConfig:
         tf = dict(data.get("transformer", {}))
         # configs written before frame decoding existed describe token-decoded models
         tf.setdefault("decoding", "token")
+        tf.setdefault("refine_layers", 0)  # and configs written before the refiner describe models without one
         for name, default in RETIRED_FIELDS.items():  # a retired option at its default changed nothing
             if name in tf and tf.pop(name) != default:
                 raise ValueError(f"world-model config: transformer.{name}={data['transformer'][name]!r} is a retired "

@@ -29,6 +29,11 @@ with ``C`` context frames the window is: context ``Z_{<=t}`` (the first ``C`` fr
   so near misses pull the distribution toward the target's neighbourhood.
 * ``CoCoLoss``: both, with every teacher-forced branch (reference, zero, inverse,
   mirrored) in one batched forward pass.
+* a model with an intra-frame refiner (``model.transformer.refine_layers > 0``,
+  :mod:`coco_rl.models.refine`): every branch's cross-entropy is the trunk's plus the
+  refiner's (``refined_logits``: its prediction of the branch's target from a corrupted
+  draft of it), so the counterfactual branches train the frames a user sees too;
+  ``ce_refined`` reports the reference branch's share.
 
 Outputs: a TensorDict whose ``loss_*`` entries sum to the training loss (the
 counterfactual ramp ``cf_warmup`` is already applied to ``loss_zero``, ``loss_cyc`` and
@@ -79,6 +84,15 @@ def _ce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean token cross-entropy per sequence: logits ``[B, K, N, V]``, target ``[B, K, N]`` -> ``[B]``."""
     ce = F.cross_entropy(logits.flatten(0, 2).float(), target.flatten(), reduction="none")
     return ce.view(target.shape).mean((1, 2))
+
+
+def _branch_ce(part: TensorDictBase, target: torch.Tensor, steps: slice = slice(None)) -> torch.Tensor:
+    """A branch's token cross-entropy per sequence ``[B]`` on its future ``steps``: the trunk's
+    ``logits`` plus, for a model with a refiner, its ``refined_logits`` (both predict the
+    same tokens, so both are trained toward the branch's target)."""
+    ce = _ce(part["logits"][:, steps], target[:, steps])
+    refined = part.get("refined_logits", None)
+    return ce if refined is None else ce + _ce(refined[:, steps], target[:, steps])
 
 
 class CoCoLoss(LossModule):
@@ -295,9 +309,11 @@ class CoCoLoss(LossModule):
     def _losses(self, td, parts, branches, fut, current, valid, b, K) -> TensorDict:
         k = self.tensor_keys
         ref = parts["ref"]
-        ce_ref = _ce(ref["logits"], fut)
+        ce_ref = _branch_ce(ref, fut)
         out = {"loss_ref": self.lambda_ref * ce_ref.mean(), "ce_ref": ce_ref.mean().detach()}
         out["token_acc_ref"] = (ref["logits"].argmax(-1) == fut).float().mean().detach()
+        if "refined_logits" in ref.keys():
+            out["ce_refined"] = _ce(ref["refined_logits"], fut).mean().detach()
         if self.lambda_pix > 0:
             mse = self._pixel_error(ref["logits"], fut)
             out["loss_pix"] = self.lambda_pix * mse
@@ -312,17 +328,16 @@ class CoCoLoss(LossModule):
             target = term[:, c - 1 : c - 1 + K].to(ref["termination_logit"])
             out["loss_termination"] = self.lambda_termination * F.binary_cross_entropy_with_logits(ref["termination_logit"], target)
         if "zero" in branches:
-            ce_zero = _ce(parts["zero"]["logits"], branches["zero"][2]).mean()
+            ce_zero = _branch_ce(parts["zero"], branches["zero"][2]).mean()
             out["loss_zero"] = self.cf_weight * self.lambda_zero * ce_zero
             out["ce_zero"] = ce_zero.detach()
         if self.lambda_cyc > 0:
             out["cycle_valid_fraction"] = valid.float().mean()
             if "inv" in parts:
-                logits, target = parts["inv"]["logits"], branches["inv"][2]
-                if self.cycle_target == "start":  # the last inverse step predicts Z_t
-                    logits, target = logits[:, -1:], target[:, -1:]
-                # mean over the invertible sequences only (the others are masked out)
-                ce_cyc = _ce(logits, target).mean()
+                # the last inverse step predicts Z_t under "start"; the mean is over the
+                # invertible sequences only (the others are masked out)
+                steps = slice(-1, None) if self.cycle_target == "start" else slice(None)
+                ce_cyc = _branch_ce(parts["inv"], branches["inv"][2], steps).mean()
                 out["ce_cyc"] = ce_cyc.detach()
             else:
                 ce_cyc = ref["logits"].sum() * 0.0  # keeps the graph connected

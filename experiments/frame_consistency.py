@@ -1,0 +1,116 @@
+"""Why a blocked forward move loses the agent: the two slots that can change, read one by one.
+
+On a Mini-SSMB test state whose cell ahead is blocked, the true next frame under
+``forward`` is the current one. Each token slot is one 8x8 tile, so exactly two slots can
+matter: the agent's cell ``a`` and the cell ahead ``b``. This script runs each checkpoint's
+greedy one-step prediction under ``forward`` on every blocked test state (and, for
+comparison, on the free ones) and counts, against the tokenizer's code of the true frame:
+
+* ``a wrong``, ``b wrong``: the slot does not hold the true frame's code (blocked: the agent
+  left its cell; something arrived ahead);
+* ``one wrong``: exactly one of the two is wrong, so the two slots told two different
+  stories (blocked, ``a`` wrong: the agent left and arrived nowhere; free, ``b`` wrong: the
+  same) -- the independent-slot reading of the failure;
+* ``p(a)``, ``p(b)``: the trunk's mean probabilities of the true codes, and ``p(a) p(b)`` the
+  mean of their product, the consistent outcome's probability under independent slots.
+
+With a refiner (``model.transformer.refine_layers > 0``) every row is given after 0 (the
+trunk's draft), 1, .. ``--passes`` refinement passes. A token-decoding checkpoint decodes a
+frame token by token (each slot conditioned on the ones before it in raster order).
+
+    python experiments/frame_consistency.py --data data/mini_ssmb_small --split val \\
+        --checkpoints outputs/refine/checkpoint outputs/token/checkpoint
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from coco_rl.data import MiniSSMB
+from coco_rl.envs.minigrid_state import cells_ahead
+from coco_rl.models import load_checkpoint
+
+GRID = 8  # Mini-SSMB's 64x64 frames are 8x8 tiles of 8 px, one token slot each
+
+
+@torch.no_grad()
+def slot_reading(checkpoint: str, split: MiniSSMB, passes: int = 2, batch: int = 250) -> list[dict]:
+    """One row per (cell ahead ``blocked`` / ``free``, refinement pass) with the shares of the module docstring."""
+    model = load_checkpoint(checkpoint).eval()
+    tf = model.transformer
+    alg = model.algebra
+    fwd = alg.names.index("forward")
+    d = split.data
+    layout, pos, direction = d["state", "layout"][:], d["state", "agent_pos"][:], d["state", "agent_dir"][:]
+    ahead, _ = cells_ahead(layout, pos, direction)
+    slot_a = pos[:, 1] * GRID + pos[:, 0]  # (S,)
+    slot_b = ahead[:, 1].clamp(0, GRID - 1) * GRID + ahead[:, 0].clamp(0, GRID - 1)
+    refine = tf.refiner is not None
+    steps = list(range(passes + 1)) if refine else [0]
+    tally = {(g, p): torch.zeros(7) for g in ("blocked", "free") for p in steps}
+    for start in range(0, len(split), batch):
+        idx = torch.arange(start, min(start + batch, len(split)))
+        b = split.branch_batch(idx, model.config.context_frames)
+        ctx = model.encode(b["context", "pixels"])  # (n, C, N)
+        true = model.encode(b["branches", "pixels"][:, fwd])  # (n, N)
+        act = torch.nn.functional.one_hot(torch.full((len(idx), 1), fwd), alg.n)
+        drafts, probs = _drafts(model, ctx, act, passes)
+        rows = torch.arange(len(idx))
+        a, bb = slot_a[idx], slot_b[idx]
+        p_a = probs[rows, a, true[rows, a]]
+        p_b = probs[rows, bb, true[rows, bb]]
+        for p, tok in zip(steps, drafts):
+            wrong_a = tok[rows, a] != true[rows, a]
+            wrong_b = tok[rows, bb] != true[rows, bb]
+            vals = torch.stack([torch.ones(len(idx)), wrong_a.float(), wrong_b.float(), (wrong_a ^ wrong_b).float(),
+                                p_a, p_b, p_a * p_b], 1)
+            blocked = d["blocked"][idx]
+            tally["blocked", p] += vals[blocked].sum(0)
+            tally["free", p] += vals[~blocked].sum(0)
+    out = []
+    for (group, p), v in tally.items():
+        n = float(v[0])
+        out.append({"checkpoint": checkpoint, "states": group, "pass": p if refine else tf.decoding, "n": int(n),
+                    "a_wrong": float(v[1] / n), "b_wrong": float(v[2] / n), "one_wrong": float(v[3] / n),
+                    "p_a": float(v[4] / n), "p_b": float(v[5] / n), "p_ab": float(v[6] / n)})
+    return out
+
+
+def _drafts(model, ctx: torch.Tensor, act: torch.Tensor, passes: int) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The greedy frame after 0..passes refinement passes (one entry without a refiner) and
+    the trunk's slot probabilities ``[n, N, V]`` (frame decoding; token decoding: the
+    teacher-forced probabilities of its own greedy frame)."""
+    tf = model.transformer
+    tokens = model.imagine(ctx, act, decode=False)["tokens"][:, 0]  # the model's own decoding
+    out = tf(ctx, act, tokens[:, None])  # teacher-forced on that frame: the trunk's slot distributions
+    probs = out["logits"][:, 0].float().softmax(-1)
+    if tf.refiner is None:
+        return [tokens], probs
+    draft = out["logits"][:, 0].argmax(-1)
+    drafts = [draft]
+    for _ in range(passes):
+        draft = tf.refiner(out["hidden"][:, 0], draft).argmax(-1)
+        drafts.append(draft)
+    return drafts, probs
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True, help="a Mini-SSMB folder")
+    parser.add_argument("--split", default="val", choices=["val", "test"])
+    parser.add_argument("--checkpoints", nargs="+", required=True)
+    parser.add_argument("--passes", type=int, default=2, help="refinement passes to show (models with a refiner)")
+    args = parser.parse_args(argv)
+    split = MiniSSMB(args.data, args.split)
+    print("| checkpoint | cell ahead | pass | states | a wrong | b wrong | one wrong | p(a) | p(b) | p(a) p(b) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for ck in args.checkpoints:
+        for r in slot_reading(ck, split, args.passes):
+            print(f"| {r['checkpoint']} | {r['states']} | {r['pass']} | {r['n']} | {r['a_wrong']:.3f} | {r['b_wrong']:.3f} "
+                  f"| {r['one_wrong']:.3f} | {r['p_a']:.3f} | {r['p_b']:.3f} | {r['p_ab']:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
