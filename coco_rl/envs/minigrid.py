@@ -37,6 +37,8 @@ from minigrid.core.mission import MissionSpace
 from minigrid.core.world_object import Ball, Goal, Wall
 from minigrid.minigrid_env import MiniGridEnv
 
+from ..palette import AGENT_COLOR, BALL_COLOR, FLOOR_COLOR, GOAL_COLOR, WALL_COLOR
+
 __all__ = [
     "CoCoMiniGridEnv",
     "MiniGridState",
@@ -63,15 +65,13 @@ _DIR_VEC = ((1, 0), (0, 1), (-1, 0), (0, -1))
 _MIRROR_DIR = (2, 1, 0, 3)
 
 _COLORS = {
-    FLOOR: (0, 0, 0),
-    WALL: (100, 100, 100),
-    GOAL: (0, 200, 0),
-    OBSTACLE: (0, 0, 0),  # an obstacle is a ball drawn on the floor
+    FLOOR: FLOOR_COLOR,
+    WALL: WALL_COLOR,
+    GOAL: GOAL_COLOR,
+    OBSTACLE: FLOOR_COLOR,  # an obstacle is a ball drawn on the floor
 }
 # MiniGrid object type -> cell code (any other object is drawn as a wall)
 _CELL_CODES = {"wall": WALL, "goal": GOAL, "ball": OBSTACLE}
-_BALL = (60, 90, 255)
-_AGENT = (255, 40, 40)
 
 
 @dataclass
@@ -124,9 +124,9 @@ def _build_sprites(tile: int) -> np.ndarray:
         base = np.empty((tile, tile, 3), np.uint8)
         base[:] = color
         if code == OBSTACLE:
-            base = _blend(base, _BALL, ball)
+            base = _blend(base, BALL_COLOR, ball)
         sprites[code * 5] = base
-        east = _blend(base, _AGENT, tri)
+        east = _blend(base, AGENT_COLOR, tri)
         # image rows grow with +y (south): rot90 counter-clockwise turns east into north
         sprites[code * 5 + 1 + 0] = east
         sprites[code * 5 + 1 + 1] = np.rot90(east, k=-1)  # south

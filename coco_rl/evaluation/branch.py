@@ -1,6 +1,8 @@
 """Branch evaluation on Mini-SSMB: the true next frame of every action is known, so
-controllability is measured in branch form (``docs/metrics.md``), and frame quality on the
-prediction under the factual action.
+controllability is measured in branch form (``docs/metrics.md``), frame quality on the
+prediction under the factual action, and whether each predicted frame keeps the agent
+(:mod:`coco_rl.metrics.agent`). The tokenizer's reconstruction of the true frames is the
+ceiling of every figure (``PSNR_tokenizer``, ``agent_kept_tokenizer``, ``tokenizer_ceiling``).
 
 Examples:
     >>> import tempfile
@@ -10,8 +12,8 @@ Examples:
     >>> root = make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=20, n_test=16, progress=False)
     >>> model = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=2))
     >>> table = branch.evaluate(model, MiniSSMB(root, "test"), progress=False)
-    >>> [k in table for k in (*branch.COLUMNS, "PSNR_tokenizer")]
-    [True, True, True, True, True, True, True, True, True]
+    >>> all(k in table for k in (*branch.COLUMNS, "PSNR_tokenizer", "agent_kept_tokenizer"))
+    True
 """
 
 from __future__ import annotations
@@ -28,10 +30,18 @@ from ..metrics.controllability import evaluate_controllability
 from ..metrics.video import psnr, ssim
 from ..models.world_model import CoCoWorldModel
 from ..viz import save_frame_grid
+from .common import spread_indices
+from .references import TokenizerCeiling
 
-__all__ = ["COLUMNS", "WorldModelPredictor", "evaluate", "prediction_quality", "save_grid"]
+__all__ = ["COLUMNS", "CEILING_KEYS", "WorldModelPredictor", "evaluate", "grid_indices", "prediction_quality",
+           "save_grid", "tokenizer_ceiling"]
 
-COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "DE", "DE_mse", "PSNR", "SSIM")
+COLUMNS = ("ARC_ref", "ARC_inv", "ARC_motion", "ARC_rotation", "ARC_forward_free", "ARC_forward_blocked",
+           "agent_kept_min", "DE", "DE_mse", "PSNR", "SSIM")
+
+CEILING_KEYS = ("ARC_ref", "ARC_inv", "ARC_forward_free", "ARC_forward_blocked", "agent_kept_min",
+                "agent_kept_per_action")
+"""The figures of :func:`tokenizer_ceiling` kept in the table's ``tokenizer_ceiling`` entry."""
 
 
 class WorldModelPredictor:
@@ -64,11 +74,24 @@ def prediction_quality(model: CoCoWorldModel, dataset, indices: torch.Tensor, ba
     return {k: float(torch.cat(v).mean()) for k, v in scores.items()}
 
 
+@torch.no_grad()
+def tokenizer_ceiling(model: CoCoWorldModel, dataset, indices: torch.Tensor, batch_size: int = 256) -> dict:
+    """The controllability table (:data:`CEILING_KEYS`) of the tokenizer's reconstruction of
+    the true next frame under each action: what a transformer that chose every token right
+    would score with this tokenizer."""
+    table = evaluate_controllability(TokenizerCeiling(model), dataset, context_frames=model.config.context_frames,
+                                     batch_size=batch_size, indices=indices, progress=False)
+    return {k: table[k] for k in CEILING_KEYS}
+
+
 def evaluate(
     model: CoCoWorldModel, dataset, indices: Sequence[int] | torch.Tensor | None = None, *,
     batch_size: int = 256, progress: bool = True,
 ) -> dict:
-    """Controllability (ARC, DE) on the branches plus PSNR / SSIM of the factual prediction."""
+    """Controllability (ARC, DE, the forward split, agent kept) on the branches, PSNR / SSIM
+    of the factual prediction, and the tokenizer's ceilings: ``PSNR_tokenizer``,
+    ``agent_kept_tokenizer`` (the ceiling of ``agent_kept_min``) and ``tokenizer_ceiling``
+    (:func:`tokenizer_ceiling`)."""
     was_training = model.training
     model.eval()
     if indices is None:
@@ -78,13 +101,43 @@ def evaluate(
         batch_size=batch_size, indices=indices, progress=progress,
     )
     table.update(prediction_quality(model, dataset, torch.as_tensor(indices), batch_size))
+    ceiling = tokenizer_ceiling(model, dataset, torch.as_tensor(indices), batch_size)
+    table.update(agent_kept_tokenizer=ceiling["agent_kept_min"], tokenizer_ceiling=ceiling)
     model.train(was_training)
     return table
 
 
+def grid_indices(dataset, rows: int, pool: Sequence[int] | torch.Tensor | None = None) -> torch.Tensor:
+    """The states a grid of ``rows`` rows shows, in index order: ``rows // 2`` states whose
+    forward move is blocked (the split's ``blocked`` entry), spread evenly over the blocked
+    states of ``pool`` (default: the whole split), and the other rows spread evenly over its
+    free states; when one kind runs short the other fills its rows.
+
+    Examples:
+        >>> import tempfile
+        >>> from coco_rl.data import MiniSSMB, make_mini_ssmb
+        >>> test = MiniSSMB(make_mini_ssmb(tempfile.mkdtemp() + "/d", n_train=20, n_test=40, progress=False), "test")
+        >>> idx = grid_indices(test, 6)
+        >>> len(idx), int(test.data["blocked"][idx].sum())
+        (6, 3)
+    """
+    pool = torch.arange(len(dataset)) if pool is None else torch.as_tensor(pool, dtype=torch.long)
+    blocked = dataset.data["blocked"][pool].to(torch.bool)
+    kinds = [pool[blocked], pool[~blocked]]
+    n_blocked = min(rows // 2, len(kinds[0]))
+    n_free = min(rows - n_blocked, len(kinds[1]))
+    n_blocked = min(rows - n_free, len(kinds[0]))
+    # spread_indices(n, 0) means every index: a kind with no rows contributes none
+    picks = [states[spread_indices(len(states), k)] for states, k in zip(kinds, (n_blocked, n_free)) if k > 0]
+    return torch.cat(picks).sort().values if picks else pool[:0]
+
+
 @torch.no_grad()
 def save_grid(model: CoCoWorldModel, dataset, indices: Sequence[int], path: str | os.PathLike) -> Path:
-    """Rows: test states. Columns: ``s_t``, then true and predicted next frame for every action."""
+    """Rows: test states (``indices``; the trainer and the eval recipe pick them with
+    :func:`grid_indices`: half of them blocked forward moves), each labelled with its index
+    and whether its forward move is blocked or free. Columns: ``s_t``, then the true and the
+    predicted next frame for every action."""
     was_training = model.training
     model.eval()
     alg = dataset.algebra
@@ -99,4 +152,8 @@ def save_grid(model: CoCoWorldModel, dataset, indices: Sequence[int], path: str 
         columns += [batch["branches", "pixels"][:, a], pred]
         labels += [f"true {name}", f"pred {name}"]
     model.train(was_training)
-    return save_frame_grid(torch.stack(columns, 1), path, col_labels=labels, title="next frame under each action: truth vs model")
+    blocked = batch["blocked"].tolist()
+    rows = [f"{int(i)} {'blocked' if b else 'free'}" for i, b in zip(torch.as_tensor(indices).tolist(), blocked)]
+    title = (f"next frame under each action: truth vs model ({sum(blocked)} of {n} rows: "
+             "forward blocked by a wall or ball)")
+    return save_frame_grid(torch.stack(columns, 1), path, row_labels=rows, col_labels=labels, title=title)

@@ -72,7 +72,7 @@ class EvalConfig:
     image_size: int = 64
     """Frame size raw files are resized to."""
     grid_clips: int = 4
-    """Clips / states shown in the PNG grid."""
+    """Clips / states shown in the PNG grid (Mini-SSMB: half of them blocked forward moves, ``branch.grid_indices``)."""
     simulator_branches: bool = False
     """MetaWorld collections: branch-form ARC against the simulator's futures under the factual, inverse and
     zero actions (each test episode replayed in MetaWorld: needs the ``metaworld`` extra, ``MUJOCO_GL=egl``)."""
@@ -256,6 +256,6 @@ def _branch_form(cfg: EvalConfig, model, dataset, out: Path) -> tuple[dict, tupl
                          f"has {dataset.algebra.n} discrete actions {dataset.algebra.names}: evaluate a minigrid model on it")
     idx = spread_indices(len(dataset), cfg.max_clips)
     table = branch.evaluate(model, dataset, idx, progress=cfg.progress)
-    grid = branch.save_grid(model, dataset, idx[spread_indices(len(idx), cfg.grid_clips)].tolist(), out / "rollouts.png")
+    grid = branch.save_grid(model, dataset, branch.grid_indices(dataset, cfg.grid_clips, idx).tolist(), out / "rollouts.png")
     table["form"] = "branch"
     return table, branch.COLUMNS, grid

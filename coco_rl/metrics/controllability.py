@@ -36,10 +36,12 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from ..frames import to_float
+from .agent import count_agents
 
 __all__ = [
     "arc_branch",
     "arc_branch_sums",
+    "arc_branch_correct",
     "arc_delta",
     "arc_delta_sums",
     "drift_energy",
@@ -83,12 +85,11 @@ def _l1_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 # ------------------------------------------------------------------ branch form
-def arc_branch_sums(
-    predictions: torch.Tensor, branches: torch.Tensor, inverse: Sequence[int] | torch.Tensor
-) -> dict[str, torch.Tensor]:
-    """Per-action sums behind :func:`arc_branch`: ``correct [B]`` (float64: a tie among
-    ``n`` nearest branches counts ``1/n``), ``valid [B]`` (non-ambiguous states) and
-    ``excluded [B]``, all on the device of ``predictions``."""
+def arc_branch_correct(predictions: torch.Tensor, branches: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-state branch-form correctness: ``predictions``, ``branches`` ``[N, B, C, H, W]`` ->
+    ``correct [N, B]`` (float64: 1 when the prediction under ``b`` is nearest (MAE) to branch
+    ``b`` alone, ``1/n`` when ``n`` branches tie for nearest with ``b`` among them, 0 where
+    not ``valid``) and ``valid [N, B]`` (bool: no other true branch equals branch ``b``)."""
     predictions = _frames(predictions, "predictions", 5)
     branches = _frames(branches, "branches", 5)
     if predictions.shape != branches.shape:
@@ -96,10 +97,6 @@ def arc_branch_sums(
             f"predictions {tuple(predictions.shape)} and branches {tuple(branches.shape)} must both be [N, B, C, H, W]"
         )
     n, b = predictions.shape[:2]
-    device = predictions.device
-    inverse = torch.as_tensor(inverse, dtype=torch.long, device=device)
-    if inverse.shape != (b,) or ((inverse < -1) | (inverse >= b)).any():
-        raise ValueError(f"inverse must hold {b} entries in [-1, {b}), got {inverse.tolist()}")
     p = predictions.reshape(n, b, -1)
     s = branches.reshape(n, b, -1)
     dist = _l1_distances(p, s)  # (N, B, B): prediction under a vs true branch b
@@ -107,16 +104,29 @@ def arc_branch_sums(
     # a tie among n nearest branches earns 1/n: breaking it by index would credit an
     # undecided prediction (e.g. the copy predictor) with the lowest-index action
     correct = nearest.diagonal(dim1=-2, dim2=-1).to(torch.float64) / nearest.sum(-1)
-    eye = torch.eye(b, dtype=torch.bool, device=device)
+    eye = torch.eye(b, dtype=torch.bool, device=predictions.device)
     same = _l1_distances(s, s) == 0  # (N, B, B): identical true branches
-    ambiguous = (same & ~eye).any(-1)
-    valid = ~ambiguous
-    return {
-        "correct": (correct * valid).sum(0),
-        "valid": valid.sum(0),
-        "excluded": ambiguous.sum(0),
-        "inverse": inverse,
-    }
+    valid = ~(same & ~eye).any(-1)
+    return correct * valid, valid
+
+
+def arc_branch_sums(
+    predictions: torch.Tensor, branches: torch.Tensor, inverse: Sequence[int] | torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Per-action sums behind :func:`arc_branch`: ``correct [B]`` (float64: a tie among
+    ``n`` nearest branches counts ``1/n``), ``valid [B]`` (non-ambiguous states) and
+    ``excluded [B]``, all on the device of ``predictions``."""
+    correct, valid = arc_branch_correct(predictions, branches)
+    return _branch_sums(correct, valid, inverse)
+
+
+def _branch_sums(correct: torch.Tensor, valid: torch.Tensor, inverse: Sequence[int] | torch.Tensor) -> dict:
+    """:func:`arc_branch_sums` from the per-state ``correct``, ``valid`` ``[N, B]``."""
+    b = correct.shape[1]
+    inverse = torch.as_tensor(inverse, dtype=torch.long, device=correct.device)
+    if inverse.shape != (b,) or ((inverse < -1) | (inverse >= b)).any():
+        raise ValueError(f"inverse must hold {b} entries in [-1, {b}), got {inverse.tolist()}")
+    return {"correct": correct.sum(0), "valid": valid.sum(0), "excluded": (~valid).sum(0), "inverse": inverse}
 
 
 def _arc_branch_from_sums(sums: Mapping[str, torch.Tensor], names: Sequence[str] | None = None) -> dict:
@@ -350,14 +360,20 @@ def evaluate_controllability(
 
     Returns:
         ``ARC_ref``, ``ARC_inv``, ``ARC_<group>`` (``ARC_motion``, ``ARC_rotation``), ``DE``,
-        ``DE_mse``, ``ARC_per_action`` and the counts.
+        ``DE_mse``, ``ARC_per_action``; the forward split ``ARC_forward_free`` and
+        ``ARC_forward_blocked`` (``ARC`` of the forward predictions on the states whose cell
+        ahead is free, resp. blocked, by the split's ``blocked`` entry, which the predictor
+        does not see); ``agent_kept_per_action`` (the fraction of predicted frames holding
+        exactly one agent, :func:`~coco_rl.metrics.agent.count_agents`, under each evaluated
+        action and the zero action) and ``agent_kept_min``, its lowest value; and the counts
+        (``n_forward_free``, ``n_forward_blocked`` among them).
     """
     algebra = dataset.algebra
     evaluated = list(algebra.evaluated)
     names = [algebra.names[i] for i in evaluated]
     inverse = [evaluated.index(algebra.inverse[e]) if algebra.inverse[e] in evaluated else -1 for e in evaluated]
     groups = dict(groups) if groups is not None else {"motion": ("forward",), "rotation": ("left", "right")}
-    arc_acc, de_acc = {}, {}
+    arc_acc, de_acc, split_acc, kept_acc = {}, {}, {}, {}
     n_states = 0
     batches, total = _branch_batches(dataset, batch_size, context_frames, indices)
     # a model must not see the outcome it is scored on: the factual next frame is one of the branches
@@ -367,11 +383,36 @@ def evaluate_controllability(
         preds = _predict_each_action(predict, batch.exclude(*hidden), (n, 1, *batch["pixels"].shape[1:]), algebra)
         current = batch["pixels"]
         branches = batch["branches", "pixels"][:, evaluated]
-        pred_stack = torch.stack([preds[a] for a in evaluated], 1)
-        add_sums(arc_acc, arc_branch_sums(pred_stack, branches, inverse))
+        correct, valid = arc_branch_correct(torch.stack([preds[a] for a in evaluated], 1), branches)
+        add_sums(arc_acc, _branch_sums(correct, valid, inverse))
         add_sums(de_acc, drift_energy_sums(current, preds[algebra.zero][:, None], branches))
+        add_sums(split_acc, _forward_split_sums(correct, valid, batch["blocked"], names.index("forward")))
+        add_sums(kept_acc, {algebra.names[a]: (count_agents(p) == 1).sum() for a, p in preds.items()})
         n_states += n
-    return _controllability_table(arc_acc, de_acc, names, groups, n_states)
+    table = _controllability_table(arc_acc, de_acc, names, groups, n_states)
+    table.update(_forward_split_table(split_acc))
+    per_action = {name: float(kept) / n_states if n_states else float("nan") for name, kept in kept_acc.items()}
+    table.update(agent_kept_per_action=per_action, agent_kept_min=min(per_action.values(), default=float("nan")))
+    return table
+
+
+def _forward_split_sums(correct: torch.Tensor, valid: torch.Tensor, blocked: torch.Tensor, forward: int) -> dict:
+    """The forward predictions' summed correctness and counts ``valid`` on the free and the
+    blocked states (``correct``, ``valid`` ``[N, B]``, ``blocked [N]`` bool)."""
+    blocked = blocked.to(torch.bool).reshape(-1).to(correct.device)
+    if blocked.shape[0] != correct.shape[0]:
+        raise ValueError(f"blocked {tuple(blocked.shape)} must hold one entry per state ({correct.shape[0]})")
+    c, v = correct[:, forward], valid[:, forward]
+    return {"free": c[~blocked].sum(), "n_free": v[~blocked].sum(),
+            "blocked": c[blocked].sum(), "n_blocked": v[blocked].sum()}
+
+
+def _forward_split_table(acc: dict) -> dict:
+    def ratio(k):
+        return float(acc[k] / acc[f"n_{k}"]) if acc[f"n_{k}"] > 0 else float("nan")
+
+    return {"ARC_forward_free": ratio("free"), "ARC_forward_blocked": ratio("blocked"),
+            "n_forward_free": int(acc["n_free"]), "n_forward_blocked": int(acc["n_blocked"])}
 
 
 def _branch_batches(dataset, batch_size: int, context_frames: int, indices) -> tuple[Iterable, int]:

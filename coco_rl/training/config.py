@@ -120,7 +120,7 @@ class EvalConfig:
     final_states: int = 0
     """Test states of the final evaluation (0: the whole split)."""
     grid_states: int = 6
-    """Test states shown in the frame grid."""
+    """Test states shown in the frame grid: half of them blocked forward moves (``branch.grid_indices``; Mini-SSMB)."""
 
 
 @dataclass

@@ -159,7 +159,7 @@ class _Data:
 
     def save_grid(self, model, rows: int, path: Path) -> Path:
         if self.branches:
-            return branch.save_grid(model, self.test, spread_indices(len(self.test), rows).tolist(), path)
+            return branch.save_grid(model, self.test, branch.grid_indices(self.test, rows).tolist(), path)
         clips = self.test.clips(model.config.context_frames - 1 + self.horizon)
         return delta.save_grid(model, self.test, clips[spread_indices(len(clips), rows)], path)
 
@@ -466,6 +466,7 @@ def describe_objective(cfg: TrainConfig) -> str:
 
 
 def format_table(final: dict, columns=branch.COLUMNS) -> str:
-    head = "".join(f"{c:>13}" for c in columns)
-    row = "".join(f"{final[c]:>13.4f}" for c in columns)
+    widths = [max(13, len(c) + 2) for c in columns]
+    head = "".join(f"{c:>{w}}" for c, w in zip(columns, widths))
+    row = "".join(f"{final[c]:>{w}.4f}" for c, w in zip(columns, widths))
     return f"{head}\n{row}"
