@@ -204,6 +204,12 @@ ROWS = [
 ]
 
 
+MAIN_JOB_SPLIT = (("ARC_forward_free", "ARC forward free"), ("ARC_forward_blocked", "ARC forward blocked"),
+                  ("agent_kept_min", "agent kept (lowest action)"))
+"""The branch table's columns the main-job table shows where its record holds them (records
+written before the forward split and the agent count lack them: their table has none)."""
+
+
 def render_main_job(root: Path = RESULTS) -> list[str]:
     """The main job's final table as its record holds it (one deterministic run, seed 0); no
     lines without the record."""
@@ -213,10 +219,13 @@ def render_main_job(root: Path = RESULTS) -> list[str]:
         return []
     final, meta = record["metrics"]["final"], record["metrics"]["meta"]
     machine = record["machine"]
-    return ["| ARC_ref | ARC_inv | ARC of forward | DE | PSNR | training / total time |",
-            "|---|---|---|---|---|---|",
-            f"| {final['ARC_ref']:.4f} | {final['ARC_inv']:.4f} | {final['ARC_per_action']['forward']:.4f} "
-            f"| {final['DE']:.4f} | {final['PSNR']:.2f} dB | {meta['train_seconds']:.0f} s / {meta['total_seconds']:.0f} s "
+    extra = [(key, title) for key, title in MAIN_JOB_SPLIT if key in final]
+    return ["| ARC_ref | ARC_inv | ARC of forward | " + "".join(f"{t} | " for _, t in extra)
+            + "DE | PSNR | training / total time |",
+            "|---|---|---|" + "---|" * len(extra) + "---|---|---|",
+            f"| {final['ARC_ref']:.4f} | {final['ARC_inv']:.4f} | {final['ARC_per_action']['forward']:.4f} | "
+            + "".join(f"{final[k]:.4f} | " for k, _ in extra)
+            + f"{final['DE']:.4f} | {final['PSNR']:.2f} dB | {meta['train_seconds']:.0f} s / {meta['total_seconds']:.0f} s "
             f"({machine['cpu_count']} CPU cores, torch {machine['torch']}) |"]
 
 

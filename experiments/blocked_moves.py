@@ -8,9 +8,9 @@ model and evaluated action this script imagines one greedy step and scores it ag
 true branch frames of the three evaluated actions: ``right`` is the share of states whose
 prediction is nearest (mean squared error) to the branch of the action taken, ``mse`` its
 mean squared error to that branch (in uint8 units), both split by ``blocked``, and by what
-blocks the cell ahead (``wall`` or ``obstacle``). ``agent kept`` is the planner's view: the
-share of predictions whose two tiles that can change (the agent's cell and the cell ahead)
-match the true branch (fewer than 5% of their pixels off by more than 64 grey levels). A
+blocks the cell ahead (``wall`` or ``obstacle``). ``agent kept`` is the planner's view, the
+branch evaluation's measure (:func:`coco_rl.metrics.agent.count_agents`): the share of
+predictions that hold exactly one agent, read from the pixels by the renderer's colours. A
 prediction that loses the agent fails it however near it is to a branch; the goal-image
 planner exploits such predictions (an agent gone differs from the goal in one tile, not two).
 It also counts the training split's transitions by action and blockage.
@@ -34,10 +34,9 @@ from coco_rl.actions import get_algebra
 from coco_rl.data import MiniSSMB
 from coco_rl.envs.minigrid import OBSTACLE, WALL
 from coco_rl.envs.minigrid_state import cells_ahead
+from coco_rl.metrics.agent import count_agents
 from coco_rl.models import load_checkpoint
 from coco_rl.viz import save_frame_grid
-
-TILE = 8  # pixels per MiniGrid cell in Mini-SSMB's 64x64 frames
 
 
 def nearest_branch(pred: torch.Tensor, branches: torch.Tensor, action: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,21 +47,6 @@ def nearest_branch(pred: torch.Tensor, branches: torch.Tensor, action: int) -> t
     return d.argmin(1) == action, d[:, action]
 
 
-def tiles_match(pred: torch.Tensor, true: torch.Tensor, cells: list[torch.Tensor], tol: int = 64,
-                share: float = 0.05) -> torch.Tensor:
-    """``[N]``: whether, in every listed cell ``[N, 2]`` (x, y), fewer than ``share`` of the
-    prediction's pixel values differ from the true frame's by more than ``tol``."""
-    ok = torch.ones(len(pred), dtype=torch.bool)
-    rows = torch.arange(len(pred))
-    for cell in cells:
-        ys = (cell[:, 1, None] * TILE + torch.arange(TILE))  # (N, TILE)
-        xs = (cell[:, 0, None] * TILE + torch.arange(TILE))
-        p = pred[rows[:, None, None], :, ys[:, :, None], xs[:, None, :]].float()  # (N, TILE, TILE, 3)
-        t = true[rows[:, None, None], :, ys[:, :, None], xs[:, None, :]].float()
-        ok &= ((p - t).abs() > tol).float().flatten(1).mean(1) < share
-    return ok
-
-
 @torch.no_grad()
 def measure(checkpoint: str, test: MiniSSMB, batch: int = 200, failures: str | None = None,
             max_failures: int = 8) -> list[dict]:
@@ -71,8 +55,7 @@ def measure(checkpoint: str, test: MiniSSMB, batch: int = 200, failures: str | N
     px, blocked = test.data["pixels"][:], test.data["blocked"][:]
     branches = test.data["branches", "pixels"][:][:, list(alg.evaluated)]  # (N, 3, 3, H, W)
     layout, here = test.data["state", "layout"][:], test.data["state", "agent_pos"][:]
-    ahead, what = cells_ahead(layout, here, test.data["state", "agent_dir"][:])  # the cell ahead and its code
-    ahead = ahead.clamp(0, layout.shape[-1] - 1)
+    _, what = cells_ahead(layout, here, test.data["state", "agent_dir"][:])  # the code of the cell ahead
     groups = (("blocked", blocked), ("free", ~blocked), ("blocked: wall", blocked & (what == WALL)),
               ("blocked: obstacle", blocked & (what == OBSTACLE)))
     rows = []
@@ -81,7 +64,7 @@ def measure(checkpoint: str, test: MiniSSMB, batch: int = 200, failures: str | N
         pred = torch.cat([model.imagine(px[i : i + batch, None], onehot[i : i + batch])["pixels"][:, 0]
                           for i in range(0, len(px), batch)])
         right, mse = nearest_branch(pred, branches, j)
-        kept = tiles_match(pred, branches[:, j], [here, ahead])
+        kept = count_agents(pred) == 1
         if failures and alg.names[act] == "forward" and not bool(kept.all()):
             bad = (~kept).nonzero().flatten()[:max_failures]
             grid = torch.stack([px[bad], branches[bad, j], pred[bad].to(px.dtype)], 1)  # (rows, 3, 3, H, W)

@@ -59,25 +59,9 @@ def test_measure_splits_every_action_by_the_blocked_flag(tmp_path, ssmb_test):
     assert [r["n"] for r in rows] == [n_blocked, len(ssmb_test) - n_blocked, walls, obstacles] * 3
     assert all(0.0 <= r["right"] <= 1.0 and r["mse"] >= 0.0 and 0.0 <= r["agent_kept"] <= 1.0 for r in rows if r["n"])
     forward = [r for r in rows if r["action"] == "forward" and r["states"] in ("blocked", "free")]
-    # an untrained model cannot draw the agent's next cells: its failures are drawn
+    # an untrained model does not draw one agent in every frame: its failures are drawn
     assert all(r["agent_kept"] < 1.0 for r in forward)
     assert len(list((tmp_path / "fail").glob("*_forward_failures.png"))) == 1
-
-
-def test_tiles_match_by_hand():
-    true = torch.zeros(1, 3, 64, 64, dtype=torch.uint8)
-    true[0, :, 8:16, 8:16] = 200  # the agent in cell (1, 1)
-    cells = [torch.tensor([[1, 1]]), torch.tensor([[2, 1]])]
-    same = true.clone()
-    gone = true.clone()
-    gone[0, :, 8:16, 8:16] = 0  # the agent lost
-    noisy = true.clone()
-    noisy[0, 0, 8, 8:11] = 0  # 3 of the 192 values (8 x 8 x 3) in the cell off: under 5%
-    elsewhere = true.clone()
-    elsewhere[0, :, 40:48, 40:48] = 255  # a change outside the listed cells
-    got = [bool(BLOCKED.tiles_match(p, true, cells)) for p in (same, gone, noisy, elsewhere)]
-    assert got == [True, False, True, True]
-    assert bool(BLOCKED.tiles_match(gone, true, [torch.tensor([[2, 1]])]))  # only the listed cells count
 
 
 # delta_ceiling and token_stability: what the tokenizer leaves of delta-form ARC

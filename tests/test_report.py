@@ -118,3 +118,17 @@ def test_imagination_rows_say_what_they_compare(tmp_path):
     assert "token-by-token" in lines[2] and "horizon 10, 2 CPU cores, median [min, max] of 3 repeats" in lines[2]
     assert lines[3].endswith("| 1.8x [1.3, 2.3] / 3.3x [2.8, 3.8] at batch 1 / 64 |")
     assert "one factorisation" in lines[3] and "16" in lines[3]
+
+
+def test_the_main_job_table_shows_the_forward_split_and_agent_kept_where_the_record_has_them(tmp_path):
+    final = {"ARC_ref": 0.99427, "ARC_inv": 1.0, "ARC_per_action": {"forward": 0.98283}, "DE": 0.025391, "PSNR": 45.3656,
+             "ARC_forward_free": 1.0, "ARC_forward_blocked": 0.93810, "agent_kept_min": 0.97333}
+    record = {"metrics": {"final": final, "meta": {"train_seconds": 223.4, "total_seconds": 311.6}},
+              "machine": {"cpu_count": 2, "torch": "2.13.0+cpu"}}
+    _write(tmp_path / report.MAIN_JOB, record)
+    head, rule, row = report.render_main_job(tmp_path)
+    assert head == ("| ARC_ref | ARC_inv | ARC of forward | ARC forward free | ARC forward blocked | "
+                    "agent kept (lowest action) | DE | PSNR | training / total time |")
+    assert rule == "|---|---|---|---|---|---|---|---|---|"
+    assert row == ("| 0.9943 | 1.0000 | 0.9828 | 1.0000 | 0.9381 | 0.9733 | 0.0254 | 45.37 dB "
+                   "| 223 s / 312 s (2 CPU cores, torch 2.13.0+cpu) |")
