@@ -5,8 +5,9 @@ forward move).
 The biased behaviour policy walks forward only when the cell ahead is free, so a blocked
 forward move (the agent stays put) is rare in the training stream. For every test state,
 model and evaluated action this script imagines one greedy step and scores it against the
-true branch frames of the three evaluated actions: ``right`` is the share of states whose
-prediction is nearest (mean squared error) to the branch of the action taken, ``mse`` its
+true branch frames of the three evaluated actions: ``right`` is branch-form ARC's
+correctness (:func:`coco_rl.metrics.arc_branch_correct`: the prediction nearest (MAE) to the
+branch of the action taken; a tie of ``n`` nearest branches counts ``1/n``), ``mse`` its
 mean squared error to that branch (in uint8 units), both split by ``blocked``, and by what
 blocks the cell ahead (``wall`` or ``obstacle``). ``agent kept`` is the planner's view, the
 branch evaluation's measure (:func:`coco_rl.metrics.agent.count_agents`): the share of
@@ -34,17 +35,10 @@ from coco_rl.actions import get_algebra
 from coco_rl.data import MiniSSMB
 from coco_rl.envs.minigrid import OBSTACLE, WALL
 from coco_rl.envs.minigrid_state import cells_ahead
+from coco_rl.metrics import arc_branch_correct
 from coco_rl.metrics.agent import count_agents
 from coco_rl.models import load_checkpoint
 from coco_rl.viz import save_frame_grid
-
-
-def nearest_branch(pred: torch.Tensor, branches: torch.Tensor, action: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``pred [N, 3, H, W]``, ``branches [N, A, 3, H, W]`` (uint8 or float) -> whether each
-    prediction is nearest to branch ``action`` (ties count as right only if ``action`` is the
-    first of the nearest) and its mean squared error to that branch, both ``[N]``."""
-    d = (pred.float()[:, None] - branches.float()).pow(2).flatten(2).mean(2)  # (N, A)
-    return d.argmin(1) == action, d[:, action]
 
 
 @torch.no_grad()
@@ -58,12 +52,16 @@ def measure(checkpoint: str, test: MiniSSMB, batch: int = 200, failures: str | N
     _, what = cells_ahead(layout, here, test.data["state", "agent_dir"][:])  # the code of the cell ahead
     groups = (("blocked", blocked), ("free", ~blocked), ("blocked: wall", blocked & (what == WALL)),
               ("blocked: obstacle", blocked & (what == OBSTACLE)))
-    rows = []
-    for j, act in enumerate(alg.evaluated):
+    preds = []
+    for act in alg.evaluated:
         onehot = torch.nn.functional.one_hot(torch.full((len(px), 1), act), alg.n).float()
-        pred = torch.cat([model.imagine(px[i : i + batch, None], onehot[i : i + batch])["pixels"][:, 0]
-                          for i in range(0, len(px), batch)])
-        right, mse = nearest_branch(pred, branches, j)
+        preds.append(torch.cat([model.imagine(px[i : i + batch, None], onehot[i : i + batch])["pixels"][:, 0]
+                                for i in range(0, len(px), batch)]))
+    correct, _ = arc_branch_correct(torch.stack(preds, 1), branches)  # (N, 3); no two Mini-SSMB branches coincide
+    rows = []
+    for j, (act, pred) in enumerate(zip(alg.evaluated, preds)):
+        right = correct[:, j]
+        mse = (pred.float() - branches[:, j].float()).pow(2).flatten(1).mean(1)  # (N,)
         kept = count_agents(pred) == 1
         if failures and alg.names[act] == "forward" and not bool(kept.all()):
             bad = (~kept).nonzero().flatten()[:max_failures]
@@ -76,7 +74,7 @@ def measure(checkpoint: str, test: MiniSSMB, batch: int = 200, failures: str | N
         for name, mask in groups:
             n = int(mask.sum())
             rows.append({"checkpoint": checkpoint, "action": alg.names[act], "states": name, "n": n,
-                         "right": float(right[mask].float().mean()) if n else float("nan"),
+                         "right": float(right[mask].mean()) if n else float("nan"),
                          "mse": float(mse[mask].mean()) if n else float("nan"),
                          "agent_kept": float(kept[mask].float().mean()) if n else float("nan")})
     return rows
@@ -100,7 +98,7 @@ def main(argv=None) -> None:
     counts = ", ".join(f"{name} {int(((a == k) & b).sum())} / {int(((a == k) & ~b).sum())}" for k, name in enumerate(names))
     print(f"training transitions by action, blocked / free cell ahead: {counts} "
           f"(blocked states: {float(b.float().mean()):.1%})")
-    print("| checkpoint | action | cell ahead | states | nearest branch right | mse to the true branch | agent kept |")
+    print("| checkpoint | action | cell ahead | states | ARC (nearest branch right) | mse to the true branch | agent kept |")
     print("|---|---|---|---|---|---|---|")
     for ck in args.checkpoints:
         for r in measure(ck, test, failures=args.failures):

@@ -2,6 +2,8 @@
 agent-kept and forward-split columns on the reference predictors, with the expected values
 worked out from the states and the dataset's entries."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -68,7 +70,7 @@ def test_the_agent_count_names_bad_frames():
         count_agents(torch.zeros(3, 60, 64, dtype=torch.uint8))
     with pytest.raises(ValueError, match="int64"):
         count_agents(torch.zeros(3, 64, 64, dtype=torch.long))
-    assert agent_kept(torch.zeros(0, 3, 64, 64, dtype=torch.uint8)) != agent_kept(torch.zeros(0, 3, 64, 64, dtype=torch.uint8))  # NaN
+    assert math.isnan(agent_kept(torch.zeros(0, 3, 64, 64, dtype=torch.uint8)))  # no frames
 
 
 class _Eraser:

@@ -29,17 +29,6 @@ BLOCKED = _experiment("blocked_moves")
 # blocked_moves: where Mini-SSMB models miss, by blockage of the cell ahead
 
 
-def test_nearest_branch_by_hand():
-    branches = torch.zeros(2, 3, 3, 2, 2)
-    branches[:, 1] = 10.0
-    branches[:, 2] = 20.0
-    pred = torch.stack([torch.full((3, 2, 2), 9.0), torch.full((3, 2, 2), 16.0)])
-    right, mse = BLOCKED.nearest_branch(pred, branches, 1)
-    # state 0: distances 81, 1, 121 -> branch 1; state 1: 256, 36, 16 -> branch 2
-    assert right.tolist() == [True, False]
-    assert mse.tolist() == [1.0, 36.0]
-
-
 def test_measure_splits_every_action_by_the_blocked_flag(tmp_path, ssmb_test):
     torch.manual_seed(0)
     ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)), tmp_path / "ck")

@@ -1,7 +1,9 @@
-"""Controllability (ARC, DE) and video metrics."""
+"""Controllability (ARC, DE), the agent count of Mini-SSMB frames, and video metrics."""
 
+from .agent import agent_kept, count_agents
 from .controllability import (
     arc_branch,
+    arc_branch_correct,
     arc_branch_sums,
     arc_delta,
     arc_delta_sums,
@@ -15,7 +17,10 @@ from .lpips import LPIPS
 from .video import aggregate_samples, psnr, ssim
 
 __all__ = [
+    "agent_kept",
+    "count_agents",
     "arc_branch",
+    "arc_branch_correct",
     "arc_branch_sums",
     "arc_delta",
     "arc_delta_sums",
