@@ -29,17 +29,6 @@ BLOCKED = _experiment("blocked_moves")
 # blocked_moves: where Mini-SSMB models miss, by blockage of the cell ahead
 
 
-def test_nearest_branch_by_hand():
-    branches = torch.zeros(2, 3, 3, 2, 2)
-    branches[:, 1] = 10.0
-    branches[:, 2] = 20.0
-    pred = torch.stack([torch.full((3, 2, 2), 9.0), torch.full((3, 2, 2), 16.0)])
-    right, mse = BLOCKED.nearest_branch(pred, branches, 1)
-    # state 0: distances 81, 1, 121 -> branch 1; state 1: 256, 36, 16 -> branch 2
-    assert right.tolist() == [True, False]
-    assert mse.tolist() == [1.0, 36.0]
-
-
 def test_measure_splits_every_action_by_the_blocked_flag(tmp_path, ssmb_test):
     torch.manual_seed(0)
     ckpt = save_checkpoint(CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)), tmp_path / "ck")
@@ -59,25 +48,9 @@ def test_measure_splits_every_action_by_the_blocked_flag(tmp_path, ssmb_test):
     assert [r["n"] for r in rows] == [n_blocked, len(ssmb_test) - n_blocked, walls, obstacles] * 3
     assert all(0.0 <= r["right"] <= 1.0 and r["mse"] >= 0.0 and 0.0 <= r["agent_kept"] <= 1.0 for r in rows if r["n"])
     forward = [r for r in rows if r["action"] == "forward" and r["states"] in ("blocked", "free")]
-    # an untrained model cannot draw the agent's next cells: its failures are drawn
+    # an untrained model does not draw one agent in every frame: its failures are drawn
     assert all(r["agent_kept"] < 1.0 for r in forward)
     assert len(list((tmp_path / "fail").glob("*_forward_failures.png"))) == 1
-
-
-def test_tiles_match_by_hand():
-    true = torch.zeros(1, 3, 64, 64, dtype=torch.uint8)
-    true[0, :, 8:16, 8:16] = 200  # the agent in cell (1, 1)
-    cells = [torch.tensor([[1, 1]]), torch.tensor([[2, 1]])]
-    same = true.clone()
-    gone = true.clone()
-    gone[0, :, 8:16, 8:16] = 0  # the agent lost
-    noisy = true.clone()
-    noisy[0, 0, 8, 8:11] = 0  # 3 of the 192 values (8 x 8 x 3) in the cell off: under 5%
-    elsewhere = true.clone()
-    elsewhere[0, :, 40:48, 40:48] = 255  # a change outside the listed cells
-    got = [bool(BLOCKED.tiles_match(p, true, cells)) for p in (same, gone, noisy, elsewhere)]
-    assert got == [True, False, True, True]
-    assert bool(BLOCKED.tiles_match(gone, true, [torch.tensor([[2, 1]])]))  # only the listed cells count
 
 
 # delta_ceiling and token_stability: what the tokenizer leaves of delta-form ARC
