@@ -156,31 +156,30 @@ def test_reference_loss_matches_manual_cross_entropy():
     assert set(k for k in out.keys() if k.startswith("loss_")) == {"loss_ref", "loss_reward", "loss_termination"}
 
 
-def test_a_refiner_adds_its_cross_entropy_on_a_corrupted_draft_of_each_branch_target():
-    """With ``refine_layers=1``: ``loss_ref`` is the trunk's cross-entropy plus the refiner's,
-    whose draft is the target with some slots replaced (rebuilt here from a second forward
-    pass under the same seed, so the same draft); ``loss_zero`` adds the refiner too."""
+def test_a_refiner_adds_its_cross_entropy_on_the_masked_slots_of_each_branch_target():
+    """With ``refine_layers=1``: ``loss_ref`` is the trunk's cross-entropy plus the refiner's
+    mean over the slots it masked (the same mask rebuilt from a second forward pass under
+    the same seed); ``loss_zero`` adds the refiner too."""
     from coco_rl.cli import set_options
 
     torch.manual_seed(0)
     m = CoCoWorldModel(set_options(WorldModelConfig.preset("tiny", horizon=3), {"transformer.refine_layers": 1}))
-    assert m.transformer.refiner is not None
     td = clip([[L, FWD], [R, NOOP]])
     frames = m.encode(torch.cat([td["pixels"], td["next", "pixels"][:, -1:]], 1))
     torch.manual_seed(7)
     out = PredictionLoss(m, horizon=2)(td.clone())
     torch.manual_seed(7)
     pred = m.predict(frames[:, :1], td["action"], frames[:, 1:3])
-    trunk = F.cross_entropy(pred["logits"].flatten(0, 2), frames[:, 1:3].flatten())
-    refined = F.cross_entropy(pred["refined_logits"].flatten(0, 2), frames[:, 1:3].flatten())
-    assert out["loss_ref"].item() == pytest.approx(trunk.item() + refined.item(), rel=1e-5)
-    assert out["ce_refined"].item() == pytest.approx(refined.item(), rel=1e-5)
+    target = frames[:, 1:3]
+    trunk = F.cross_entropy(pred["logits"].flatten(0, 2), target.flatten())
+    mask = pred["refine_mask"]
+    assert 0 < int(mask.sum()) < mask.numel()
+    refined = [F.cross_entropy(pred["refined_logits"][i][mask[i]], target[i][mask[i]]) for i in range(2)]
+    expected = trunk + (refined[0] + refined[1]) / 2  # the mean over each sequence's masked slots, then over sequences
+    assert out["loss_ref"].item() == pytest.approx(expected.item(), rel=1e-5)
+    assert out["ce_refined"].item() == pytest.approx(((refined[0] + refined[1]) / 2).item(), rel=1e-5)
     zero = MSC2Loss(m, horizon=2, lambda_cyc=0.0)(td.clone())
     assert "ce_refined" in zero.keys() and zero["loss_zero"] > 0
-    # eval mode: the draft is the trunk's greedy frame, so the refined logits are deterministic
-    m.eval()
-    a, b = (m.predict(frames[:, :1], td["action"], frames[:, 1:3])["refined_logits"] for _ in range(2))
-    assert torch.equal(a, b)
 
 
 def test_zero_branch_targets_current_frame():

@@ -59,44 +59,48 @@ def test_teacher_forcing_matches_greedy_generation(decoding):
     assert out["hidden"].reshape(2, 3, 3, 3, 128).shape[2:4] == (3, 3)
 
 
-@pytest.mark.parametrize("passes", [1, 3])
-def test_refined_generation_is_the_refiners_passes_over_the_trunks_draft(passes):
+@pytest.mark.parametrize("passes,threshold", [(1, 0.5), (3, 0.9), (2, 1.0)])
+def test_refined_generation_commits_the_confident_slots_and_refines_the_rest(passes, threshold):
     """Greedy generation with a refiner, rebuilt by hand from the teacher-forced pass over
     the generated frames (frame f's states depend only on frames before it): the trunk's
-    argmax, then ``passes`` argmaxes of the refiner over the states and the last draft.
-    With one pass, the eval-mode ``refined_logits`` are that refinement."""
-    net = make(decoding="refine", refine_passes=passes)
-    with torch.no_grad():  # a refiner far from the identity, so that refining changes frames
-        torch.nn.init.normal_(net.refiner.draft_emb.weight, std=1.0)
+    argmax, committed where its probability reaches the threshold; then up to ``passes``
+    refiner passes over the uncommitted slots (masked), committing picks that reach the
+    threshold, all of them in the last pass."""
+    net = make(decoding="refine", refine_passes=passes, refine_threshold=threshold)
+    with torch.no_grad():  # a refiner far from the trunk, so that refining changes frames
+        torch.nn.init.normal_(net.refiner.token_emb.weight, std=1.0)
+        torch.nn.init.normal_(net.refiner.lm_head.weight, std=0.5)
     ctx, act = torch.randint(0, 40, (3, 1, 9)), actions(3, 4)
     gen = net.generate(ctx, act)["tokens"]
     out = net(ctx, act, gen)
-    draft = out["logits"].argmax(-1)
-    for _ in range(passes):
-        draft = net.refiner(out["hidden"], draft).argmax(-1)
-    assert torch.equal(draft, gen)
+    assert "refined_logits" not in out.keys()  # eval mode: no training objective
+    probs = out["logits"].softmax(-1)
+    tokens = probs.argmax(-1)
+    done = probs.max(-1).values >= threshold
+    for p in range(passes):
+        new = net.refiner(out["hidden"], torch.where(done, tokens, torch.full_like(tokens, 40))).softmax(-1)
+        tokens = torch.where(done, tokens, new.argmax(-1))
+        done = done | (new.max(-1).values >= threshold) | (p == passes - 1)
+    assert torch.equal(tokens, gen)
     assert not torch.equal(out["logits"].argmax(-1), gen)  # the refiner changed some tokens
-    if passes == 1:
-        assert torch.equal(out["refined_logits"].argmax(-1), gen)
 
 
-def test_refiner_training_draft_replaces_a_uniform_share_half_by_samples_half_by_the_previous_frame():
-    """``corrupt``: a share r ~ U(0, 1) of each frame's slots replaced, half by a sample of
-    the trunk's logits, half by the previous frame's token: E[share] = 1/2, so each source
-    holds 1/4 of the slots (closed form; 20000 frames of 9 slots)."""
+def test_refiner_training_masks_a_uniform_share_per_frame():
+    """``mask_share``: a share r ~ U(0, 1) of each frame's slots, at least one. The count of a
+    frame's 9 slots is X = max(B, 1), B ~ Binomial(9, r) with r ~ U(0, 1) (one share per
+    frame): P(B = 0) = E[(1 - r)^9] = 1/10, E[B] = 4.5, E[B^2] = E[9 r (1 - r) + 81 r^2] = 28.5,
+    so E[X] = 4.6, E[X^2] = 28.6 and Var X = 7.44 (a share per slot would give 9/4).
+    Training mode returns the refiner's logits and the mask it used."""
     net = make(decoding="refine")
-    target = torch.zeros(20000, 9, dtype=torch.long)
-    previous = torch.ones(20000, 9, dtype=torch.long)
-    logits = torch.full((20000, 9, 40), -1e4)
-    logits[..., 2] = 0.0  # the trunk samples token 2
     torch.manual_seed(0)
-    draft = net.refiner.corrupt(target, logits, previous)
-    share = torch.stack([(draft == t).double().mean() for t in (0, 1, 2)])
-    assert torch.allclose(share, torch.tensor([0.5, 0.25, 0.25], dtype=torch.float64), atol=0.01)
-    # one share r ~ U(0, 1) per frame, not per slot: the replaced fraction of a frame's 9 slots
-    # has variance Var(r) + E[r (1 - r)] / 9 = 1/12 + 1/54 (a share per slot would give 1/36)
-    per_frame = (draft != 0).double().mean(1)
-    assert abs(float(per_frame.var()) - (1 / 12 + 1 / 54)) < 0.005
+    mask = net.refiner.mask_share(torch.zeros(20000, 9, dtype=torch.long))
+    frac = mask.double().mean(1)
+    assert bool(mask.any(1).all())
+    assert abs(float(frac.mean()) - 4.6 / 9) < 0.006
+    assert abs(float(frac.var()) - 7.44 / 81) < 0.004
+    net.train()
+    out = net(torch.randint(0, 40, (2, 1, 9)), actions(2, 2), torch.randint(0, 40, (2, 2, 9)))
+    assert out["refined_logits"].shape == (2, 2, 9, 40) and out["refine_mask"].dtype == torch.bool
 
 
 def test_copy_logit_adds_its_gain_to_the_current_token_and_generation_agrees():
@@ -210,6 +214,8 @@ def test_errors(decoding):
         TransformerConfig(decoding="token", refine_layers=1)
     with pytest.raises(ValueError, match="refine_passes=0"):
         TransformerConfig(refine_layers=1, refine_passes=0)
+    with pytest.raises(ValueError, match=r"refine_threshold=1.5 must be in \(0, 1\]"):
+        TransformerConfig(refine_layers=1, refine_threshold=1.5)
 
 
 def test_presets_sizes():

@@ -105,11 +105,13 @@ class TransformerConfig:
     holds now (0: none). Where most of a frame stays but its tokens flicker, a model must
     otherwise learn to copy before it can learn what the action moves."""
     refine_layers: int = 0
-    """Frame decoding: blocks of the intra-frame refiner (:mod:`coco_rl.models.refine`; 0: none).
-    It predicts a frame's tokens again from the trunk's states and a draft of the frame, every
-    slot seeing the others' draft tokens, so the slots of one frame no longer decide alone."""
-    refine_passes: int = 1
-    """Refinement passes per generated frame (with ``refine_layers > 0``)."""
+    """Frame decoding: blocks of the intra-frame refiner (:mod:`coco_rl.models.refine`; 0: none),
+    a masked-token model over one frame that decides the slots the trunk is unsure of last,
+    each seeing what the others became."""
+    refine_passes: int = 2
+    """Refiner passes per generated frame at most (the last commits every slot)."""
+    refine_threshold: float = 0.9
+    """A slot is committed once its pick has at least this probability (trunk or refiner)."""
 
     @classmethod
     def tiny(cls, **kw) -> "TransformerConfig":
@@ -146,6 +148,8 @@ class TransformerConfig:
         if self.copy_logit < 0 or (self.copy_logit > 0 and self.decoding != "frame"):
             raise ValueError(f"copy_logit={self.copy_logit} needs frame decoding and a value >= 0 "
                              f"(decoding={self.decoding!r})")
+        if not 0.0 < self.refine_threshold <= 1.0:
+            raise ValueError(f"refine_threshold={self.refine_threshold} must be in (0, 1]")
         if self.refine_layers < 0 or self.refine_passes < 1 or (self.refine_layers > 0 and self.decoding != "frame"):
             raise ValueError(f"refine_layers={self.refine_layers} (>= 0) and refine_passes={self.refine_passes} (>= 1); "
                              f"the refiner needs frame decoding (decoding={self.decoding!r})")
@@ -235,8 +239,7 @@ class WorldTransformer(TransformerTrunk):
         next frame's tokens ``[B, N]`` and the heads on their mean (the cached step and its
         reference share it)."""
         pooled = h.mean(1)
-        return self.refined(h, self._choose(self.logits(h, current), *pick), pick), self.reward(h, pooled), \
-            self.termination_head(pooled)
+        return self.refined(h, self.logits(h, current), pick), self.reward(h, pooled), self.termination_head(pooled)
 
     def _prefill(self, tokens, actions, frames, context, cache: KVCache) -> None:
         # the last frame waits in cache.pending for the action that leaves it

@@ -124,13 +124,28 @@ class TransformerTrunk(nn.Module, ABC):
         bonus = self.copy_gain.to(out.dtype).expand(current.shape).unsqueeze(-1)
         return out.scatter_add(-1, current.unsqueeze(-1), bonus)
 
-    def refined(self, hidden: torch.Tensor, draft: torch.Tensor, pick: Pick) -> torch.Tensor:
-        """A generated frame's tokens after ``refine_passes`` passes of the refiner over the
-        trunk's states ``hidden [..., N, D]`` and the trunk's own pick ``draft [..., N]``
-        (``draft`` itself without a refiner)."""
-        for _ in range(self.config.refine_passes if self.refiner is not None else 0):
-            draft = self._choose(self.refiner(hidden, draft), *pick)
-        return draft
+    def refined(self, hidden: torch.Tensor, logits: torch.Tensor, pick: Pick) -> torch.Tensor:
+        """A generated frame's tokens ``[..., N]`` from the trunk's ``logits [..., N, V]``: its
+        picks, then the refiner's passes over the slots picked with probability below
+        ``refine_threshold`` (:mod:`coco_rl.models.refine`; the trunk's picks without a refiner)."""
+        tokens = self._choose(logits, *pick)
+        if self.refiner is None:
+            return tokens
+        threshold, passes = self.config.refine_threshold, self.config.refine_passes
+        committed = self._confidence(logits, tokens) >= threshold  # (..., N)
+        for p in range(passes):
+            if bool(committed.all()):
+                break
+            new_logits = self.refiner(hidden, tokens.masked_fill(~committed, self.refiner.mask_token))
+            new = self._choose(new_logits, *pick)
+            tokens = torch.where(committed, tokens, new)
+            committed = committed | (self._confidence(new_logits, new) >= threshold) | (p == passes - 1)
+        return tokens
+
+    @staticmethod
+    def _confidence(logits: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """The softmax probability of each picked token: ``[..., V]``, ``[...]`` -> ``[...]``."""
+        return logits.float().softmax(-1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
 
     # ------------------------------------------------------------ generation
     def _build_code_table(self) -> None:
@@ -280,8 +295,9 @@ class TransformerTrunk(nn.Module, ABC):
 
         Returns a TensorDict ``[B, K]``: ``logits`` ``[N, V]``, ``hidden`` ``[N, D]`` (the
         states that predict each future token, in grid order), ``reward`` and
-        ``termination_logit`` ``[1]``; with a refiner also ``refined_logits`` ``[N, V]``, its
-        prediction from a draft of each future frame (:mod:`coco_rl.models.refine`).
+        ``termination_logit`` ``[1]``; with a refiner, in training mode, also ``refined_logits``
+        ``[N, V]``, its prediction of each future frame with the slots ``refine_mask`` ``[N]``
+        masked (:mod:`coco_rl.models.refine`).
         """
         self._check(context, actions, future)
         hidden, last, current = self._teacher_forced(context, actions, future)
@@ -293,10 +309,10 @@ class TransformerTrunk(nn.Module, ABC):
             termination_logit=self.termination_head(last.detach() if self.config.detach_heads else last),
             batch_size=future.shape[:2],
         )
-        if self.refiner is not None:  # training: a corrupted true frame; eval: the trunk's greedy draft
-            draft = self.refiner.corrupt(future, logits.detach(), current) if self.training \
-                else self._choose(logits.detach(), 0.0, None, None)
-            out["refined_logits"] = self.refiner(hidden, draft)
+        if self.refiner is not None and self.training:  # the refiner's masked-token objective
+            mask = self.refiner.mask_share(future)  # (B, K, N)
+            out["refined_logits"] = self.refiner(hidden, future.masked_fill(mask, self.refiner.mask_token))
+            out["refine_mask"] = mask
         return out
 
     def prefill_window(

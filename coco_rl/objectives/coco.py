@@ -31,9 +31,9 @@ with ``C`` context frames the window is: context ``Z_{<=t}`` (the first ``C`` fr
   mirrored) in one batched forward pass.
 * a model with an intra-frame refiner (``model.transformer.refine_layers > 0``,
   :mod:`coco_rl.models.refine`): every branch's cross-entropy is the trunk's plus the
-  refiner's (``refined_logits``: its prediction of the branch's target from a corrupted
-  draft of it), so the counterfactual branches train the frames a user sees too;
-  ``ce_refined`` reports the reference branch's share.
+  refiner's on the slots it had masked (``refined_logits``, ``refine_mask``: its prediction
+  of the branch's target with a random share of the slots masked), so the counterfactual
+  branches train the frames a user sees too; ``ce_refined`` reports the reference branch's.
 
 Outputs: a TensorDict whose ``loss_*`` entries sum to the training loss (the
 counterfactual ramp ``cf_warmup`` is already applied to ``loss_zero``, ``loss_cyc`` and
@@ -86,13 +86,22 @@ def _ce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return ce.view(target.shape).mean((1, 2))
 
 
+def _masked_ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean token cross-entropy per sequence over the ``mask``ed slots ``[B, K, N]`` only -> ``[B]``."""
+    ce = F.cross_entropy(logits.flatten(0, 2).float(), target.flatten(), reduction="none").view(target.shape)
+    m = mask.to(ce.dtype)
+    return (ce * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
+
+
 def _branch_ce(part: TensorDictBase, target: torch.Tensor, steps: slice = slice(None)) -> torch.Tensor:
     """A branch's token cross-entropy per sequence ``[B]`` on its future ``steps``: the trunk's
-    ``logits`` plus, for a model with a refiner, its ``refined_logits`` (both predict the
-    same tokens, so both are trained toward the branch's target)."""
+    ``logits`` plus, for a model with a refiner, its ``refined_logits`` on the slots it had
+    masked (both predict the same tokens, so both are trained toward the branch's target)."""
     ce = _ce(part["logits"][:, steps], target[:, steps])
     refined = part.get("refined_logits", None)
-    return ce if refined is None else ce + _ce(refined[:, steps], target[:, steps])
+    if refined is None:
+        return ce
+    return ce + _masked_ce(refined[:, steps], target[:, steps], part["refine_mask"][:, steps])
 
 
 class CoCoLoss(LossModule):
@@ -313,7 +322,7 @@ class CoCoLoss(LossModule):
         out = {"loss_ref": self.lambda_ref * ce_ref.mean(), "ce_ref": ce_ref.mean().detach()}
         out["token_acc_ref"] = (ref["logits"].argmax(-1) == fut).float().mean().detach()
         if "refined_logits" in ref.keys():
-            out["ce_refined"] = _ce(ref["refined_logits"], fut).mean().detach()
+            out["ce_refined"] = _masked_ce(ref["refined_logits"], fut, ref["refine_mask"]).mean().detach()
         if self.lambda_pix > 0:
             mse = self._pixel_error(ref["logits"], fut)
             out["loss_pix"] = self.lambda_pix * mse
