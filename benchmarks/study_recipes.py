@@ -115,7 +115,8 @@ class TrainWorldModel(Recipe):
     # options that say where files live or how a run is shown, not what is trained (a preset's
     # name neither: the values it sets are compared one by one)
     IGNORED = (*LOCATIONS.values(), "progress", "resume", "save_every", "logger", "preset")
-    METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "DE", "PSNR")
+    METRICS = ("ARC_ref", "ARC_inv", "ARC_left", "ARC_right", "ARC_forward", "ARC_forward_free", "ARC_forward_blocked",
+               "agent_kept_min", "agent_kept_forward", "DE", "PSNR")
     SAVE_EVERY = 250
     """Training steps between a run's saved train states: an interrupted cell loses at most these."""
 
@@ -166,6 +167,7 @@ class TrainWorldModel(Recipe):
         if report.get("evaluation") is not None:
             final = report["evaluation"]
         per = {f"ARC_{a}": v for a, v in final.get("ARC_per_action", {}).items()}
+        per.update({f"agent_kept_{a}": v for a, v in final.get("agent_kept_per_action", {}).items()})
         values = {k: final.get(k, per.get(k)) for k in self.METRICS}
         values = {k: v for k, v in values.items() if v is not None}
         return {**values, "train_seconds": metrics["meta"]["train_seconds"]}

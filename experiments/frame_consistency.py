@@ -14,9 +14,10 @@ comparison, on the free ones) and counts, against the tokenizer's code of the tr
 * ``p(a)``, ``p(b)``: the trunk's mean probabilities of the true codes, and ``p(a) p(b)`` the
   mean of their product, the consistent outcome's probability under independent slots.
 
-With a refiner (``model.transformer.refine_layers > 0``) every row is given after 0 (the
-trunk's draft), 1, .. ``--passes`` refinement passes. A token-decoding checkpoint decodes a
-frame token by token (each slot conditioned on the ones before it in raster order).
+With a refiner (``model.transformer.refine_layers > 0``) every row is given twice: for the
+trunk's own picks (``trunk``) and for the model's decoding (``refined``). A token-decoding
+checkpoint decodes a frame token by token (each slot conditioned on the ones before it in
+raster order).
 
     python experiments/frame_consistency.py --data data/mini_ssmb_small --split val \\
         --checkpoints outputs/refine/checkpoint outputs/token/checkpoint
@@ -36,8 +37,8 @@ GRID = 8  # Mini-SSMB's 64x64 frames are 8x8 tiles of 8 px, one token slot each
 
 
 @torch.no_grad()
-def slot_reading(checkpoint: str, split: MiniSSMB, passes: int = 2, batch: int = 250) -> list[dict]:
-    """One row per (cell ahead ``blocked`` / ``free``, refinement pass) with the shares of the module docstring."""
+def slot_reading(checkpoint: str, split: MiniSSMB, batch: int = 250) -> list[dict]:
+    """One row per (cell ahead ``blocked`` / ``free``, decoding) with the shares of the module docstring."""
     model = load_checkpoint(checkpoint).eval()
     tf = model.transformer
     alg = model.algebra
@@ -47,8 +48,7 @@ def slot_reading(checkpoint: str, split: MiniSSMB, passes: int = 2, batch: int =
     ahead, _ = cells_ahead(layout, pos, direction)
     slot_a = pos[:, 1] * GRID + pos[:, 0]  # (S,)
     slot_b = ahead[:, 1].clamp(0, GRID - 1) * GRID + ahead[:, 0].clamp(0, GRID - 1)
-    refine = tf.refiner is not None
-    steps = list(range(passes + 1)) if refine else [0]
+    steps = ["trunk", "refined"] if tf.refiner is not None else [tf.decoding]
     tally = {(g, p): torch.zeros(7) for g in ("blocked", "free") for p in steps}
     for start in range(0, len(split), batch):
         idx = torch.arange(start, min(start + batch, len(split)))
@@ -56,7 +56,7 @@ def slot_reading(checkpoint: str, split: MiniSSMB, passes: int = 2, batch: int =
         ctx = model.encode(b["context", "pixels"])  # (n, C, N)
         true = model.encode(b["branches", "pixels"][:, fwd])  # (n, N)
         act = torch.nn.functional.one_hot(torch.full((len(idx), 1), fwd), alg.n)
-        drafts, probs = _drafts(model, ctx, act, passes)
+        drafts, probs = _drafts(model, ctx, act)
         rows = torch.arange(len(idx))
         a, bb = slot_a[idx], slot_b[idx]
         p_a = probs[rows, a, true[rows, a]]
@@ -72,28 +72,21 @@ def slot_reading(checkpoint: str, split: MiniSSMB, passes: int = 2, batch: int =
     out = []
     for (group, p), v in tally.items():
         n = float(v[0])
-        out.append({"checkpoint": checkpoint, "states": group, "pass": p if refine else tf.decoding, "n": int(n),
+        out.append({"checkpoint": checkpoint, "states": group, "decoding": p, "n": int(n),
                     "a_wrong": float(v[1] / n), "b_wrong": float(v[2] / n), "one_wrong": float(v[3] / n),
                     "p_a": float(v[4] / n), "p_b": float(v[5] / n), "p_ab": float(v[6] / n)})
     return out
 
 
-def _drafts(model, ctx: torch.Tensor, act: torch.Tensor, passes: int) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """The greedy frame after 0..passes refinement passes (one entry without a refiner) and
-    the trunk's slot probabilities ``[n, N, V]`` (frame decoding; token decoding: the
-    teacher-forced probabilities of its own greedy frame)."""
+def _drafts(model, ctx: torch.Tensor, act: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The model's greedy frame, preceded by the trunk's own picks for a model with a
+    refiner, and the trunk's slot probabilities ``[n, N, V]`` (teacher-forced on the model's
+    frame; under token decoding those of its own greedy frame, slot by slot)."""
     tf = model.transformer
     tokens = model.imagine(ctx, act, decode=False)["tokens"][:, 0]  # the model's own decoding
-    out = tf(ctx, act, tokens[:, None])  # teacher-forced on that frame: the trunk's slot distributions
-    probs = out["logits"][:, 0].float().softmax(-1)
-    if tf.refiner is None:
-        return [tokens], probs
-    draft = out["logits"][:, 0].argmax(-1)
-    drafts = [draft]
-    for _ in range(passes):
-        draft = tf.refiner(out["hidden"][:, 0], draft).argmax(-1)
-        drafts.append(draft)
-    return drafts, probs
+    logits = tf(ctx, act, tokens[:, None])["logits"][:, 0]  # a frame's slots depend only on earlier frames
+    probs = logits.float().softmax(-1)
+    return ([tokens] if tf.refiner is None else [logits.argmax(-1), tokens]), probs
 
 
 def main(argv=None) -> None:
@@ -101,14 +94,13 @@ def main(argv=None) -> None:
     parser.add_argument("--data", required=True, help="a Mini-SSMB folder")
     parser.add_argument("--split", default="val", choices=["val", "test"])
     parser.add_argument("--checkpoints", nargs="+", required=True)
-    parser.add_argument("--passes", type=int, default=2, help="refinement passes to show (models with a refiner)")
     args = parser.parse_args(argv)
     split = MiniSSMB(args.data, args.split)
-    print("| checkpoint | cell ahead | pass | states | a wrong | b wrong | one wrong | p(a) | p(b) | p(a) p(b) |")
+    print("| checkpoint | cell ahead | decoding | states | a wrong | b wrong | one wrong | p(a) | p(b) | p(a) p(b) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for ck in args.checkpoints:
-        for r in slot_reading(ck, split, args.passes):
-            print(f"| {r['checkpoint']} | {r['states']} | {r['pass']} | {r['n']} | {r['a_wrong']:.3f} | {r['b_wrong']:.3f} "
+        for r in slot_reading(ck, split):
+            print(f"| {r['checkpoint']} | {r['states']} | {r['decoding']} | {r['n']} | {r['a_wrong']:.3f} | {r['b_wrong']:.3f} "
                   f"| {r['one_wrong']:.3f} | {r['p_a']:.3f} | {r['p_b']:.3f} | {r['p_ab']:.3f} |")
 
 

@@ -185,3 +185,36 @@ def test_lag_fit_recovers_known_weights(tmp_path):
     w = _experiment("metaworld_lag").fit(str(root))
     assert w[0] == pytest.approx([2000.0] * 3, abs=1e-3) and w[1] == pytest.approx([5000.0] * 3, abs=1e-3)
     assert w[2] == pytest.approx([0.0] * 3, abs=1e-3)
+
+
+# frame_consistency: the two slots a forward move can change
+
+CONSISTENCY = _experiment("frame_consistency")
+
+
+@pytest.mark.parametrize("predict", ["truth", "copy"])
+def test_slot_reading_of_an_oracle_and_of_a_copy(monkeypatch, ssmb_test, predict):
+    """A model whose imagination is the tokenizer's code of the true forward branch has no
+    slot wrong; one that copies the current frame is right on every blocked state (nothing
+    moves: the true frame is the current one, pixel for pixel)."""
+    torch.manual_seed(0)
+    model = CoCoWorldModel(WorldModelConfig.preset("tiny", horizon=1)).eval()
+    fwd = model.algebra.names.index("forward")
+    by_context = {}
+    for i in range(len(ssmb_test)):
+        b = ssmb_test.branch_batch([i])
+        key = model.encode(b["context", "pixels"])[0, -1]
+        by_context[tuple(key.tolist())] = model.encode(b["branches", "pixels"][:, fwd])[0] if predict == "truth" else key
+
+    def imagine(ctx, act, decode=False):
+        return {"tokens": torch.stack([by_context[tuple(c[-1].tolist())] for c in ctx])[:, None]}
+
+    monkeypatch.setattr(model, "imagine", imagine)
+    monkeypatch.setattr(CONSISTENCY, "load_checkpoint", lambda path: model)
+    rows = {r["states"]: r for r in CONSISTENCY.slot_reading("oracle", ssmb_test, batch=7)}
+    blocked = int(ssmb_test.data["blocked"][:].sum())
+    assert rows["blocked"]["n"] == blocked and rows["free"]["n"] == len(ssmb_test) - blocked
+    assert rows["blocked"]["a_wrong"] == rows["blocked"]["b_wrong"] == rows["blocked"]["one_wrong"] == 0.0
+    if predict == "truth":
+        assert rows["free"]["a_wrong"] == rows["free"]["b_wrong"] == rows["free"]["one_wrong"] == 0.0
+    assert all(0.0 <= r[k] <= 1.0 for r in rows.values() for k in ("p_a", "p_b", "p_ab"))
