@@ -73,7 +73,7 @@ def test_cpu_preset_keeps_the_main_jobs_values():
                                                       "levels")),
                    *(f"model.transformer.{k}" for k in ("vocab_size", "tokens_per_frame", "action_dim", "discrete",
                                                         "max_frames", "n_layer", "n_head", "n_embd", "dropout", "bias",
-                                                        "code_levels", "refine_layers", "refine_passes"))}
+                                                        "code_levels", "refine_layers", "refine_passes", "refine_threshold"))}
     assert (flatten(cfg)["model.tokenizer.pixel_channels"], flatten(cfg)["model.transformer.dropout"]) == (16, 0.0)
 
 
