@@ -26,10 +26,14 @@ raster order).
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
+from pathlib import Path
 
 import torch
 
 from coco_rl.data import MiniSSMB
+from coco_rl.io import write_json
 from coco_rl.envs.minigrid_state import cells_ahead
 from coco_rl.models import load_checkpoint
 
@@ -94,14 +98,21 @@ def main(argv=None) -> None:
     parser.add_argument("--data", required=True, help="a Mini-SSMB folder")
     parser.add_argument("--split", default="val", choices=["val", "test"])
     parser.add_argument("--checkpoints", nargs="+", required=True)
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows, the command and the commit here")
     args = parser.parse_args(argv)
     split = MiniSSMB(args.data, args.split)
+    rows = [r for ck in args.checkpoints for r in slot_reading(ck, split)]
     print("| checkpoint | cell ahead | decoding | states | a wrong | b wrong | one wrong | p(a) | p(b) | p(a) p(b) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for ck in args.checkpoints:
-        for r in slot_reading(ck, split):
-            print(f"| {r['checkpoint']} | {r['states']} | {r['decoding']} | {r['n']} | {r['a_wrong']:.3f} | {r['b_wrong']:.3f} "
-                  f"| {r['one_wrong']:.3f} | {r['p_a']:.3f} | {r['p_b']:.3f} | {r['p_ab']:.3f} |")
+    for r in rows:
+        print(f"| {r['checkpoint']} | {r['states']} | {r['decoding']} | {r['n']} | {r['a_wrong']:.3f} | {r['b_wrong']:.3f} "
+              f"| {r['one_wrong']:.3f} | {r['p_a']:.3f} | {r['p_b']:.3f} | {r['p_ab']:.3f} |")
+    if args.json:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+        from provenance import git_commit, machine
+
+        command = "python experiments/frame_consistency.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+        write_json(args.json, {"command": command, "commit": git_commit(), "machine": machine(), "rows": rows})
 
 
 if __name__ == "__main__":
