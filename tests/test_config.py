@@ -68,7 +68,7 @@ def test_cpu_preset_keeps_the_main_jobs_values():
     # and the options the flat config did not have: the logger, the termination weight (the losses'
     # 0.1), the model's architecture (the tiny preset's, above) and the fields the run derives
     new = set(flatten(cfg)) - set(RENAMED.values()) - set(before)
-    assert new == {"logger", "loss.lambda_termination", "loss.hard_clips", "model.algebra",
+    assert new == {"logger", "loss.lambda_termination", "model.algebra",
                    *(f"model.tokenizer.{k}" for k in ("image_size", "grid", "channels", "res_blocks", "pixel_channels",
                                                       "levels")),
                    *(f"model.transformer.{k}" for k in ("vocab_size", "tokens_per_frame", "action_dim", "discrete",

@@ -182,33 +182,6 @@ def test_a_refiner_adds_its_cross_entropy_on_the_masked_slots_of_each_branch_tar
     assert "ce_refined" in zero.keys() and zero["loss_zero"] > 0
 
 
-@pytest.mark.parametrize("power", [1.0, 2.0])
-def test_hard_clips_weigh_each_clip_by_its_own_cross_entropy(power):
-    """``hard_clips=p``: the reference loss is sum_i w_i ce_i / B with w_i = ce_i^p / mean(ce^p),
-    i.e. mean(ce^(p+1)) / mean(ce^p), from per-clip cross-entropies computed here by hand;
-    the weights carry no gradient (the gradient is that of sum_i w_i ce_i with w fixed)."""
-    m = model()
-    td = clip([[L], [FWD], [R]], seed=3)
-    out = PredictionLoss(m, horizon=1, hard_clips=power)(td.clone())
-    frames = m.encode(torch.cat([td["pixels"], td["next", "pixels"][:, -1:]], 1))
-    pred = m.predict(frames[:, :1], td["action"], frames[:, 1:2])
-    ce = torch.stack([F.cross_entropy(pred["logits"][i, 0], frames[i, 1]) for i in range(3)])
-    expected = (ce ** (power + 1)).mean() / (ce ** power).mean()
-    assert out["loss_ref"].item() == pytest.approx(expected.item(), rel=1e-5)
-    assert out["ce_ref"].item() == pytest.approx(ce.mean().item(), rel=1e-5)
-    m.zero_grad()
-    out["loss_ref"].backward()
-    got = m.transformer.lm_head.weight.grad.clone()
-    m.zero_grad()
-    w = (ce.detach() ** power) / (ce.detach() ** power).mean()
-    pred = m.predict(frames[:, :1], td["action"], frames[:, 1:2])
-    ce = torch.stack([F.cross_entropy(pred["logits"][i, 0], frames[i, 1]) for i in range(3)])
-    (w * ce).mean().backward()
-    assert torch.allclose(got, m.transformer.lm_head.weight.grad, rtol=1e-4, atol=1e-8)
-    with pytest.raises(ValueError, match="loss.hard_clips must be >= 0"):
-        LossConfig(hard_clips=-1.0)
-
-
 def test_zero_branch_targets_current_frame():
     m = model()
     td = clip([[FWD, FWD]])

@@ -305,14 +305,6 @@ class CoCoLoss(LossModule):
         target = frames[idx, c - 1 : c - 1 + K].flip(1)  # Z_{t+K-1}, ..., Z_t
         return inv_ctx, inv_act[idx], target
 
-    def _clip_weights(self, ce: torch.Tensor) -> torch.Tensor:
-        """``hard_clips``: each clip's weight ``ce^p`` over the batch's mean of it, no gradient
-        (``ce [B]`` -> ``[B]``; ones at ``p = 0``)."""
-        if self.config.hard_clips <= 0:
-            return torch.ones_like(ce)
-        w = ce.detach().clamp_min(1e-8) ** self.config.hard_clips
-        return w / w.mean()
-
     def _pixel_error(self, logits: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
         """MSE between the decoded expected codes of ``logits [B, K, N, V]`` and the decoded
         target tokens ``fut [B, K, N]`` (frames on the [0, 1] scale); gradients reach the logits only."""
@@ -327,7 +319,7 @@ class CoCoLoss(LossModule):
         k = self.tensor_keys
         ref = parts["ref"]
         ce_ref = _branch_ce(ref, fut)
-        out = {"loss_ref": self.lambda_ref * (self._clip_weights(ce_ref) * ce_ref).mean(), "ce_ref": ce_ref.mean().detach()}
+        out = {"loss_ref": self.lambda_ref * ce_ref.mean(), "ce_ref": ce_ref.mean().detach()}
         out["token_acc_ref"] = (ref["logits"].argmax(-1) == fut).float().mean().detach()
         if "refined_logits" in ref.keys():
             out["ce_refined"] = _masked_ce(ref["refined_logits"], fut, ref["refine_mask"]).mean().detach()

@@ -61,16 +61,12 @@ class LossConfig:
     """Start of the inverse rollout: ``rollout`` (the model's own greedy endpoint, the paper) or ``true`` (the real frames)."""
     cycle_target: str = "start"
     """What the inverse rollout is trained toward: ``start`` (``Z_t`` only, the paper's ``d(S~_t, S_t)``) or ``all`` (every reversed frame)."""
-    hard_clips: float = 0.0
-    """The reference branch weighs each clip by its own cross-entropy to this power, normalised to mean 1 in
-    the batch and under stop-gradient (0: every clip alike). A transition the data rarely shows (a forward
-    move into a wall) is the one the model predicts worst, so it gets the weight its count denies it."""
 
     def __post_init__(self):
         if self.kind not in LOSS_KINDS:
             raise ValueError(f"loss.kind={self.kind!r}: choose {', '.join(LOSS_KINDS[:-1])} or {LOSS_KINDS[-1]}")
         for name in ("lambda_ref", "lambda_cyc", "lambda_zero", "lambda_mir", "lambda_reward", "lambda_termination",
-                     "lambda_pix", "cf_warmup", "hard_clips"):
+                     "lambda_pix", "cf_warmup"):
             if getattr(self, name) < 0:
                 raise ValueError(f"loss.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.cf_fraction <= 1.0:
