@@ -52,8 +52,8 @@ def slot_reading(checkpoint: str, split: MiniSSMB, batch: int = 250) -> list[dic
     ahead, _ = cells_ahead(layout, pos, direction)
     slot_a = pos[:, 1] * GRID + pos[:, 0]  # (S,)
     slot_b = ahead[:, 1].clamp(0, GRID - 1) * GRID + ahead[:, 0].clamp(0, GRID - 1)
-    steps = ["trunk", "refined"] if tf.refiner is not None else [tf.decoding]
-    tally = {(g, p): torch.zeros(7) for g in ("blocked", "free") for p in steps}
+    decodings = ["trunk", "refined"] if tf.refiner is not None else [tf.decoding]
+    tally = {(g, p): torch.zeros(7) for g in ("blocked", "free") for p in decodings}
     for start in range(0, len(split), batch):
         idx = torch.arange(start, min(start + batch, len(split)))
         b = split.branch_batch(idx, model.config.context_frames)
@@ -65,7 +65,7 @@ def slot_reading(checkpoint: str, split: MiniSSMB, batch: int = 250) -> list[dic
         a, bb = slot_a[idx], slot_b[idx]
         p_a = probs[rows, a, true[rows, a]]
         p_b = probs[rows, bb, true[rows, bb]]
-        for p, tok in zip(steps, drafts):
+        for p, tok in zip(decodings, drafts):
             wrong_a = tok[rows, a] != true[rows, a]
             wrong_b = tok[rows, bb] != true[rows, bb]
             vals = torch.stack([torch.ones(len(idx)), wrong_a.float(), wrong_b.float(), (wrong_a ^ wrong_b).float(),

@@ -71,10 +71,7 @@ class TransformerTrunk(nn.Module, ABC):
         self.copy_gain = nn.Parameter(torch.tensor(float(config.copy_logit))) if config.copy_logit > 0 else None
         self.reward_head = nn.Linear(d, 1) if config.reward_head == "linear" else SlotRewardHead(d, config.tokens_per_frame)
         self.termination_head = nn.Linear(d, 1)
-        self.apply(self._init_weights)
-        for name, p in self.named_parameters():
-            if name.endswith("proj.weight") or name.endswith("mlp.2.weight"):
-                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * config.n_layer))
+        self._init_stack(self, config.n_layer)
         if not config.discrete:
             nn.init.zeros_(self.action_emb.weight)  # the action pathway starts neutral
         # episodes rarely end: an untrained model should not terminate imagined rollouts
@@ -82,10 +79,16 @@ class TransformerTrunk(nn.Module, ABC):
         # built last, so that a model without it draws the same initial weights as before it existed
         self.refiner = FrameRefiner(config) if config.refine_layers > 0 else None
         if self.refiner is not None:
-            self.refiner.apply(self._init_weights)
-            for name, p in self.refiner.named_parameters():
-                if name.endswith("proj.weight") or name.endswith("mlp.2.weight"):
-                    nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * (config.n_layer + config.refine_layers)))
+            self._init_stack(self.refiner, config.n_layer + config.refine_layers)
+
+    @classmethod
+    def _init_stack(cls, module: nn.Module, depth: int) -> None:
+        """GPT-2's initialisation of ``module``: N(0, 0.02) linear maps and embeddings, the
+        residual projections scaled down by ``sqrt(2 * depth)`` for ``depth`` blocks in a row."""
+        module.apply(cls._init_weights)
+        for name, p in module.named_parameters():
+            if name.endswith("proj.weight") or name.endswith("mlp.2.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * depth))
 
     @staticmethod
     def _init_weights(m):

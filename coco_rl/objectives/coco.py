@@ -80,15 +80,12 @@ from .config import LossConfig
 __all__ = ["PredictionLoss", "MSC2Loss", "ASC2Loss", "CoCoLoss"]
 
 
-def _ce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean token cross-entropy per sequence: logits ``[B, K, N, V]``, target ``[B, K, N]`` -> ``[B]``."""
-    ce = F.cross_entropy(logits.flatten(0, 2).float(), target.flatten(), reduction="none")
-    return ce.view(target.shape).mean((1, 2))
-
-
-def _masked_ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean token cross-entropy per sequence over the ``mask``ed slots ``[B, K, N]`` only -> ``[B]``."""
+def _ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean token cross-entropy per sequence: logits ``[B, K, N, V]``, target ``[B, K, N]`` -> ``[B]``;
+    with ``mask [B, K, N]``, the mean over the masked slots only."""
     ce = F.cross_entropy(logits.flatten(0, 2).float(), target.flatten(), reduction="none").view(target.shape)
+    if mask is None:
+        return ce.mean((1, 2))
     m = mask.to(ce.dtype)
     return (ce * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
 
@@ -101,7 +98,7 @@ def _branch_ce(part: TensorDictBase, target: torch.Tensor, steps: slice = slice(
     refined = part.get("refined_logits", None)
     if refined is None:
         return ce
-    return ce + _masked_ce(refined[:, steps], target[:, steps], part["refine_mask"][:, steps])
+    return ce + _ce(refined[:, steps], target[:, steps], part["refine_mask"][:, steps])
 
 
 class CoCoLoss(LossModule):
@@ -322,7 +319,7 @@ class CoCoLoss(LossModule):
         out = {"loss_ref": self.lambda_ref * ce_ref.mean(), "ce_ref": ce_ref.mean().detach()}
         out["token_acc_ref"] = (ref["logits"].argmax(-1) == fut).float().mean().detach()
         if "refined_logits" in ref.keys():
-            out["ce_refined"] = _masked_ce(ref["refined_logits"], fut, ref["refine_mask"]).mean().detach()
+            out["ce_refined"] = _ce(ref["refined_logits"], fut, ref["refine_mask"]).mean().detach()
         if self.lambda_pix > 0:
             mse = self._pixel_error(ref["logits"], fut)
             out["loss_pix"] = self.lambda_pix * mse
