@@ -86,12 +86,14 @@ def tokenizer_ceiling(model: CoCoWorldModel, dataset, indices: torch.Tensor, bat
 
 def evaluate(
     model: CoCoWorldModel, dataset, indices: Sequence[int] | torch.Tensor | None = None, *,
-    batch_size: int = 256, progress: bool = True,
+    batch_size: int = 256, progress: bool = True, ceiling: bool = True,
 ) -> dict:
     """Controllability (ARC, DE, the forward split, agent kept) on the branches, PSNR / SSIM
-    of the factual prediction, and the tokenizer's ceilings: ``PSNR_tokenizer``,
-    ``agent_kept_tokenizer`` (the ceiling of ``agent_kept_min``) and ``tokenizer_ceiling``
-    (:func:`tokenizer_ceiling`)."""
+    of the factual prediction, and the tokenizer's ceilings: ``PSNR_tokenizer`` and, with
+    ``ceiling``, ``agent_kept_tokenizer`` (the ceiling of ``agent_kept_min``) and
+    ``tokenizer_ceiling`` (:func:`tokenizer_ceiling`). A training curve's points skip those
+    two: the tokenizer is frozen while the world model trains, so they are the final
+    evaluation's."""
     was_training = model.training
     model.eval()
     if indices is None:
@@ -101,8 +103,9 @@ def evaluate(
         batch_size=batch_size, indices=indices, progress=progress,
     )
     table.update(prediction_quality(model, dataset, torch.as_tensor(indices), batch_size))
-    ceiling = tokenizer_ceiling(model, dataset, torch.as_tensor(indices), batch_size)
-    table.update(agent_kept_tokenizer=ceiling["agent_kept_min"], tokenizer_ceiling=ceiling)
+    if ceiling:
+        ceil = tokenizer_ceiling(model, dataset, torch.as_tensor(indices), batch_size)
+        table.update(agent_kept_tokenizer=ceil["agent_kept_min"], tokenizer_ceiling=ceil)
     model.train(was_training)
     return table
 

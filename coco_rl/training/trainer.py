@@ -154,7 +154,7 @@ class _Data:
         """``split``: ``"val"`` (a curve's point) or ``"test"`` (the final evaluation)."""
         ds = {"val": self.val, "test": self.test}[split]
         if self.branches:
-            return branch.evaluate(model, ds, spread_indices(len(ds), n), progress=progress)
+            return branch.evaluate(model, ds, spread_indices(len(ds), n), progress=progress, ceiling=split == "test")
         return delta.evaluate(model, ds, horizon=self.horizon, max_clips=n or None, progress=progress)
 
     def save_grid(self, model, rows: int, path: Path) -> Path:
